@@ -3,6 +3,7 @@
 // histograms and the action deviation from full compute; --json / --markdown write the table.
 #include <cstdio>
 #include <fstream>
+#include <memory>
 #include <nlohmann/json.hpp>
 
 #include "runtime/error.h"
@@ -11,6 +12,7 @@
 #include "sim/runner.h"
 #include "sim/tasks.h"
 #include "tools/evla/command.h"
+#include "tools/evla/eval_trace.h"
 #include "tools/evla/policy_agent.h"
 
 namespace evla::tool {
@@ -19,7 +21,7 @@ namespace {
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
   std::string probe = "probe-first", level1 = "residual", latency = "none", profile = "robot-72ms";
-  std::string json, markdown, backend = "cpu";
+  std::string json, markdown, backend = "cpu", trace;
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0;
   int64_t seed = 0;
   bool deviation = false, wrist = false;
@@ -55,6 +57,9 @@ nlohmann::json to_json(const TaskResult& r) {
 
 int run_eval() {
   if (args.episodes < 1) throw Error("--episodes must be >= 1");
+  std::unique_ptr<CallTraceFile> trace;
+  if (!args.trace.empty()) trace = std::make_unique<CallTraceFile>(args.trace);
+  int64_t trace_lines = 0;
   const std::vector<sim::TaskId> tasks = sim::parse_task_list(args.tasks);
   PolicyOptions popt;
   popt.threads = args.threads;
@@ -102,8 +107,16 @@ int run_eval() {
     TaskResult r;
     r.task = sim::task_name(task);
     r.full_flops = full;
+    uint64_t episode_seed = 0;
+    if (trace)
+      agent.on_record = [&](const sched::StepRecord& rec) {
+        trace->write(call_trace_json(r.task, episode_seed, static_cast<int>(agent.episode_records().size()) - 1, rec,
+                                     agent.last_wall_s()));
+        trace_lines++;
+      };
     for (int e = 0; e < args.episodes; ++e) {
-      sim::EpisodeResult er = sim::run_episode(env, agent, static_cast<uint64_t>(args.seed + e), ro);
+      episode_seed = static_cast<uint64_t>(args.seed + e);
+      sim::EpisodeResult er = sim::run_episode(env, agent, episode_seed, ro);
       r.episodes++;
       r.successes += er.success;
       std::fprintf(stderr, "\r  %-14s episode %d/%d, %d successes", r.task.c_str(), e + 1, args.episodes, r.successes);
@@ -165,6 +178,10 @@ int run_eval() {
     f << doc.dump(2) << "\n";
     if (!f) throw Error(args.json + ": cannot write");
   }
+  if (trace) {
+    trace->close();
+    std::printf("evla eval: %lld trace lines in %s\n", static_cast<long long>(trace_lines), args.trace.c_str());
+  }
   if (!args.markdown.empty()) {
     std::ofstream f(args.markdown);
     f << "Model `" << c.name << "`, scheduler `" << args.scheduler << "`, " << args.episodes
@@ -183,7 +200,7 @@ Registrar reg{"eval",
                 c->add_option("--episodes", args.episodes, "episodes per task");
                 c->add_option("--seed", args.seed, "first episode seed (evaluation seeds: 0..99999)");
                 c->add_option("--variant", args.variant, "visual_matching | variant_aggregation");
-                c->add_option("--scheduler", args.scheduler, "full | random[:p] | stride-K | threshold | force-llm-full[:INNER] | force-ah-full[:INNER]");
+                c->add_option("--scheduler", args.scheduler, "full | random[:p] | stride-K | threshold | learned:FILE | force-llm-full[:INNER] | force-ah-full[:INNER]");
                 c->add_option("--probe", args.probe, "probe-first | last-probe");
                 c->add_option("--level1", args.level1, "residual | plain (level-1 form)");
                 c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)");
@@ -196,6 +213,7 @@ Registrar reg{"eval",
                 c->add_flag("--wrist-camera", args.wrist, "render the wrist camera too");
                 c->add_option("--json", args.json, "write the results as JSON");
                 c->add_option("--markdown", args.markdown, "write the results as a markdown table");
+                c->add_option("--trace", args.trace, "write one JSON line per policy call (levels, signals, FLOPs, wall ms)");
                 return c;
               },
               run_eval};

@@ -3,6 +3,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <limits>
 
 #include "runtime/error.h"
 
@@ -35,6 +36,7 @@ void PolicyAgent::reset(uint64_t seed) {
   else policy_.reset(seed);
   if (shadow_) shadow_->reset(seed);
   records_.clear();
+  motion_.reset();
 }
 
 sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
@@ -46,6 +48,7 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
   Observation o{views_, obs.state, obs.instruction};
   auto t0 = std::chrono::steady_clock::now();
   double flops = 0;
+  sched::StepRecord rec;
   if (scheduled_) {
     scheduled_->step(o, chunk_);
     const sched::StepRecord& r = scheduled_->record();
@@ -54,8 +57,7 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
     stats_.head_hist[r.decision.head]++;
     stats_.forced_full += r.forced_full;
     stats_.scheduler_flops += r.scheduler_flops;
-    records_.push_back(r);
-    if (on_record) on_record(r);
+    rec = r;
   } else {
     policy_.step(o, chunk_);
     for (const auto& s : policy_.model().last_stats()) flops += s.flops;
@@ -63,9 +65,20 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
     stats_.head_hist[0]++;
   }
   const double wall = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  last_wall_s_ = wall;
   stats_.calls++;
   stats_.flops += flops;
   stats_.wall_s += wall;
+  if (!scheduled_) {
+    // Outside the timed region: the unscheduled path's signals are bookkeeping, not policy work.
+    rec.flops = flops;
+    rec.mask = sched::ActionMask::only(0, 0);
+    motion_.update(obs.state, rec.xi);
+    rec.xi.progress = static_cast<float>(records_.size()) / static_cast<float>(std::max(1, max_calls_));
+    rec.xi.rho = std::numeric_limits<float>::quiet_NaN();
+  }
+  records_.push_back(rec);
+  if (on_record) on_record(rec);
   std::memcpy(chunk, chunk_.data.data(), chunk_.data.size() * sizeof(float));
   if (shadow_) {
     shadow_->step(o, shadow_chunk_);

@@ -33,11 +33,17 @@ class PolicyAgent : public sim::Agent {
   sim::StepResult act(const sim::SimObservation& obs, float* chunk) override;
   int horizon() const override { return policy_.model().config().head.horizon; }
   AgentStats& stats() { return stats_; }
-  // Called after every scheduled step with its record (the PPO trainer assigns rewards here).
+  // Called after every call with its record, once the call's wall time is measured (so the
+  // callback's own time, e.g. writing a trace line, is not counted as policy latency; it reads
+  // last_wall_s()). The PPO trainer assigns rewards here. Without a scheduler the record is
+  // (0, 0) with the call's FLOPs, the motion signals and progress, and rho = NaN: no CKA probe
+  // runs at plain full compute, so rho is "not measured" rather than a made-up value.
   std::function<void(const sched::StepRecord&)> on_record;
   const sched::StepRecord* last_record() const { return scheduled_ ? &scheduled_->record() : nullptr; }
-  // Per-call records of the current episode (for plots).
+  // Per-call records of the current episode (for plots), with or without a scheduler.
   const std::vector<sched::StepRecord>& episode_records() const { return records_; }
+  // Wall time of the last call's policy step (seconds).
+  double last_wall_s() const { return last_wall_s_; }
 
  private:
   Policy& policy_;
@@ -48,6 +54,8 @@ class PolicyAgent : public sim::Agent {
   ActionChunk chunk_, shadow_chunk_;
   AgentStats stats_;
   std::vector<sched::StepRecord> records_;
+  sched::MotionSignals motion_;  // signals of the unscheduled path's records
+  double last_wall_s_ = 0;
 };
 
 }  // namespace evla::tool

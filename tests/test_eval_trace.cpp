@@ -1,0 +1,102 @@
+// `evla eval --trace` lines (tools/evla/eval_trace.h) and the per-call records PolicyAgent hands
+// to on_record, with and without a scheduler.
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <limits>
+#include <nlohmann/json.hpp>
+
+#include "runtime/policy.h"
+#include "scheduler/factory.h"
+#include "sim/runner.h"
+#include "sim/tasks.h"
+#include "test_helpers.h"
+#include "tools/evla/eval_trace.h"
+#include "tools/evla/policy_agent.h"
+
+using namespace evla;
+
+TEST_CASE("eval trace: a call's line has every key, rho null when not measured, and parses back") {
+  sched::StepRecord r;
+  r.decision = {3, 1};
+  r.xi.rho = std::numeric_limits<float>::quiet_NaN();
+  r.xi.v_trans = 0.1f;
+  r.xi.progress = 0.25f;
+  r.flops = 1.5e6;
+  r.in_window = true;
+  const nlohmann::ordered_json j = tool::call_trace_json("stack", 42, 7, r, 0.0025);
+  for (const char* k : {"episode", "task", "step", "lB", "lH", "rho", "v_grip", "v_trans", "v_rot", "progress",
+                        "forced_full", "in_window", "flops", "scheduler_flops", "wall_ms"})
+    CHECK_MESSAGE(j.contains(k), k);
+  const nlohmann::json back = nlohmann::json::parse(j.dump());
+  CHECK(back["rho"].is_null());
+  CHECK(back["lB"] == 3);
+  CHECK(back["lH"] == 1);
+  CHECK(back["episode"] == 42);
+  CHECK(back["step"] == 7);
+  CHECK(back["task"] == "stack");
+  CHECK(back["v_trans"].get<double>() == 0.1);  // rounded to 6 decimals, not 0.10000000149
+  CHECK(back["wall_ms"].get<double>() == doctest::Approx(2.5));
+  CHECK(back["in_window"] == true);
+
+  test::TempDir dir("trace");
+  {
+    tool::CallTraceFile f(dir.str("t.jsonl"));
+    f.write(j);
+    f.write(j);
+    f.close();
+  }
+  std::ifstream in(dir.str("t.jsonl"));
+  std::string line;
+  int lines = 0;
+  while (std::getline(in, line)) {
+    CHECK(nlohmann::json::parse(line)["task"] == "stack");
+    ++lines;
+  }
+  CHECK(lines == 2);
+  CHECK_THROWS(tool::CallTraceFile(dir.str("no/such/dir/t.jsonl")));
+}
+
+TEST_CASE("eval trace: PolicyAgent reports every call to on_record, scheduled or not") {
+  const std::string model = test::source_dir() + "/models/tiny-gr00t";
+  if (!std::filesystem::exists(model + "/model.safetensors")) {
+    MESSAGE("SKIPPED: no models/tiny-gr00t");
+    return;
+  }
+  PolicyOptions opt;
+  opt.threads = 1;
+  auto p = Policy::load(model, opt);
+  sim::EnvConfig ec;
+  ec.task = sim::TaskId::PickPlace;
+  ec.image_size = p->model().config().image.height;
+  sim::Env env(ec);
+  sim::RunnerOptions ro;
+  ro.max_ticks = 6;
+  ro.execute_actions = 2;  // three calls
+  for (bool scheduled : {false, true}) {
+    INFO("scheduled " << scheduled);
+    auto threshold = sched::make_scheduling_policy("threshold");
+    tool::PolicyAgent agent(*p, scheduled ? threshold.get() : nullptr, {}, 8);
+    int calls = 0;
+    agent.on_record = [&](const sched::StepRecord& r) {
+      CHECK(static_cast<int>(agent.episode_records().size()) == calls + 1);  // already recorded
+      CHECK(agent.last_wall_s() > 0);
+      CHECK(r.flops > 0);
+      if (!scheduled) {
+        CHECK(std::isnan(r.xi.rho));  // no CKA probe at plain full compute
+        CHECK(r.decision.backbone == 0);
+        CHECK(r.decision.head == 0);
+      } else {
+        CHECK(std::isfinite(r.xi.rho));
+      }
+      CHECK(r.xi.progress == doctest::Approx(calls / 8.0));
+      ++calls;
+    };
+    sim::EpisodeResult er = sim::run_episode(env, agent, 3, ro);
+    CHECK(calls == er.calls);
+    CHECK(calls == 3);
+    CHECK(agent.stats().calls == 3);
+  }
+}

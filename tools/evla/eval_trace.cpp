@@ -1,0 +1,44 @@
+#include "tools/evla/eval_trace.h"
+
+#include <cmath>
+
+#include "runtime/error.h"
+
+namespace evla::tool {
+
+nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode, int step, const sched::StepRecord& r,
+                               double wall_s) {
+  // Non-finite values become null explicitly (a line must stay valid JSON for every reader);
+  // signals are rounded to 6 decimals so that a float's binary tail does not bloat every line.
+  using J = nlohmann::ordered_json;  // keys in the documented order
+  auto num = [](float v) -> J { return std::isfinite(v) ? J(std::round(double(v) * 1e6) / 1e6) : J(nullptr); };
+  return {{"episode", episode},
+          {"task", task},
+          {"step", step},
+          {"lB", r.decision.backbone},
+          {"lH", r.decision.head},
+          {"rho", num(r.xi.rho)},
+          {"v_grip", num(r.xi.v_grip)},
+          {"v_trans", num(r.xi.v_trans)},
+          {"v_rot", num(r.xi.v_rot)},
+          {"progress", num(r.xi.progress)},
+          {"forced_full", r.forced_full},
+          {"in_window", r.in_window},
+          {"flops", r.flops},
+          {"scheduler_flops", r.scheduler_flops},
+          {"wall_ms", wall_s * 1e3}};
+}
+
+CallTraceFile::CallTraceFile(const std::string& path) : path_(path), f_(path, std::ios::trunc) {
+  if (!f_) throw Error(path + ": cannot open the trace file for writing");
+}
+
+void CallTraceFile::write(const nlohmann::ordered_json& line) { f_ << line.dump() << '\n'; }
+
+void CallTraceFile::close() {
+  f_.flush();
+  if (!f_) throw Error(path_ + ": cannot write the trace file");
+  f_.close();
+}
+
+}  // namespace evla::tool

@@ -1,0 +1,35 @@
+// `evla eval --trace FILE`: one JSON object per line per policy call (JSON Lines), so that a long
+// evaluation streams to disk instead of building one document in memory, and `grep`/`jq -c`
+// work on it line by line. (tools/evla/trace.h's TraceWriter is a different thing: a Chrome
+// Trace Event document of segment timings, built in memory and written at the end.)
+// Keys of a line: README.md, "evla eval --trace".
+#pragma once
+#include <cstdint>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <string>
+
+#include "scheduler/compute_ladder.h"
+
+namespace evla::tool {
+
+// One call's line: episode (its seed), task, step (call index in the episode), lB, lH, rho (null
+// when not measured; signals rounded to 6 decimals), v_grip, v_trans, v_rot, progress, forced_full, in_window, flops,
+// scheduler_flops, wall_ms.
+nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode, int step, const sched::StepRecord& r,
+                               double wall_s);
+
+class CallTraceFile {
+ public:
+  // Truncates path; throws Error if it cannot be opened.
+  explicit CallTraceFile(const std::string& path);
+  void write(const nlohmann::ordered_json& line);
+  // Flushes; throws Error if any write failed.
+  void close();
+
+ private:
+  std::string path_;
+  std::ofstream f_;
+};
+
+}  // namespace evla::tool
