@@ -2,6 +2,7 @@
 // tasks: success with a 95% Wilson interval, FLOPs per step and speedup, latency and Hz, level
 // histograms and the action deviation from full compute; --json / --markdown write the table.
 #include <cstdio>
+#include <filesystem>
 #include <fstream>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -9,11 +10,13 @@
 #include "runtime/error.h"
 #include "scheduler/factory.h"
 #include "sim/batch.h"
+#include "sim/record.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"
 #include "tools/evla/command.h"
 #include "tools/evla/eval_trace.h"
 #include "tools/evla/policy_agent.h"
+#include "tools/evla/schedule_plot.h"
 
 namespace evla::tool {
 namespace {
@@ -21,8 +24,8 @@ namespace {
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
   std::string probe = "probe-first", level1 = "residual", latency = "none", profile = "robot-72ms";
-  std::string json, markdown, backend = "cpu", trace;
-  int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0;
+  std::string json, markdown, backend = "cpu", trace, plot;
+  int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
   bool deviation = false, wrist = false;
 } args;
@@ -55,11 +58,34 @@ nlohmann::json to_json(const TaskResult& r) {
           {"action_deviation", r.stats.deviation_calls ? r.stats.deviation_sum / r.stats.deviation_calls : -1.0}};
 }
 
+// --plot: the schedule timeline and the rollout's front-camera contact sheet of one episode.
+void write_episode_plots(const std::string& task, const sim::EpisodeResult& er, const PolicyAgent& agent,
+                         double full_flops, int image_size, int& written) {
+  namespace fs = std::filesystem;
+  const auto& recs = agent.episode_records();
+  double flops = 0;
+  for (const auto& rec : recs) flops += rec.flops;
+  char title[300];
+  std::snprintf(title, sizeof(title), "%s ep %llu | %s | %s | %zu calls | flops speedup %.2fx", task.c_str(),
+                static_cast<unsigned long long>(er.seed), args.scheduler.c_str(), er.success ? "success" : "failure",
+                recs.size(), flops > 0 ? full_flops * recs.size() / flops : 0.0);
+  const std::string stem = (fs::path(args.plot) / (task + "_ep" + std::to_string(er.seed))).string();
+  render_schedule(recs, title).write_png(stem + "_schedule.png");
+  std::vector<const uint8_t*> frames;
+  for (const auto& s : er.steps)
+    if (!s.image.empty()) frames.push_back(s.image.data());
+  sim::write_contact_sheet(stem + "_rollout.png", frames, image_size, image_size, 8);  // as `evla sim`
+  written++;
+}
+
 int run_eval() {
   if (args.episodes < 1) throw Error("--episodes must be >= 1");
+  if (args.plot_episodes < 0) throw Error("--plot-episodes must be >= 0");
+  if (!args.plot.empty()) sim::ensure_writable_dir(args.plot);
   std::unique_ptr<CallTraceFile> trace;
   if (!args.trace.empty()) trace = std::make_unique<CallTraceFile>(args.trace);
   int64_t trace_lines = 0;
+  int plots = 0;
   const std::vector<sim::TaskId> tasks = sim::parse_task_list(args.tasks);
   PolicyOptions popt;
   popt.threads = args.threads;
@@ -116,7 +142,10 @@ int run_eval() {
       };
     for (int e = 0; e < args.episodes; ++e) {
       episode_seed = static_cast<uint64_t>(args.seed + e);
+      const bool plot = !args.plot.empty() && e < args.plot_episodes;
+      ro.record_steps = ro.record_images = plot;  // frames only for the plotted episodes
       sim::EpisodeResult er = sim::run_episode(env, agent, episode_seed, ro);
+      if (plot) write_episode_plots(r.task, er, agent, full, ec.image_size, plots);
       r.episodes++;
       r.successes += er.success;
       std::fprintf(stderr, "\r  %-14s episode %d/%d, %d successes", r.task.c_str(), e + 1, args.episodes, r.successes);
@@ -182,6 +211,7 @@ int run_eval() {
     trace->close();
     std::printf("evla eval: %lld trace lines in %s\n", static_cast<long long>(trace_lines), args.trace.c_str());
   }
+  if (plots) std::printf("evla eval: %d schedule timelines and rollout contact sheets in %s\n", plots, args.plot.c_str());
   if (!args.markdown.empty()) {
     std::ofstream f(args.markdown);
     f << "Model `" << c.name << "`, scheduler `" << args.scheduler << "`, " << args.episodes
@@ -214,6 +244,8 @@ Registrar reg{"eval",
                 c->add_option("--json", args.json, "write the results as JSON");
                 c->add_option("--markdown", args.markdown, "write the results as a markdown table");
                 c->add_option("--trace", args.trace, "write one JSON line per policy call (levels, signals, FLOPs, wall ms)");
+                c->add_option("--plot", args.plot, "write <task>_ep<seed>_schedule.png and _rollout.png into this folder");
+                c->add_option("--plot-episodes", args.plot_episodes, "episodes per task plotted with --plot (the first N)");
                 return c;
               },
               run_eval};
