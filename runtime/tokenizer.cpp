@@ -81,7 +81,10 @@ Tokenizer Tokenizer::load(const std::string& vocab_path) {
   std::ostringstream ss;
   ss << f.rdbuf();
   if (f.bad()) throw Error(vocab_path + ": cannot read the vocabulary file");
-  const std::string text = ss.str();
+  return from_text(ss.str(), vocab_path);
+}
+
+Tokenizer Tokenizer::from_text(const std::string& text, const std::string& source) {
   std::vector<std::string> words;
   size_t pos = 0;
   while (pos < text.size()) {
@@ -92,7 +95,7 @@ Tokenizer Tokenizer::load(const std::string& vocab_path) {
     words.push_back(std::move(line));
     pos = nl + 1;
   }
-  return from_words(words, vocab_path);
+  return from_words(words, source);
 }
 
 namespace {
@@ -139,7 +142,7 @@ void Tokenizer::encode(const std::string& text, int max_tokens, std::vector<int>
       return;
     }
     ids.push_back(0);
-    if (warned_.find(word) == warned_.end()) {
+    if (warn_ && warned_.find(word) == warned_.end()) {
       warned_.emplace(word, true);
       std::cerr << "warning: instruction word '" << word << "' is not in " << source_
                 << "; using <unk>\n";

@@ -9,6 +9,8 @@ namespace evla {
 class Tokenizer {
  public:
   static Tokenizer load(const std::string& vocab_path);
+  // vocab.txt content: one word per line (LF or CRLF); `source` names it in errors.
+  static Tokenizer from_text(const std::string& text, const std::string& source);
   static Tokenizer from_words(const std::vector<std::string>& words, const std::string& source);
   // Lower-cases, maps non [a-z0-9] to spaces, splits, looks up. Unknown words map to <unk> (id 0)
   // and are warned about once per word on stderr. Throws evla::Error for an empty instruction or
@@ -16,6 +18,8 @@ class Tokenizer {
   // reserve it once to keep steps allocation-free.
   void encode(const std::string& text, int max_tokens, std::vector<int>& ids) const;
   int size() const { return static_cast<int>(words_.size()); }
+  // Unknown-word warnings on stderr (on by default; the fuzzer turns them off).
+  void set_warnings(bool on) { warn_ = on; }
   const std::string& word(int id) const { return words_[id]; }
 
  private:
@@ -23,6 +27,7 @@ class Tokenizer {
   std::unordered_map<std::string, int> ids_;
   mutable std::unordered_map<std::string, bool> warned_;
   std::string source_;
+  bool warn_ = true;
 };
 
 }  // namespace evla

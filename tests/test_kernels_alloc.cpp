@@ -1,14 +1,14 @@
 // Every kernel of kernels/kernels.h runs without heap allocation once warmed up (they are called
 // inside the allocation-free Policy::step): all temporaries are on the stack or in the caller's
 // scratch. The first round warms up OpenBLAS's buffer pool and the thread pool.
-#include "tests/alloc_counter.h"
+#include "tools/evla/alloc_counter.h"
 #include "tests/test_kernels_common.h"
 
 using namespace evla;
 using namespace evla::ktest;
 
 TEST_CASE("kernels: no heap allocation in any kernel after warm-up") {
-  if (!test::alloc_counting_available()) {
+  if (!diag::alloc_counting_available()) {
     MESSAGE("allocation counting unavailable in this build (sanitizer); skipped");
     return;
   }
@@ -57,9 +57,9 @@ TEST_CASE("kernels: no heap allocation in any kernel after warm-up") {
     sink += cpu::cka_with_anchor(pool, yt, gram.data(), norm, scratch.data());
   };
   round();
-  const uint64_t before = test::alloc_count();
+  const uint64_t before = diag::alloc_count();
   for (int i = 0; i < 3; ++i) round();
-  const uint64_t after = test::alloc_count();
+  const uint64_t after = diag::alloc_count();
   CHECK(after - before == 0);
   CHECK(std::isfinite(sink));
 }

@@ -4,7 +4,7 @@
 #include <chrono>
 #include <cstdint>
 
-#include "alloc_counter.h"
+#include "tools/evla/alloc_counter.h"
 #include "sim/tasks.h"
 
 using namespace evla::sim;
@@ -58,10 +58,10 @@ TEST_CASE("sim: rendered frames show the scene and the camera sees the red cube"
   const uint8_t* p0 = obs.images[0].data();
   env.observe(obs);
   CHECK(obs.images[0].data() == p0);  // rendered in place
-  if (evla::test::alloc_counting_available()) {
-    uint64_t before = evla::test::alloc_count();
+  if (evla::diag::alloc_counting_available()) {
+    uint64_t before = evla::diag::alloc_count();
     for (int i = 0; i < 5; ++i) env.observe(obs);
-    CHECK(evla::test::alloc_count() == before);  // no heap allocation per frame
+    CHECK(evla::diag::alloc_count() == before);  // no heap allocation per frame
   }
   CHECK(obs.images[0].size() == size_t(96 * 96 * 3));
   CHECK(count_red(obs.images[0]) > 3);

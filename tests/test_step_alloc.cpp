@@ -4,7 +4,7 @@
 #include <cstdlib>
 #include <new>
 
-#include "alloc_counter.h"
+#include "tools/evla/alloc_counter.h"
 #include "runtime/policy.h"
 #include "test_helpers.h"
 #include "tools/evla/model_source.h"
@@ -12,7 +12,7 @@
 using namespace evla;
 
 TEST_CASE("policy: zero heap allocations in 100 steps after warm-up, both head types") {
-  if (!test::alloc_counting_available()) {
+  if (!diag::alloc_counting_available()) {
     MESSAGE("SKIPPED policy: zero heap allocations: malloc counting is unavailable under sanitizers");
     return;
   }
@@ -25,21 +25,21 @@ TEST_CASE("policy: zero heap allocations in 100 steps after warm-up, both head t
     const Observation o = obs.view();
     p->step(o, chunk);  // warm-up: tokenises the instruction once
     p->step(o, chunk);
-    const uint64_t before = test::alloc_count();
+    const uint64_t before = diag::alloc_count();
     for (int i = 0; i < 100; ++i) {
       // Vary the state so the steps are real work, not a replay.
       obs.state[0] += 0.01f;
       p->step(o, chunk);
     }
-    const uint64_t allocs = test::alloc_count() - before;
+    const uint64_t allocs = diag::alloc_count() - before;
     INFO(name << ": " << allocs << " allocations in 100 steps");
     CHECK(allocs == 0);
   }
 }
 
 TEST_CASE("policy: the allocation counter itself counts (the test above could fail)") {
-  if (!test::alloc_counting_available()) return;
-  const uint64_t before = test::alloc_count();
+  if (!diag::alloc_counting_available()) return;
+  const uint64_t before = diag::alloc_count();
   // Through volatile pointers so the compiler cannot elide the allocations.
   void* (*volatile m)(size_t) = std::malloc;
   void* (*volatile n)(size_t) = ::operator new;
@@ -47,5 +47,5 @@ TEST_CASE("policy: the allocation counter itself counts (the test above could fa
   void* b = n(64);
   std::free(a);
   ::operator delete(b);
-  CHECK(test::alloc_count() - before == 2);
+  CHECK(diag::alloc_count() - before == 2);
 }

@@ -1,4 +1,4 @@
-#include "alloc_counter.h"
+#include "tools/evla/alloc_counter.h"
 
 #include <cstddef>
 
@@ -15,14 +15,14 @@ namespace {
 std::atomic<uint64_t> g_allocs{0};
 }
 
-namespace evla::test {
+namespace evla::diag {
 uint64_t alloc_count() { return g_allocs.load(std::memory_order_relaxed); }
 #ifdef EVLA_NO_MALLOC_HOOK
 bool alloc_counting_available() { return false; }
 #else
 bool alloc_counting_available() { return true; }
 #endif
-}  // namespace evla::test
+}  // namespace evla::diag
 
 #ifndef EVLA_NO_MALLOC_HOOK
 extern "C" {

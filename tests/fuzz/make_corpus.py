@@ -1,0 +1,87 @@
+#!/usr/bin/python3
+"""Writes the fuzzers' seed corpora under tests/fuzz/corpus/<target>/ (committed; rerun to refresh).
+
+    /usr/bin/python3 tests/fuzz/make_corpus.py EPISODE_DIR
+
+EPISODE_DIR: a short recording, e.g.
+    evla sim --task pick_place --episodes 1 --record --image-size 16 --max-steps 24 \
+        --frame-episodes 0 --quiet --out /tmp/rec      # -> /tmp/rec/pick_place/ep_000000
+Only the standard library is used: seeds are small, valid (and a few invalid) files.
+"""
+import json
+import os
+import struct
+import sys
+
+here = os.path.dirname(os.path.abspath(__file__))
+root = os.path.dirname(os.path.dirname(here))
+
+
+def put(target, name, data):
+    d = os.path.join(here, "corpus", target)
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, name), "wb") as f:
+        f.write(data if isinstance(data, bytes) else data.encode())
+
+
+def safetensors(tensors, metadata=None, pad=True):
+    header, blobs, off = {}, [], 0
+    for name, dtype, shape, raw in tensors:
+        header[name] = {"dtype": dtype, "shape": shape, "data_offsets": [off, off + len(raw)]}
+        blobs.append(raw)
+        off += len(raw)
+    if metadata:
+        header["__metadata__"] = metadata
+    h = json.dumps(header).encode()
+    if pad:
+        h += b" " * ((8 - len(h) % 8) % 8)
+    return struct.pack("<Q", len(h)) + h + b"".join(blobs)
+
+
+def f32(*v):
+    return struct.pack("<%df" % len(v), *v)
+
+
+def main():
+    if len(sys.argv) != 2:
+        sys.exit(__doc__)
+    ep = sys.argv[1]
+    # safetensors: F32 / F16 / BF16, metadata, 1-4 dims, an empty tensor, unpadded header.
+    put("safetensors", "f32_2d", safetensors([("w", "F32", [2, 3], f32(1, 2, 3, 4, 5, 6)),
+                                               ("b", "F32", [3], f32(0.5, -1, 2))], {"format": "pt"}))
+    put("safetensors", "f16", safetensors([("h", "F16", [4], struct.pack("<4H", 0x3C00, 0x8000, 0x7C00, 0x0001))]))
+    put("safetensors", "bf16", safetensors([("b", "BF16", [2, 2], struct.pack("<4H", 0x3F80, 0xC000, 0x7F80, 0x7FC1))]))
+    put("safetensors", "four_dims", safetensors([("x", "F32", [1, 2, 1, 2], f32(1, 2, 3, 4))], pad=False))
+    put("safetensors", "empty_tensor", safetensors([("e", "F32", [0, 4], b""), ("s", "F32", [], f32(7))]))
+    # config: the committed models' configs and the golden ones.
+    for name in ("tiny-gr00t", "tiny-cogact"):
+        with open(os.path.join(root, "models", name, "config.json"), "rb") as f:
+            put("config", name, f.read())
+    for name in ("golden_flow", "golden_ddim"):
+        p = os.path.join(root, "tests", "data", name, "config.json")
+        if os.path.exists(p):
+            with open(p, "rb") as f:
+                put("config", name, f.read())
+    # tokenizer: vocab, NUL, instruction.
+    with open(os.path.join(root, "models", "tiny-gr00t", "vocab.txt"), "rb") as f:
+        vocab = f.read()
+    put("tokenizer", "model_vocab", vocab + b"\0put the red cube on the plate")
+    put("tokenizer", "unknown_words", vocab + b"\0Pick UP the Purple cube, quickly!")
+    put("tokenizer", "crlf", b"<unk>\r\n<pad>\r\nopen\r\ndrawer\r\n\0open the drawer")
+    put("tokenizer", "special", b"<unk>\n<pad>\n<bos>\ncube\n\0cube cube cube")
+    # episode: mode byte 0 (.npy), 1 (episode.json), 2 (whole folder).
+    files = {}
+    for n in ("episode.json", "state.npy", "actions.npy", "chunks.npy", "time.npy", "images.npy"):
+        with open(os.path.join(ep, n), "rb") as f:
+            files[n] = f.read()
+    for n in ("state.npy", "actions.npy", "time.npy"):
+        put("episode", "npy_" + n.split(".")[0], b"\0" + files[n])
+    put("episode", "reject_json_only", b"\1" + files["episode.json"])
+    sep = b"\n--\n"
+    order = ("episode.json", "state.npy", "actions.npy", "chunks.npy", "time.npy", "images.npy")
+    put("episode", "folder", b"\2" + sep.join(files[n] for n in order))
+    put("episode", "folder_no_images", b"\2" + sep.join(files[n] for n in order[:-1]))
+
+
+if __name__ == "__main__":
+    main()
