@@ -32,7 +32,7 @@ std::unique_ptr<Policy> Policy::load(const std::string& dir, const PolicyOptions
   const auto& h = p->model_->config().head;
   p->noise_.resize(static_cast<size_t>(h.horizon) * h.action_dim);
   p->ids_.reserve(p->model_->config().llm.max_text_tokens + 1);
-  p->last_instruction_.reserve(1024);
+  p->last_instruction_.reserve(kInstructionReserve);
   p->reset(0);
   return p;
 }
@@ -81,9 +81,11 @@ void Policy::validate(const Observation& obs) const {
 void Policy::step(const Observation& obs, ActionChunk& out) {
   validate(obs);
   const ModelConfig& c = model_->config();
-  // Tokenise only when the instruction changes (it allocates); a steady instruction costs a compare.
+  // Tokenise only when the instruction changes; a steady instruction costs a compare. Neither
+  // allocates (ids_ and last_instruction_ are reserved at load) unless the instruction is longer
+  // than kInstructionReserve bytes or has a word new to the vocabulary (its one-time warning).
   if (obs.instruction != last_instruction_ || ids_.empty()) {
-    tok_.encode(std::string(obs.instruction), c.llm.max_text_tokens, ids_);
+    tok_.encode(obs.instruction, c.llm.max_text_tokens, ids_);
     last_instruction_.assign(obs.instruction);
   }
   model_->set_images(obs.images);
@@ -95,6 +97,13 @@ void Policy::step(const Observation& obs, ActionChunk& out) {
   model_->run(hooks_);
   const Tensor& x = model_->final_actions();
   const size_t n = static_cast<size_t>(c.head.horizon) * c.head.action_dim;
+  // Check before writing: a non-finite chunk is never handed out, not even in the caller's buffer.
+  for (size_t i = 0; i < n; ++i) {
+    const size_t d = i % static_cast<size_t>(c.head.action_dim);
+    if (!std::isfinite(x.data[i] * c.norm.action_std[d] + c.norm.action_mean[d]))
+      throw Error("policy: the action chunk is not finite (element " + std::to_string(i) +
+                  "); refusing to return it");
+  }
   if (out.data.size() != n) {
     out.horizon = c.head.horizon;
     out.action_dim = c.head.action_dim;
@@ -105,10 +114,6 @@ void Policy::step(const Observation& obs, ActionChunk& out) {
       const size_t i = static_cast<size_t>(k) * c.head.action_dim + d;
       out.data[i] = x.data[i] * c.norm.action_std[d] + c.norm.action_mean[d];
     }
-  for (size_t i = 0; i < n; ++i)
-    if (!std::isfinite(out.data[i]))
-      throw Error("policy: the action chunk is not finite (element " + std::to_string(i) +
-                  "); refusing to return it");
 }
 
 }  // namespace evla

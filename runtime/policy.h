@@ -51,6 +51,7 @@ class Policy {
   std::unique_ptr<VlaModel> model_;
   Tokenizer tok_;
   ExecutionHooks* hooks_ = nullptr;
+  static constexpr size_t kInstructionReserve = 1024;  // bytes kept for the last instruction
   std::string last_instruction_;
   std::vector<int> ids_;
   std::vector<float> noise_;

@@ -105,7 +105,7 @@ inline char fold(char c) { return (c >= 'A' && c <= 'Z') ? static_cast<char>(c -
 
 // Calls fn(begin, end) for each word (maximal run of bytes that fold to [a-z0-9]).
 template <class Fn>
-void for_each_word(const std::string& text, Fn&& fn) {
+void for_each_word(std::string_view text, Fn&& fn) {
   const size_t n = text.size();
   size_t i = 0;
   while (i < n) {
@@ -119,14 +119,14 @@ void for_each_word(const std::string& text, Fn&& fn) {
 
 }  // namespace
 
-void Tokenizer::encode(const std::string& text, int max_tokens, std::vector<int>& ids) const {
+void Tokenizer::encode(std::string_view text, int max_tokens, std::vector<int>& ids) const {
   ids.clear();
   // Pass 1: count, so that a rejected instruction produces no warnings.
   int count = 0;
   for_each_word(text, [&](size_t, size_t) { ++count; });
   if (count == 0)
     throw Error("instruction: empty (no word of [a-z0-9] after lower-casing; text was '" +
-                printable(text.substr(0, 80)) + "')");
+                printable(std::string(text.substr(0, 80))) + "')");
   if (count > max_tokens)
     throw Error("instruction: " + std::to_string(count) + " words, more than the limit of " +
                 std::to_string(max_tokens) + " (llm.max_text_tokens)");

@@ -1,6 +1,7 @@
 // Word-level tokenizer over the model's vocab.txt (docs/MODEL.md, "Preprocessing").
 #pragma once
 #include <string>
+#include <string_view>
 #include <unordered_map>
 #include <vector>
 
@@ -16,7 +17,7 @@ class Tokenizer {
   // and are warned about once per word on stderr. Throws evla::Error for an empty instruction or
   // more than max_tokens words, naming the field "instruction". `ids` is cleared and filled;
   // reserve it once to keep steps allocation-free.
-  void encode(const std::string& text, int max_tokens, std::vector<int>& ids) const;
+  void encode(std::string_view text, int max_tokens, std::vector<int>& ids) const;
   int size() const { return static_cast<int>(words_.size()); }
   // Unknown-word warnings on stderr (on by default; the fuzzer turns them off).
   void set_warnings(bool on) { warn_ = on; }

@@ -87,9 +87,12 @@ void ComputeLadder::decide() {
   rec_.in_window = window_left_ > 0;
   Decision d;
   if (!xi_.finite() || !state_ok_) {
-    // A non-finite signal never drives reuse: full compute, counted (issue 9's safety rule).
-    d = Decision{rec_.in_window ? window_level_ : 0, 0};
-    if (!rec_.in_window) rec_.mask = ActionMask::only(0, 0);
+    // A non-finite signal never drives reuse: full compute, counted (issue 9's safety rule). It
+    // overrides a running reuse window too (safety before schedule shape).
+    d = Decision{0, 0};
+    rec_.mask = ActionMask::only(0, 0);
+    rec_.in_window = false;
+    window_left_ = 0;
     rec_.forced_full = true;
     ++non_finite_;
   } else {

@@ -13,6 +13,13 @@ bool MotionSignals::update(std::span<const float> state, Signals& out) {
   if (static_cast<int>(state.size()) < need || need > 8) return false;
   float cur[8] = {};
   for (int i = 0; i < need; ++i) cur[i] = state[i];
+  for (int i = 0; i < need; ++i)
+    if (!std::isfinite(cur[i])) {
+      // A non-finite state gives non-finite speeds (the ladder forces full compute) and is not
+      // kept as the previous state, so the next valid step measures against the last valid one.
+      out.v_trans = out.v_rot = out.v_grip = NAN;
+      return true;
+    }
   if (!have_prev_) {
     out.v_trans = out.v_rot = out.v_grip = 0.f;
   } else {

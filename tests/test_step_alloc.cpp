@@ -49,3 +49,23 @@ TEST_CASE("policy: the allocation counter itself counts (the test above could fa
   ::operator delete(b);
   CHECK(diag::alloc_count() - before == 2);
 }
+
+TEST_CASE("policy: changing the instruction does not allocate either (episodes cycling over tasks)") {
+  if (!diag::alloc_counting_available()) return;
+  auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = p->make_chunk();
+  Observation o = obs.view();
+  // Longer than any small-string buffer, so a copy of either would allocate.
+  const std::string a = "pick up the reddish cube onto platewards", b = "open the drawer of the cabinet now";
+  o.instruction = a;
+  p->step(o, chunk);
+  o.instruction = b;
+  p->step(o, chunk);
+  const uint64_t before = diag::alloc_count();
+  for (int i = 0; i < 20; ++i) {
+    o.instruction = (i % 2) ? a : b;
+    p->step(o, chunk);
+  }
+  CHECK(diag::alloc_count() - before == 0);
+}

@@ -1,0 +1,145 @@
+// Scheduler safety (issue 9): NaN/Inf in a signal or hidden state forces full compute and is
+// counted; a bad state neither runs nor poisons later steps; a non-finite action chunk is never
+// returned, not even in the caller's buffer. (The reuse cap: test_scheduler_ladder.cpp.)
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <filesystem>
+
+#include "runtime/error.h"
+#include "runtime/policy.h"
+#include "runtime/safetensors.h"
+#include "scheduler/compute_ladder.h"
+#include "scheduler/policies.h"
+#include "tests/test_helpers.h"
+#include "tools/evla/model_source.h"
+
+using namespace evla;
+using namespace evla::sched;
+
+namespace {
+
+// Passes every call to the ladder, but shows it a NaN in the layer-0 hidden state on chosen
+// steps (and restores the value, so the model itself computes on clean numbers).
+struct NanInjector : ExecutionHooks {
+  ComputeLadder& ladder;
+  bool inject = false;
+  explicit NanInjector(ComputeLadder& l) : ladder(l) {}
+  bool before(const SegmentId& seg, SegmentIO& io) override { return ladder.before(seg, io); }
+  void after(const SegmentId& seg, SegmentIO& io, bool skipped) override {
+    if (inject && !skipped && seg.kind == SegmentKind::LlmLayer && seg.index == 0) {
+      const float keep = io.output.data[3];
+      io.output.data[3] = NAN;
+      ladder.after(seg, io, skipped);
+      io.output.data[3] = keep;
+      return;
+    }
+    ladder.after(seg, io, skipped);
+  }
+};
+
+// Always the residual level 1 with fresh head (runs layer 0 every step, so rho is measured).
+struct Level1Policy : SchedulingPolicy {
+  Decision decide(const Signals&, const ActionMask& m) override { return {clamp_backbone(1, m), clamp_head(0, m)}; }
+  std::string name() const override { return "level1"; }
+};
+
+}  // namespace
+
+TEST_CASE("safety: a NaN hidden state makes rho non-finite; the step runs at full compute and is counted") {
+  auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = p->make_chunk();
+  Level1Policy reuse;  // reuses at every step it may
+  ComputeLadder ladder(p->model(), reuse);
+  NanInjector hooks(ladder);
+  p->set_hooks(&hooks);
+  ladder.begin_episode(3, 50);
+  int forced = 0, full = 0;
+  for (int t = 0; t < 8; ++t) {
+    hooks.inject = (t == 3 || t == 5);
+    ladder.begin_step(obs.state);
+    p->step(obs.view(), chunk);
+    const StepRecord& r = ladder.record();
+    forced += r.forced_full;
+    if (hooks.inject) {
+      CHECK(r.forced_full);
+      CHECK(r.decision.backbone == 0);
+      CHECK(r.decision.head == 0);
+      CHECK(std::isnan(r.xi.rho));
+    } else if (t > 0) {
+      CHECK_FALSE(r.forced_full);
+      CHECK(r.decision.backbone != 0);  // the control: without the NaN the policy does reuse
+    }
+    full += r.decision.backbone == 0;
+    for (float v : chunk.data) REQUIRE(std::isfinite(v));
+  }
+  CHECK(forced == 2);
+  CHECK(ladder.non_finite_count() == 2);
+  CHECK(full == 3);  // step 0 (no cache yet) and the two injected steps
+  p->set_hooks(nullptr);
+}
+
+TEST_CASE("safety: an Inf state is an error naming the state, and the next steps run normally") {
+  auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = p->make_chunk();
+  StridePolicy reuse(100);
+  ComputeLadder ladder(p->model(), reuse);
+  p->set_hooks(&ladder);
+  ladder.begin_episode(3, 50);
+  for (int t = 0; t < 2; ++t) {
+    ladder.begin_step(obs.state);
+    p->step(obs.view(), chunk);
+  }
+  const std::vector<float> before = chunk.data;
+  tool::OwnedObservation bad = obs;
+  bad.state[1] = INFINITY;
+  ladder.begin_step(bad.state);
+  try {
+    p->step(bad.view(), chunk);
+    FAIL("an Inf state was accepted");
+  } catch (const Error& e) {
+    CHECK(std::string(e.what()).find("state") != std::string::npos);
+  }
+  CHECK(chunk.data == before);  // nothing was written
+  ladder.begin_step(obs.state);
+  p->step(obs.view(), chunk);
+  CHECK_FALSE(ladder.record().forced_full);  // the speeds were measured against the last valid state
+  CHECK(std::isfinite(ladder.record().xi.v_trans));
+  p->set_hooks(nullptr);
+}
+
+TEST_CASE("safety: weights that give a non-finite chunk raise an error and leave the caller's chunk untouched") {
+  test::TempDir dir("nan-model");
+  const std::string src = test::data_path("golden_flow");
+  for (const char* f : {"config.json", "vocab.txt"})
+    std::filesystem::copy_file(src + "/" + f, dir.str(f));
+  // Copy the weights with one huge value in the head's output projection: the chunk overflows.
+  SafeTensors st = SafeTensors::open(src + "/model.safetensors");
+  std::vector<NamedTensor> out;
+  bool poisoned = false;
+  for (const std::string& name : st.names()) {
+    const TensorInfo& info = st.info(name);
+    Tensor t = st.get(name);
+    NamedTensor nt{name, info.shape, std::vector<float>(t.data, t.data + (info.shape.empty() ? 1 : t.numel()))};
+    if (name == "head.action_dec.fc2.weight") {
+      for (float& v : nt.data) v = 3e38f;
+      poisoned = true;
+    }
+    out.push_back(std::move(nt));
+  }
+  REQUIRE(poisoned);
+  write_safetensors(dir.str("model.safetensors"), out);
+  auto p = Policy::load(dir.str(), PolicyOptions{});
+  tool::OwnedObservation obs = tool::load_observation(src + "/io.safetensors");
+  ActionChunk chunk = p->make_chunk();
+  std::fill(chunk.data.begin(), chunk.data.end(), 0.25f);
+  try {
+    p->step(obs.view(), chunk);
+    FAIL("a non-finite chunk was returned");
+  } catch (const Error& e) {
+    CHECK(std::string(e.what()).find("not finite") != std::string::npos);
+  }
+  for (float v : chunk.data) CHECK(v == 0.25f);
+}

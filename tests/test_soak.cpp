@@ -1,0 +1,54 @@
+// evla soak's engine (tools/evla/soak.h) on a short run: zero heap allocations after warm-up, the
+// first episode reproduced by the same objects after the soak, and the report's bookkeeping.
+#include <doctest/doctest.h>
+
+#include "tests/test_helpers.h"
+#include "tools/evla/soak.h"
+
+using namespace evla;
+
+TEST_CASE("soak: short closed-loop run, no allocations after warm-up, first episode reproduced") {
+  tool::SoakOptions o;
+  o.model = test::source_dir() + "/models/tiny-gr00t";
+  o.scheduler = "threshold";
+  o.tasks = "pick_place,close_drawer";
+  o.steps = 120;
+  o.warmup = 30;
+  o.progress = false;
+  const tool::SoakReport r = tool::run_soak(o);
+  CHECK(r.scheduler == "threshold");
+  CHECK(r.steps >= 120);
+  CHECK(r.episodes >= 2);
+  CHECK(r.warmup_steps >= 30);
+  CHECK(r.first_episode_steps > 0);
+  CHECK(r.rerun_checksum == r.first_episode_checksum);
+  int64_t levels = 0;
+  for (int64_t n : r.backbone_hist) levels += n;
+  CHECK(levels == r.steps);  // every call is counted once, at one level
+  if (r.alloc_counting) CHECK(r.allocs_after_warmup == 0);
+  CHECK(r.rss_warm_mib > 0);
+  CHECK(r.rss_max_mib >= r.rss_warm_mib);
+}
+
+TEST_CASE("soak: the same seed gives the same first episode; another seed does not") {
+  tool::SoakOptions o;
+  o.model = test::source_dir() + "/models/tiny-gr00t";
+  o.scheduler = "stride-3";
+  o.tasks = "open_drawer";
+  o.steps = 1;
+  o.warmup = 0;
+  o.progress = false;
+  const uint64_t a = tool::run_soak(o).first_episode_checksum;
+  const uint64_t b = tool::run_soak(o).first_episode_checksum;
+  o.seed = 7;
+  const uint64_t c = tool::run_soak(o).first_episode_checksum;
+  CHECK(a == b);
+  CHECK(a != c);
+}
+
+TEST_CASE("soak: auto picks the committed learned scheduler or the threshold teacher") {
+  const std::string m = test::source_dir() + "/models/tiny-gr00t";
+  const std::string s = tool::resolve_soak_scheduler("auto", m);
+  CHECK((s == "threshold" || s == "learned:" + m + "/scheduler.safetensors"));
+  CHECK(tool::resolve_soak_scheduler("stride-2", m) == "stride-2");
+}
