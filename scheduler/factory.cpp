@@ -47,4 +47,16 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
   throw Error("unknown scheduler '" + spec + "'; expected one of: " + list());
 }
 
+ProbeMode parse_probe_mode(const std::string& s) {
+  if (s == "probe-first") return ProbeMode::ProbeFirst;
+  if (s == "last-probe") return ProbeMode::LastProbe;
+  throw Error("--probe must be probe-first or last-probe, not '" + s + "'");
+}
+
+Level1Form parse_level1_form(const std::string& s) {
+  if (s == "residual") return Level1Form::ResidualDelta;
+  if (s == "plain") return Level1Form::PlainReuse;
+  throw Error("--level1 must be residual or plain, not '" + s + "'");
+}
+
 }  // namespace evla::sched

@@ -6,11 +6,15 @@
 #include <string>
 #include <vector>
 
+#include "scheduler/compute_ladder.h"
 #include "scheduler/policies.h"
 
 namespace evla::sched {
 
 std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec);
 std::vector<std::string> scheduling_policy_names();
+// --probe probe-first | last-probe and --level1 residual | plain; Error naming the option otherwise.
+ProbeMode parse_probe_mode(const std::string& s);
+Level1Form parse_level1_form(const std::string& s);
 
 }  // namespace evla::sched

@@ -11,6 +11,7 @@
 #include "runtime/safetensors.h"
 #include "test_helpers.h"
 #include "tools/evla/model_source.h"
+#include "tools/evla/policy_agent.h"
 
 using namespace evla;
 namespace fs = std::filesystem;
@@ -128,4 +129,17 @@ TEST_CASE("policy: bad observations name the field") {
     o.instruction = "pick pick pick pick pick pick pick pick pick pick";
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"instruction", "8"});
   }
+}
+
+TEST_CASE("policy agent: a simulator rendering fewer cameras than the model needs is an error naming both") {
+  auto p = Policy::load(test::data_path("golden_flow"));  // two cameras
+  tool::PolicyAgent agent(*p, nullptr, sched::LadderOptions{}, 10);
+  agent.reset(1);
+  sim::SimObservation o;
+  o.height = o.width = p->model().config().image.height;
+  o.images.assign(1, std::vector<uint8_t>(size_t(o.height) * o.width * 3, 128));
+  o.state.assign(8, 0.f);
+  o.instruction = "pick the red cube";
+  std::vector<float> chunk(size_t(agent.horizon()) * 7);
+  test::check_error_mentions([&] { agent.act(o, chunk.data()); }, {"renders 1 camera(s)", "needs 2"});
 }

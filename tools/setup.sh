@@ -15,7 +15,7 @@ done
 pkgs=(cmake ninja-build g++ pkg-config ccache libeigen3-dev libopenblas-dev nlohmann-json3-dev
       libcli11-dev doctest-dev libstb-dev libode-dev libbenchmark-dev
       libvulkan-dev glslang-tools mesa-vulkan-drivers vulkan-validationlayers vulkan-tools
-      clang libclang-rt-14-dev)  # clang: the libFuzzer targets (tools/fuzz)
+      clang libclang-rt-14-dev jq)  # clang: the libFuzzer targets (tools/fuzz); jq: tools/results
 [ "$python" = 1 ] && pkgs+=(python3-torch python3-numpy)
 
 missing=()

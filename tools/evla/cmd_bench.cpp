@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 
 #include "runtime/error.h"
+#include "scheduler/factory.h"
 #include "tools/evla/bench_kernels.h"
 #include "tools/evla/bench_ladder.h"
 #include "tools/evla/bench_registry.h"
@@ -32,8 +33,7 @@ int run_bench_step() {
   std::vector<ModelSource> sources;
   for (const auto& m : step_args.models) sources.push_back(ModelSource{m, "", 1});
   for (const auto& c : step_args.configs) sources.push_back(ModelSource{"", c, 1});
-  if (step_args.probe != "probe-first" && step_args.probe != "last-probe")
-    throw Error("bench step: --probe must be probe-first or last-probe");
+  const sched::ProbeMode probe = sched::parse_probe_mode(step_args.probe);
   if (sources.empty())
     throw Error("bench step: give --model DIR and/or --config FILE (e.g. tools/python/configs/tiny-flow.json)");
   nlohmann::json out = nlohmann::json::array();
@@ -66,8 +66,7 @@ int run_bench_step() {
       row["segments"] = segs;
       if (step_args.levels) {
         LadderBench lb = bench_ladder_levels(*p, obs, step_args.level_steps,
-                                             step_args.probe == "last-probe" ? sched::ProbeMode::LastProbe
-                                                                             : sched::ProbeMode::ProbeFirst);
+                                             probe);
         print_ladder_bench(lb);
         row["probe"] = lb.probe;
         row["cache_bytes"] = lb.cache_bytes;

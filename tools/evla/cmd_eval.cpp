@@ -96,12 +96,8 @@ int run_eval() {
   std::unique_ptr<sched::SchedulingPolicy> scheduler;
   if (args.scheduler != "full") scheduler = sched::make_scheduling_policy(args.scheduler);
   sched::LadderOptions lopt;
-  if (args.probe == "probe-first") lopt.probe = sched::ProbeMode::ProbeFirst;
-  else if (args.probe == "last-probe") lopt.probe = sched::ProbeMode::LastProbe;
-  else throw Error("--probe must be probe-first or last-probe, not '" + args.probe + "'");
-  if (args.level1 == "residual") lopt.level1 = sched::Level1Form::ResidualDelta;
-  else if (args.level1 == "plain") lopt.level1 = sched::Level1Form::PlainReuse;
-  else throw Error("--level1 must be residual or plain, not '" + args.level1 + "'");
+  lopt.probe = sched::parse_probe_mode(args.probe);
+  lopt.level1 = sched::parse_level1_form(args.level1);
   lopt.max_reuse_steps = args.max_reuse;
 
   const ModelConfig& c = policy->model().config();

@@ -1,0 +1,86 @@
+// Bad scheduler input (docs/ROBUSTNESS.md): every malformed --scheduler spec and every bad learned
+// scheduler file gets an evla::Error that names the spec or the file, never a crash.
+#include <doctest/doctest.h>
+
+#include <cmath>
+
+#include "runtime/error.h"
+#include "runtime/safetensors.h"
+#include "scheduler/factory.h"
+#include "scheduler/ppo/actor_critic.h"
+#include "tests/test_helpers.h"
+
+using namespace evla;
+
+namespace {
+
+std::string error_of(const std::string& spec) {
+  try {
+    sched::make_scheduling_policy(spec);
+  } catch (const Error& e) {
+    return e.what();
+  }
+  return "";
+}
+
+bool has(const std::string& s, const std::string& part) { return s.find(part) != std::string::npos; }
+
+}  // namespace
+
+TEST_CASE("scheduler bad input: malformed specs name themselves and the valid choices") {
+  CHECK(has(error_of("gpt"), "unknown scheduler 'gpt'; expected one of: full, random[:p], stride-K"));
+  CHECK(has(error_of("stride-0"), "'stride-0': stride-K needs K >= 1"));
+  CHECK(has(error_of("stride-x"), "'stride-x': stride-K needs K >= 1"));
+  CHECK(has(error_of("random:1.5"), "'random:1.5': p must be in [0, 1]"));
+  CHECK(has(error_of("random:nan"), "'random:nan': p must be in [0, 1]"));
+  CHECK(has(error_of("random:abc"), "'random:abc': p must be a number"));
+  CHECK(has(error_of("learned"), "needs a weights file"));
+  CHECK(has(error_of("force-llm-full:gpt"), "unknown scheduler 'gpt'"));
+  CHECK(error_of("force-ah-full:stride-2").empty());
+}
+
+TEST_CASE("scheduler bad input: learned scheduler files are validated, naming the file") {
+  test::TempDir dir("sched-bad");
+  CHECK(has(error_of("learned:" + dir.str("missing.safetensors")), dir.str("missing.safetensors")));
+  // A model's weights are not a scheduler.
+  const std::string model = test::data_path("golden_flow") + "/model.safetensors";
+  CHECK(has(error_of("learned:" + model), model + ": not a scheduler file"));
+  // Wrong hidden size in the metadata: the tensors do not have the stated shape.
+  sched::ActorCritic ac(16, 1);
+  const std::string good = dir.str("good.safetensors");
+  ac.save(good);
+  CHECK(error_of("learned:" + good).empty());
+  SafeTensors st = SafeTensors::open(good);
+  std::vector<NamedTensor> tensors;
+  for (const std::string& n : st.names()) {
+    const TensorInfo& info = st.info(n);
+    Tensor t = st.get(n);
+    tensors.push_back({n, info.shape, std::vector<float>(t.data, t.data + t.numel())});
+  }
+  const std::string wrong_hidden = dir.str("hidden.safetensors");
+  write_safetensors(wrong_hidden, tensors, {{"hidden", "32"}, {"features", "cka,speed,progress"}});
+  const std::string e1 = error_of("learned:" + wrong_hidden);
+  CHECK(has(e1, wrong_hidden));
+  CHECK(has(e1, "sched.pi.0.weight"));
+  const std::string bad_hidden = dir.str("hidden_text.safetensors");
+  write_safetensors(bad_hidden, tensors, {{"hidden", "many"}});
+  CHECK(has(error_of("learned:" + bad_hidden), "metadata 'hidden' must be 1..4096"));
+  const std::string bad_features = dir.str("features.safetensors");
+  write_safetensors(bad_features, tensors, {{"hidden", "16"}, {"features", "cka,colour"}});
+  CHECK(has(error_of("learned:" + bad_features), "unknown feature 'colour'"));
+  // A NaN weight is refused at load, not discovered as a NaN decision later.
+  for (auto& t : tensors)
+    if (t.name == "sched.pi.1.weight") t.data[5] = NAN;
+  const std::string nan_file = dir.str("nan.safetensors");
+  write_safetensors(nan_file, tensors, {{"hidden", "16"}});
+  CHECK(has(error_of("learned:" + nan_file), nan_file + ": non-finite scheduler weight"));
+}
+
+TEST_CASE("scheduler bad input: --probe and --level1 values are checked, naming the option") {
+  CHECK(sched::parse_probe_mode("probe-first") == sched::ProbeMode::ProbeFirst);
+  CHECK(sched::parse_probe_mode("last-probe") == sched::ProbeMode::LastProbe);
+  CHECK(sched::parse_level1_form("residual") == sched::Level1Form::ResidualDelta);
+  CHECK(sched::parse_level1_form("plain") == sched::Level1Form::PlainReuse);
+  test::check_error_mentions([] { sched::parse_probe_mode("first"); }, {"--probe", "'first'"});
+  test::check_error_mentions([] { sched::parse_level1_form("delta"); }, {"--level1", "'delta'"});
+}

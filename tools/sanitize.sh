@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Builds and runs the test suite under a sanitizer (docs/ROBUSTNESS.md, "Sanitizers"):
+#   tools/sanitize.sh asan    AddressSanitizer + UndefinedBehaviorSanitizer, the whole suite
+#                             (Vulkan tests included, on lavapipe), build-asan/
+#   tools/sanitize.sh tsan    ThreadSanitizer, the whole suite without the Vulkan backend
+#                             (the threaded code: pool, kernels, policies in threads), build-tsan/
+# Any report fails the run (halt_on_error); doctest arguments may follow, e.g. -tc='concurrency*'.
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+kind="${1:-}"
+shift || true
+export CCACHE_BASEDIR="${CCACHE_BASEDIR:-$here}"
+case "$kind" in
+  asan)
+    dir="$here/build-asan"
+    cmake -S "$here" -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DEVLA_ASAN=ON >/dev/null
+    export ASAN_OPTIONS="${ASAN_OPTIONS:-detect_leaks=1:abort_on_error=1:strict_string_checks=1:detect_stack_use_after_return=1}"
+    export UBSAN_OPTIONS="${UBSAN_OPTIONS:-print_stacktrace=1:halt_on_error=1}"
+    # Leaks inside the system's Vulkan driver (lavapipe/LLVM) are not ours: tests/lsan.supp.
+    export LSAN_OPTIONS="${LSAN_OPTIONS:-suppressions=$here/tests/lsan.supp:print_suppressions=0}"
+    ;;
+  tsan)
+    dir="$here/build-tsan"
+    cmake -S "$here" -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DEVLA_TSAN=ON -DEVLA_VULKAN=OFF >/dev/null
+    export TSAN_OPTIONS="${TSAN_OPTIONS:-halt_on_error=1:second_deadlock_stack=1}"
+    ;;
+  *) echo "usage: tools/sanitize.sh asan|tsan [doctest options]" >&2; exit 2 ;;
+esac
+cmake --build "$dir" -j"$(nproc)" --target evla_tests
+cd "$dir" && EVLA_SOURCE_DIR="$here" ./evla_tests "$@"
