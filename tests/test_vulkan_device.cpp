@@ -18,7 +18,8 @@ struct VulkanSkipListener : doctest::IReporter {
   explicit VulkanSkipListener(const doctest::ContextOptions&) {}
   void report_query(const doctest::QueryData&) override {}
   void test_run_start() override {}
-  void test_run_end(const doctest::TestRunStats&) override {}
+  // The shared context goes before exit (see testing.h, context()).
+  void test_run_end(const doctest::TestRunStats&) override { release_context(); }
   void test_case_start(const doctest::TestCaseData&) override {}
   void test_case_reenter(const doctest::TestCaseData&) override {}
   void test_case_end(const doctest::CurrentTestCaseStats&) override {}

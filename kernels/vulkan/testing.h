@@ -31,19 +31,28 @@ inline const std::string& skip_reason() {
 inline bool should_skip() { return !skip_reason().empty(); }
 
 // The shared context: validation layer on and required (EVLA_VULKAN_NO_VALIDATION=1 turns it
-// off, e.g. on a board without vulkan-validationlayers).
+// off, e.g. on a board without vulkan-validationlayers). Created on first use; destroyed by
+// release_context() when the test run ends (tests/test_vulkan_device.cpp's listener), not by a
+// static destructor: at exit the validation layer's own statics may already be gone, and
+// vkDestroyInstance would read freed memory inside the layer (found by ASan).
+inline std::unique_ptr<Context>& context_holder() {
+  static std::unique_ptr<Context> ctx;
+  return ctx;
+}
 inline Context& context() {
-  static std::unique_ptr<Context> ctx = [] {
+  std::unique_ptr<Context>& ctx = context_holder();
+  if (!ctx) {
     ContextOptions o;
     const bool no_val = std::getenv("EVLA_VULKAN_NO_VALIDATION") != nullptr;
     o.validation = !no_val;
     o.require_validation = !no_val;
     o.device_pool_bytes = 96ull << 20;
     o.staging_bytes = 16ull << 20;
-    return std::make_unique<Context>(o);
-  }();
+    ctx = std::make_unique<Context>(o);
+  }
   return *ctx;
 }
+inline void release_context() { context_holder().reset(); }
 
 // Per-test scope: pool space is returned at the end and no validation message may appear.
 struct Scope {
