@@ -143,3 +143,13 @@ TEST_CASE("policy agent: a simulator rendering fewer cameras than the model need
   std::vector<float> chunk(size_t(agent.horizon()) * 7);
   test::check_error_mentions([&] { agent.act(o, chunk.data()); }, {"renders 1 camera(s)", "needs 2"});
 }
+
+TEST_CASE("policy agent: a model with a non-square image cannot be simulated, and says so") {
+  ModelConfig c = load_config(test::data_path("golden_flow") + "/config.json");  // 16x24
+  test::check_error_mentions([&] { tool::env_config_for(c, sim::TaskId::Stack, "visual_matching"); },
+                             {"square", "16x24"});
+  c.image.width = c.image.height;
+  const sim::EnvConfig ec = tool::env_config_for(c, sim::TaskId::Stack, "visual_matching");
+  CHECK(ec.image_size == 16);
+  CHECK(ec.wrist_camera);  // two cameras
+}

@@ -106,14 +106,7 @@ int run_eval() {
               static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str());
   std::vector<TaskResult> results;
   for (sim::TaskId task : tasks) {
-    sim::EnvConfig ec;
-    ec.task = task;
-    ec.variant = sim::parse_variant(args.variant);
-    ec.image_size = c.image.height;
-    ec.wrist_camera = args.wrist || c.image.cameras > 1;
-    if (c.image.height != c.image.width)
-      throw Error("evla eval: the simulator renders square images; the model wants " +
-                  std::to_string(c.image.height) + "x" + std::to_string(c.image.width));
+    const sim::EnvConfig ec = env_config_for(c, task, args.variant, args.wrist);
     sim::Env env(ec);
     sim::RunnerOptions ro;
     ro.execute_actions = args.execute_actions;

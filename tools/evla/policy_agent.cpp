@@ -21,6 +21,18 @@ void AgentStats::merge(const AgentStats& o) {
   deviation_calls += o.deviation_calls;
 }
 
+sim::EnvConfig env_config_for(const ModelConfig& c, sim::TaskId task, const std::string& variant, bool wrist) {
+  if (c.image.height != c.image.width)
+    throw Error("the simulator renders square images; model '" + c.name + "' wants " + std::to_string(c.image.height) +
+                "x" + std::to_string(c.image.width));
+  sim::EnvConfig ec;
+  ec.task = task;
+  ec.variant = sim::parse_variant(variant);
+  ec.image_size = c.image.height;
+  ec.wrist_camera = wrist || c.image.cameras > 1;
+  return ec;
+}
+
 PolicyAgent::PolicyAgent(Policy& policy, sched::SchedulingPolicy* scheduler,
                          const sched::LadderOptions& opt, int max_calls, Policy* shadow)
     : policy_(policy), shadow_(shadow), max_calls_(max_calls) {

@@ -10,6 +10,7 @@
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
 #include "sim/agent.h"
+#include "sim/tasks.h"
 
 namespace evla::tool {
 
@@ -22,6 +23,10 @@ struct AgentStats {
   int64_t deviation_calls = 0;
   void merge(const AgentStats& o);
 };
+
+// The simulator environment a model needs for a task: its image size, and the wrist camera when it
+// has two cameras (or when `wrist` asks for it). Throws evla::Error for a non-square image.
+sim::EnvConfig env_config_for(const ModelConfig& c, sim::TaskId task, const std::string& variant, bool wrist = false);
 
 class PolicyAgent : public sim::Agent {
  public:

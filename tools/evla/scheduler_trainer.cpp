@@ -61,14 +61,9 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
 
   std::vector<TaskSlot> slots;
   for (sim::TaskId t : sim::parse_task_list(o.tasks)) {
-    sim::EnvConfig ec;
-    ec.task = t;
-    ec.variant = sim::parse_variant(o.variant);
-    ec.image_size = c.image.height;
-    ec.wrist_camera = c.image.cameras > 1;
     TaskSlot s;
     s.id = t;
-    s.env = std::make_unique<sim::Env>(ec);
+    s.env = std::make_unique<sim::Env>(env_config_for(c, t, o.variant));
     std::vector<int> ids;
     policy->tokenizer().encode(sim::task_instruction(t), c.llm.max_text_tokens, ids);
     policy->model().set_text(ids);

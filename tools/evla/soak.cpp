@@ -91,13 +91,8 @@ SoakReport run_soak(const SoakOptions& opt) {
   };
   std::vector<Lane> lanes;
   for (sim::TaskId t : tasks) {
-    sim::EnvConfig ec;
-    ec.task = t;
-    ec.variant = sim::parse_variant(opt.variant);
-    ec.image_size = c.image.height;
-    ec.wrist_camera = c.image.cameras > 1;
     Lane l;
-    l.env = std::make_unique<sim::Env>(ec);
+    l.env = std::make_unique<sim::Env>(env_config_for(c, t, opt.variant));
     l.ro.execute_actions = opt.execute_actions;
     const int max_calls = l.env->step_limit() / std::max(1, opt.execute_actions) + 2;
     l.agent = std::make_unique<PolicyAgent>(*policy, scheduler.get(), lopt, max_calls);
