@@ -1,12 +1,14 @@
 #include "scheduler/factory.h"
 
+#include <cmath>
+
 #include "runtime/error.h"
 #include "scheduler/learned.h"
 
 namespace evla::sched {
 
 std::vector<std::string> scheduling_policy_names() {
-  return {"full", "random[:p]", "stride-K", "threshold", "learned:FILE", "force-llm-full[:INNER]", "force-ah-full[:INNER]"};
+  return {"full", "random[:p]", "stride-K", "threshold[:k=v,...]", "learned:FILE", "force-llm-full[:INNER]", "force-ah-full[:INNER]"};
 }
 
 std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec) {
@@ -19,7 +21,7 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
     return s;
   };
   if (head == "full") return std::make_unique<FullPolicy>();
-  if (head == "threshold") return std::make_unique<ThresholdPolicy>();
+  if (head == "threshold") return std::make_unique<ThresholdPolicy>(parse_threshold_params(arg, spec));
   if (head == "learned") {
     if (arg.empty()) throw Error("scheduler 'learned' needs a weights file: learned:FILE.safetensors");
     return LearnedPolicy::load(arg);
@@ -45,6 +47,49 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
                                                                    : ForceFullPolicy::Head);
   }
   throw Error("unknown scheduler '" + spec + "'; expected one of: " + list());
+}
+
+ThresholdParams parse_threshold_params(const std::string& args, const std::string& spec) {
+  ThresholdParams p;
+  size_t pos = 0;
+  while (pos < args.size()) {
+    size_t end = args.find(',', pos);
+    if (end == std::string::npos) end = args.size();
+    const std::string kv = args.substr(pos, end - pos);
+    pos = end + 1;
+    const size_t eq = kv.find('=');
+    const std::string key = kv.substr(0, eq);
+    float v = NAN;
+    if (eq != std::string::npos) {
+      try {
+        size_t used = 0;
+        v = std::stof(kv.substr(eq + 1), &used);
+        if (used != kv.size() - eq - 1) v = NAN;
+      } catch (...) {
+      }
+    }
+    if (!std::isfinite(v))
+      throw Error("scheduler '" + spec + "': '" + kv + "' must be key=number (keys rho1..rho4, grip, rot, trans_fresh, trans_smooth)");
+    if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
+      if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
+      p.rho[key[3] - '1'] = v;
+    } else if (key == "grip") {
+      p.grip_fresh = v;
+    } else if (key == "rot") {
+      p.rot_fresh = v;
+    } else if (key == "trans_fresh") {
+      p.trans_fresh = v;
+    } else if (key == "trans_smooth") {
+      p.trans_smooth = v;
+    } else {
+      throw Error("scheduler '" + spec + "': unknown threshold key '" + key +
+                  "' (keys rho1..rho4, grip, rot, trans_fresh, trans_smooth)");
+    }
+  }
+  for (int j = 1; j < 4; ++j)
+    if (p.rho[j] < p.rho[j - 1])
+      throw Error("scheduler '" + spec + "': rho1..rho4 must not decrease (a deeper level needs more similarity)");
+  return p;
 }
 
 ProbeMode parse_probe_mode(const std::string& s) {

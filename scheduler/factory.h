@@ -1,5 +1,5 @@
 // Scheduling policies by name (the --scheduler option):
-//   full | random[:p] | stride-K | threshold | learned:FILE |
+//   full | random[:p] | stride-K | threshold[:key=value,...] | learned:FILE |
 //   force-llm-full[:INNER] | force-ah-full[:INNER]   (INNER defaults to threshold)
 #pragma once
 #include <memory>
@@ -13,6 +13,9 @@ namespace evla::sched {
 
 std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec);
 std::vector<std::string> scheduling_policy_names();
+// "threshold:rho1=0.9,rho4=0.99,trans_fresh=3": the rule teacher's parameters (ThresholdParams;
+// keys rho1..rho4, grip, rot, trans_fresh, trans_smooth; unset keys keep their defaults).
+ThresholdParams parse_threshold_params(const std::string& args, const std::string& spec);
 // --probe probe-first | last-probe and --level1 residual | plain; Error naming the option otherwise.
 ProbeMode parse_probe_mode(const std::string& s);
 Level1Form parse_level1_form(const std::string& s);

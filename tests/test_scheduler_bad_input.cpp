@@ -84,3 +84,21 @@ TEST_CASE("scheduler bad input: --probe and --level1 values are checked, naming 
   test::check_error_mentions([] { sched::parse_probe_mode("first"); }, {"--probe", "'first'"});
   test::check_error_mentions([] { sched::parse_level1_form("delta"); }, {"--level1", "'delta'"});
 }
+
+TEST_CASE("scheduler: threshold parameters from the spec; bad ones are named") {
+  const sched::ThresholdParams d;
+  const sched::ThresholdParams p = sched::parse_threshold_params("rho1=0.8,rho4=0.99,trans_fresh=3.5,grip=0.25", "t");
+  CHECK(p.rho[0] == doctest::Approx(0.8));
+  CHECK(p.rho[1] == d.rho[1]);
+  CHECK(p.rho[3] == doctest::Approx(0.99));
+  CHECK(p.trans_fresh == doctest::Approx(3.5));
+  CHECK(p.grip_fresh == doctest::Approx(0.25));
+  CHECK(p.trans_smooth == d.trans_smooth);
+  CHECK(error_of("threshold:rho1=0.8").empty());
+  CHECK(has(error_of("threshold:rho5=0.9"), "unknown threshold key 'rho5'"));
+  CHECK(has(error_of("threshold:rho1"), "'rho1' must be key=number"));
+  CHECK(has(error_of("threshold:rho1=0.9x"), "'rho1=0.9x' must be key=number"));
+  CHECK(has(error_of("threshold:rho2=1.5"), "rho2 must be in [0, 1]"));
+  CHECK(has(error_of("threshold:rho1=0.99"), "must not decrease"));
+  CHECK(has(error_of("threshold:trans_fresh=inf"), "must be key=number"));
+}

@@ -10,6 +10,8 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 kind="${1:-}"
 shift || true
 export CCACHE_BASEDIR="${CCACHE_BASEDIR:-$here}"
+# -g builds: ccache would hash the working directory, so a fresh clone (CI) never hits.
+export CCACHE_NOHASHDIR="${CCACHE_NOHASHDIR:-1}"
 case "$kind" in
   asan)
     dir="$here/build-asan"

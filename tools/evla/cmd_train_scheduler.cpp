@@ -43,6 +43,7 @@ Registrar reg{"train-scheduler",
                 c->add_option("--seed", args.seed, "first training seed (default 1000000, disjoint from evaluation)");
                 c->add_option("--threads", args.threads, "threads (0: all cores)");
                 c->add_option("--lambda-c", args.lambda_c, "compute penalty weight");
+                c->add_option("--teacher", args.teacher, "stage 1: the teacher's threshold parameters (the line of models/M/threshold.txt; default: built-in)");
                 c->add_option("--lambda-b", args.lambda_b, "stage 1: backbone teacher disagreement weight");
                 c->add_option("--lambda-h", args.lambda_h, "stage 1: head teacher disagreement weight");
                 c->add_option("--lambda-r", args.lambda_r, "reuse-horizon penalty weight");

@@ -8,6 +8,7 @@
 
 #include "runtime/error.h"
 #include "runtime/safetensors.h"
+#include "scheduler/factory.h"
 #include "scheduler/learned.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"
@@ -56,7 +57,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
   }
   sched::MaskablePpo ppo(net, o.ppo);
   sched::PpoSamplingPolicy sampler(net, ppo, static_cast<uint64_t>(o.seed) + start_iteration);
-  sched::ThresholdPolicy teacher;
+  sched::ThresholdPolicy teacher(sched::parse_threshold_params(o.teacher, "teacher " + o.teacher));
   sched::LadderOptions lopt;
 
   std::vector<TaskSlot> slots;
