@@ -2,7 +2,8 @@
 # The README's main job: set up (Debian packages, build), then drive the simulated arm with the
 # policy at full compute and with the ElegantVLA scheduler, printing success, FLOPs speedup,
 # latency and Hz side by side. Options: EPISODES (per task, default 3), SCHEDULER (default: the
-# committed learned scheduler if present, else the threshold teacher), MODEL (default
+# committed learned scheduler if present, else the threshold teacher with the model's tuned
+# thresholds, threshold.txt), MODEL (default
 # models/tiny-gr00t), LATENCY (default flops: the robot-72ms device profile).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -20,7 +21,9 @@ if [ ! -f "$model/model.safetensors" ]; then
 fi
 sched="${SCHEDULER:-}"
 if [ -z "$sched" ]; then
-  if [ -f "$model/scheduler.safetensors" ]; then sched="learned:$model/scheduler.safetensors"; else sched="threshold"; fi
+  if [ -f "$model/scheduler.safetensors" ]; then sched="learned:$model/scheduler.safetensors"
+  elif [ -f "$model/threshold.txt" ]; then sched="threshold:$(head -1 "$model/threshold.txt")"
+  else sched="threshold"; fi
 fi
 "$evla" info "$model"
 echo "== full compute"
