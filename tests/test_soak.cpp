@@ -7,15 +7,23 @@
 
 using namespace evla;
 
-TEST_CASE("soak: short closed-loop run, no allocations after warm-up, first episode reproduced") {
+namespace {
+
+tool::SoakOptions short_soak(const char* scheduler, const char* tasks, int64_t steps, int64_t warmup) {
   tool::SoakOptions o;
   o.model = test::source_dir() + "/models/tiny-gr00t";
-  o.scheduler = "threshold";
-  o.tasks = "pick_place,close_drawer";
-  o.steps = 120;
-  o.warmup = 30;
+  o.scheduler = scheduler;
+  o.tasks = tasks;
+  o.steps = steps;
+  o.warmup = warmup;
   o.progress = false;
-  const tool::SoakReport r = tool::run_soak(o);
+  return o;
+}
+
+}  // namespace
+
+TEST_CASE("soak: short closed-loop run, no allocations after warm-up, first episode reproduced") {
+  const tool::SoakReport r = tool::run_soak(short_soak("threshold", "pick_place,close_drawer", 120, 30));
   CHECK(r.scheduler == "threshold");
   CHECK(r.steps >= 120);
   CHECK(r.episodes >= 2);
@@ -31,13 +39,7 @@ TEST_CASE("soak: short closed-loop run, no allocations after warm-up, first epis
 }
 
 TEST_CASE("soak: the same seed gives the same first episode; another seed does not") {
-  tool::SoakOptions o;
-  o.model = test::source_dir() + "/models/tiny-gr00t";
-  o.scheduler = "stride-3";
-  o.tasks = "open_drawer";
-  o.steps = 1;
-  o.warmup = 0;
-  o.progress = false;
+  tool::SoakOptions o = short_soak("stride-3", "open_drawer", 1, 0);
   const uint64_t a = tool::run_soak(o).first_episode_checksum;
   const uint64_t b = tool::run_soak(o).first_episode_checksum;
   o.seed = 7;

@@ -219,7 +219,7 @@ Registrar reg{"eval",
                 c->add_option("--episodes", args.episodes, "episodes per task");
                 c->add_option("--seed", args.seed, "first episode seed (evaluation seeds: 0..99999)");
                 c->add_option("--variant", args.variant, "visual_matching | variant_aggregation");
-                c->add_option("--scheduler", args.scheduler, "full | random[:p] | stride-K | threshold | learned:FILE | force-llm-full[:INNER] | force-ah-full[:INNER]");
+                c->add_option("--scheduler", args.scheduler, "full | random[:p] | stride-K | threshold[:rho1=..,grip=..,trans_fresh=..] | learned:FILE | force-llm-full[:INNER] | force-ah-full[:INNER]");
                 c->add_option("--probe", args.probe, "probe-first | last-probe");
                 c->add_option("--level1", args.level1, "residual | plain (level-1 form)");
                 c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)");
