@@ -25,13 +25,13 @@ void VlaModel::dit_self_attention(const DitBlockWeights& b, int rows, Tensor& xn
 void VlaModel::run_flow_prepare() {
   const auto& h = w_.head;
   const int64_t T = tokens();
-  Tensor s(state_n_.data, {1, cfg_.head.state_dim});
+  Tensor s(io_.state.data, {1, cfg_.head.state_dim});
   cpu::linear(pool_, s, h.state_fc1.w, h.state_fc1.b, temb_, cpu::Epilogue::Silu);
   cpu::linear(pool_, temb_, h.state_fc2.w, h.state_fc2.b, s_tok_);
   prepare_ran_kv_ = kv_version_ != z_version_;
   if (!prepare_ran_kv_) return;
   kv_version_ = z_version_;
-  Tensor z = z_.row_slice(0, T);
+  Tensor z = io_.z.row_slice(0, T);
   for (size_t b = 0; b < h.blocks.size(); ++b) {
     if (!h.blocks[b].cross) continue;
     Tensor kb = cross_k_[b].row_slice(0, T), vb = cross_v_[b].row_slice(0, T);

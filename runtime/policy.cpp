@@ -2,25 +2,28 @@
 
 #include <cmath>
 #include <cstring>
+#include <cstdio>
 #include <filesystem>
 
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 #include "runtime/noise.h"
+#include "runtime/vulkan_graph.h"
+#if EVLA_HAVE_VULKAN
+#include "kernels/vulkan/backend.h"
+#endif
 
 namespace evla {
+
+Policy::~Policy() = default;
 
 std::unique_ptr<Policy> Policy::load(const std::string& dir, const PolicyOptions& options) {
   namespace fs = std::filesystem;
   std::unique_ptr<Policy> p(new Policy());
   p->dir_ = dir;
-  if (options.backend == "cpu" || options.backend == "auto") {
-    p->backend_ = "cpu";
-  } else if (options.backend == "vulkan") {
-    throw Error("backend vulkan: the model graph is not wired to the Vulkan kernels yet; use --backend cpu");
-  } else {
+  if (options.backend != "cpu" && options.backend != "auto" && options.backend != "vulkan")
     throw Error("backend '" + options.backend + "': expected cpu, auto or vulkan");
-  }
+  p->backend_ = "cpu";
   cpu::init_blas_single_thread();
   p->pool_ = std::make_unique<ThreadPool>(options.threads);
   p->model_ = load_model(dir, *p->pool_);
@@ -29,12 +32,55 @@ std::unique_ptr<Policy> Policy::load(const std::string& dir, const PolicyOptions
   if (p->tok_.size() != p->model_->vocab_size())
     throw Error(vocab + ": " + std::to_string(p->tok_.size()) + " words, but llm.embed.weight has " +
                 std::to_string(p->model_->vocab_size()) + " rows");
+  if (options.backend != "cpu") p->open_vulkan(options);
+  if (!p->backend_log_.empty()) std::fprintf(stderr, "%s\n", p->backend_log_.c_str());
   const auto& h = p->model_->config().head;
   p->noise_.resize(static_cast<size_t>(h.horizon) * h.action_dim);
   p->ids_.reserve(p->model_->config().llm.max_text_tokens + 1);
   p->last_instruction_.reserve(kInstructionReserve);
   p->reset(0);
   return p;
+}
+
+// --backend auto|vulkan (docs/VULKAN.md, "Choosing the backend"): under auto every failure
+// leaves the policy on the CPU with one log line; under vulkan it is an error.
+void Policy::open_vulkan(const PolicyOptions& options) {
+#if EVLA_HAVE_VULKAN
+  const bool strict = options.backend == "vulkan";
+  vk::Context* ctx = options.vulkan_context;
+  try {
+    if (!ctx) {
+      vk::ContextOptions co;
+      co.device_index = options.vulkan_device;
+      co.validation = co.require_validation = options.vulkan_validation;
+      co.device_pool_bytes = 1ull << 20;  // the model sizes its own pools
+      std::string log;
+      own_context_ = vk::open_backend(options.backend, co, &log);
+      backend_log_ = log;
+      if (!own_context_) return;  // auto chose the CPU (log says why)
+      ctx = own_context_.get();
+    }
+    VulkanGraphOptions go;
+    go.f16_weights = options.vulkan_f16;
+    go.cpu_segments = options.vulkan_cpu_segments;
+    auto graph = std::make_unique<VulkanGraph>(*ctx, *model_, go);
+    backend_ = graph->name();
+    backend_log_ = graph->fallback_log();
+    model_->attach_device(std::move(graph));
+  } catch (const vk::VulkanError& e) {
+    if (strict) throw;
+    // The graph may have moved the model's buffers: reload on the CPU from scratch.
+    model_->attach_device(nullptr);
+    model_ = load_model(dir_, *pool_);
+    own_context_.reset();
+    backend_ = "cpu";
+    backend_log_ = std::string("backend auto: using the CPU (") + e.what() + ")";
+  }
+#else
+  if (options.backend == "vulkan")
+    throw Error("backend vulkan: this evla was built without the Vulkan backend (EVLA_VULKAN=OFF)");
+  backend_log_ = "backend auto: using the CPU (built without the Vulkan backend)";
+#endif
 }
 
 void Policy::reset(uint64_t seed) { fill_normal(seed, noise_.data(), static_cast<int64_t>(noise_.size())); }

@@ -13,11 +13,22 @@
 #include "runtime/tokenizer.h"
 #include "runtime/vla_model.h"
 
+namespace evla::vk {
+class Context;
+}
+
 namespace evla {
 
 struct PolicyOptions {
   int threads = 0;              // 0: all cores
-  std::string backend = "cpu";  // cpu | auto | vulkan (docs: README "Backends")
+  std::string backend = "cpu";  // cpu | auto | vulkan (docs/VULKAN.md, "Choosing the backend")
+  int vulkan_device = -1;       // >= 0: that Vulkan device (else EVLA_VULKAN_DEVICE, else ranked)
+  bool vulkan_validation = false;  // the Khronos validation layer (must be installed)
+  bool vulkan_f16 = false;         // linear weights as F16 on the device (16-bit storage)
+  std::string vulkan_cpu_segments;  // groups kept on the CPU: vision,llm,head (debugging)
+  // A Vulkan context to use instead of creating one (borrowed; must outlive the policy). Tests
+  // share one context under the validation layer this way.
+  vk::Context* vulkan_context = nullptr;
 };
 
 class Policy {
@@ -41,12 +52,19 @@ class Policy {
   ThreadPool& pool() { return *pool_; }
   ActionChunk make_chunk() const;
   const std::string& directory() const { return dir_; }
+  // "cpu" or "vulkan (<device name>)".
   const std::string& backend_name() const { return backend_; }
+  // Why the policy is not (entirely) on the requested backend: auto falling back to the CPU,
+  // segment groups kept on the CPU. "" otherwise; Policy::load also prints it to stderr.
+  const std::string& backend_log() const { return backend_log_; }
+  ~Policy();
 
  private:
   Policy() = default;
   void validate(const Observation& obs) const;
-  std::string dir_, backend_;
+  void open_vulkan(const PolicyOptions& options);
+  std::string dir_, backend_, backend_log_;
+  std::unique_ptr<vk::Context> own_context_;  // declared before model_: destroyed after it
   std::unique_ptr<ThreadPool> pool_;
   std::unique_ptr<VlaModel> model_;
   Tokenizer tok_;

@@ -32,7 +32,11 @@ void VlaModel::run_vision(Tensor& out) {
     Tensor rows = out.row_slice(int64_t(cam) * Np, Np);
     cpu::linear(pool_, vtmp_, vw.proj.w, vw.proj.b, rows);
   }
-  const int64_t Dl = c.llm.width;
+  write_text_rows(out);
+}
+
+void VlaModel::write_text_rows(Tensor& out) {
+  const int64_t Dl = cfg_.llm.width;
   for (int t = 0; t < n_text_; ++t)
     std::memcpy(out.row(vis_tokens_ + t), w_.llm.embed.row(text_ids_[t]), Dl * sizeof(float));
 }

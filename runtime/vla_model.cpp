@@ -1,5 +1,6 @@
 #include "runtime/vla_model.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstring>
@@ -71,16 +72,16 @@ void VlaModel::alloc_buffers() {
   vqkv_ = a.alloc({Np, 3 * Dv}, "vision qkv");
   vattn_ = a.alloc({Np, Dv}, "vision attention");
   vmlp_ = a.alloc({Np, c.vision.mlp}, "vision mlp");
-  hid_[0] = a.alloc({Tm, Dl}, "llm hidden a");
-  hid_[1] = a.alloc({Tm, Dl}, "llm hidden b");
-  z_ = a.alloc({Tm, Dl}, "z");
+  io_.hid[0] = a.alloc({Tm, Dl}, "llm hidden a");
+  io_.hid[1] = a.alloc({Tm, Dl}, "llm hidden b");
+  io_.z = a.alloc({Tm, Dl}, "z");
   ntmp_ = a.alloc({Tm, Dl}, "llm norm");
   q_ = a.alloc({Tm, Hhd}, "llm q");
   attn_ = a.alloc({Tm, Hhd}, "llm attention");
   k_ = a.alloc({Tm, KVhd}, "llm k");
   v_ = a.alloc({Tm, KVhd}, "llm v");
   llm_mlp_scratch_ = a.alloc_floats(2 * Tm * c.llm.mlp, "llm mlp");
-  state_n_ = a.alloc({c.head.state_dim}, "state");
+  io_.state = a.alloc({c.head.state_dim}, "state");
   cross_k_.resize(c.head.layers);
   cross_v_.resize(c.head.layers);
   for (int b = 0; b < c.head.layers; ++b)
@@ -108,8 +109,8 @@ void VlaModel::alloc_buffers() {
   vel_ = a.alloc({K, A}, "head velocity");
   eps_c_ = a.alloc({K, A}, "head eps");
   eps_n_ = a.alloc({K, A}, "head eps null");
-  xs_.resize(M + 1);
-  for (int m = 0; m <= M; ++m) xs_[m] = a.alloc({K, A}, "head x");
+  io_.xs.resize(M + 1);
+  for (int m = 0; m <= M; ++m) io_.xs[m] = a.alloc({K, A}, "head x");
   pooled_ = a.alloc({1, Dl}, "head pooled z");
 }
 
@@ -135,27 +136,54 @@ SegmentIO VlaModel::segment_io(const SegmentId& s) {
   SegmentIO io;
   switch (s.kind) {
     case SegmentKind::Vision:
-      io.output = hid_[0].row_slice(0, T);
+      io.output = io_.hid[0].row_slice(0, T);
       break;
     case SegmentKind::LlmLayer:
-      // Layer i reads hid_[i % 2] and writes hid_[(i + 1) % 2]; the last layer writes z.
-      io.input = hid_[s.index % 2].row_slice(0, T);
-      io.output = s.index == L - 1 ? z_.row_slice(0, T) : hid_[(s.index + 1) % 2].row_slice(0, T);
+      // Layer i reads io_.hid[i % 2] and writes io_.hid[(i + 1) % 2]; the last layer writes z.
+      io.input = io_.hid[s.index % 2].row_slice(0, T);
+      io.output = s.index == L - 1 ? io_.z.row_slice(0, T) : io_.hid[(s.index + 1) % 2].row_slice(0, T);
       break;
     case SegmentKind::HeadPrepare:
-      io.input = z_.row_slice(0, T);
+      io.input = io_.z.row_slice(0, T);
       io.output = cfg_.head.type == HeadType::FlowDit ? s_tok_ : cbase_;
       break;
     case SegmentKind::HeadStep:
-      io.input = xs_[s.index];
-      io.output = xs_[s.index + 1];
+      io.input = io_.xs[s.index];
+      io.output = io_.xs[s.index + 1];
       break;
   }
   return io;
 }
 
+void VlaModel::set_io(const ModelIo& io) {
+  auto same = [](const Tensor& a, const Tensor& b, const char* what) {
+    if (a.ndim != b.ndim || !std::equal(a.shape, a.shape + a.ndim, b.shape)) throw Error(std::string("model: set_io: ") + what + " has the wrong shape");
+  };
+  same(io.hid[0], io_.hid[0], "hid[0]");
+  same(io.hid[1], io_.hid[1], "hid[1]");
+  same(io.z, io_.z, "z");
+  same(io.state, io_.state, "state");
+  if (io.xs.size() != io_.xs.size()) throw Error("model: set_io: xs has the wrong count");
+  for (size_t m = 0; m < io.xs.size(); ++m) same(io.xs[m], io_.xs[m], "xs[m]");
+  io_ = io;
+}
+
+void VlaModel::attach_device(std::unique_ptr<SegmentDevice> device) { device_ = std::move(device); }
+
 void VlaModel::run_segment(const SegmentId& s, SegmentIO& io) {
   const bool flow = cfg_.head.type == HeadType::FlowDit;
+  if (device_ && device_->runs(s)) {
+    if (s.kind == SegmentKind::Vision) write_text_rows(io.output);  // host side; the device writes the vision rows
+    bool with_kv = true;
+    if (s.kind == SegmentKind::HeadPrepare) {
+      // The same rule as the CPU: the cross-attention K/V only when z changed (flow_dit).
+      prepare_ran_kv_ = !flow || kv_version_ != z_version_;
+      kv_version_ = z_version_;
+      with_kv = prepare_ran_kv_;
+    }
+    device_->run(s, tokens(), with_kv);
+    return;
+  }
   switch (s.kind) {
     case SegmentKind::Vision: run_vision(io.output); break;
     case SegmentKind::LlmLayer: run_llm_layer(s.index, io.input, io.output); break;

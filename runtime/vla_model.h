@@ -11,10 +11,21 @@
 #include "runtime/hooks.h"
 #include "runtime/observation.h"
 #include "runtime/safetensors.h"
+#include "runtime/segment_device.h"
 #include "runtime/thread_pool.h"
 #include "runtime/weights.h"
 
 namespace evla {
+
+// The buffers segments read and write across the plan (SegmentIO views point into them): the
+// LLM hidden ping-pong, z, the normalised state and x^0..x^M. In the arena on the CPU; in
+// host-visible device memory when a SegmentDevice is attached.
+struct ModelIo {
+  Tensor hid[2];           // [max_tokens, Dl]
+  Tensor z;                // [max_tokens, Dl]
+  Tensor state;            // [state_dim]
+  std::vector<Tensor> xs;  // M + 1 of [horizon, action_dim]
+};
 
 class VlaModel {
  public:
@@ -30,12 +41,12 @@ class VlaModel {
   // by Policy). text ids: 1..max_text_tokens ids < vocab. state: normalised, state_dim floats.
   void set_images(std::span<const ImageView> images);
   void set_text(std::span<const int> ids);
-  float* state_input() { return state_n_.data; }
-  float* noise_input() { return xs_[0].data; }  // x^0, horizon x action_dim
+  float* state_input() { return io_.state.data; }
+  float* noise_input() { return io_.xs[0].data; }  // x^0, horizon x action_dim
 
   // Runs the plan; hooks may be null. The result is final_actions() (normalised).
   void run(ExecutionHooks* hooks);
-  const Tensor& final_actions() const { return xs_[cfg_.head.steps]; }
+  const Tensor& final_actions() const { return io_.xs[cfg_.head.steps]; }
 
   // The plan: vision, llm_layer(0..L-1), head_prepare, head_step(0..M-1).
   const std::vector<SegmentId>& plan() const { return plan_; }
@@ -57,14 +68,32 @@ class VlaModel {
   void mark_z_changed() { ++z_version_; }
 
   // Buffers a scheduler may read (valid between runs): z, the LLM hidden ping-pong, x^m.
-  const Tensor& z() const { return z_; }
-  const Tensor& step_state(int m) const { return xs_[m]; }
+  const Tensor& z() const { return io_.z; }
+  const Tensor& step_state(int m) const { return io_.xs[m]; }
+
+  // ---- devices (runtime/segment_device.h) ----
+  // Moves the segment buffers (ModelIo) to `io` (same shapes; contents are not copied).
+  void set_io(const ModelIo& io);
+  const ModelIo& io() const { return io_; }
+  // Hands segments to a device from now on (null: the CPU again). The device must have called
+  // set_io with its host-visible buffers first.
+  void attach_device(std::unique_ptr<SegmentDevice> device);
+  SegmentDevice* device() const { return device_.get(); }
+  // What a device needs to build its graph: the bound weights, the inputs, the ddim schedule.
+  const ModelWeights& weights() const { return w_; }
+  std::span<const ImageView> images() const { return images_; }
+  std::span<const int> text_ids() const { return {text_ids_.data(), static_cast<size_t>(n_text_)}; }
+  int vision_tokens() const { return vis_tokens_; }
+  // ddim_dit only: alpha_bar at train timestep i, and the M timesteps of the DDIM schedule.
+  float alpha_bar(int i) const { return alpha_bar_[i]; }
+  int ddim_timestep(int m) const { return ddim_timesteps_[m]; }
 
  private:
   void alloc_buffers();
   SegmentIO segment_io(const SegmentId& s);
   void run_segment(const SegmentId& s, SegmentIO& io);
   void run_vision(Tensor& out);
+  void write_text_rows(Tensor& out);  // the instruction embeddings, rows vis_tokens.. of out
   void run_llm_layer(int i, const Tensor& in, Tensor& out);
   void run_flow_prepare();
   void run_flow_step(int m, const Tensor& x, Tensor& out);
@@ -85,18 +114,18 @@ class VlaModel {
   std::vector<ImageView> images_;
   int vis_tokens_ = 0, n_text_ = 0;
   std::vector<int> text_ids_;
-  Tensor state_n_;
+  ModelIo io_;
+  std::unique_ptr<SegmentDevice> device_;
 
   // Vision scratch.
   Tensor patches_, vx_, vtmp_, vqkv_, vattn_, vmlp_;
-  // LLM: ping-pong hidden states, z, scratch.
-  Tensor hid_[2], z_, ntmp_, q_, k_, v_, attn_;
+  // LLM scratch (the hidden states and z are in io_).
+  Tensor ntmp_, q_, k_, v_, attn_;
   float* llm_mlp_scratch_ = nullptr;
   // Head.
   Tensor s_tok_, temb_, c_, csilu_, mod_, X_, Xn_, hq_, hk_, hv_, hattn_, hbranch_, hmlp_;
   Tensor ain_, atmp_, vel_, eps_c_, eps_n_, cbase_, cond_, pooled_;
   std::vector<Tensor> cross_k_, cross_v_;  // per block (empty tensors for self blocks)
-  std::vector<Tensor> xs_;                 // x^0 .. x^M
   // Cross-attention K/V depend on z only: head_prepare recomputes them only when the last LLM
   // layer ran since the previous prepare (a scheduler reusing z_bar keeps them).
   uint64_t z_version_ = 0, kv_version_ = ~uint64_t{0};

@@ -4,6 +4,7 @@
 //  3 mul   y = a * b             4 axpy  y = a + s0 * b (Euler: x += dt v)
 //  5 ddim  y = sqrt(s1) x0 + sqrt(1 - s1) b, x0 = (a - sqrt(1 - s0) b) / sqrt(s0), clamp s2
 //  6 gated residual y = a + b * c[col]                   7 swiglu y = silu(a) * b
+//  8 copy  y = a (a row stride of 0 broadcasts one row)
 // y may alias a (in place).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
@@ -42,7 +43,8 @@ void main() {
         break;
       }
       case 6u: res = fma(b[pc.b_off + r * pc.b_stride + col], c[pc.c_off + col], av); break;
-      default: res = silu(av) * b[pc.b_off + r * pc.b_stride + col]; break;
+      case 7u: res = silu(av) * b[pc.b_off + r * pc.b_stride + col]; break;
+      default: res = av; break;
     }
     y[pc.y_off + r * pc.y_stride + col] = res;
   }

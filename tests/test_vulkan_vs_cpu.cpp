@@ -245,3 +245,56 @@ EVLA_VK_TEST("vulkan: MLPs, patch embedding and CKA match the CPU kernels") {
   }
   print_nmse_log("cpu/");  // every kernel compared with the CPU in this run
 }
+
+EVLA_VK_TEST("vulkan: copy (and row broadcast), silu to another buffer, axpy and mean_rows") {
+  Scope s;
+  for (auto [R, C] : {std::pair<uint32_t, uint32_t>{1, 1}, {3, 7}, {17, 64}, {65, 33}}) {
+    INFO("shape " << R << " x " << C);
+    const std::vector<float> a = random_vec(size_t(R) * C, 11 + R), b = random_vec(size_t(R) * C, 23 + C);
+    Mat ad = upload_mat(s.ctx, a, R, C), bd = upload_mat(s.ctx, b, R, C);
+    {  // copy into a strided view
+      Guarded g = guarded(s.ctx, R, C, C + 5);
+      run(s.ctx, [&](Cmd& cmd) { copy(cmd, ad, g.view); });
+      expect_close("copy", read_checked(s.ctx, g), a, 1e-30);  // exact
+    }
+    {  // broadcast row 0 of a to every row
+      std::vector<float> ref(size_t(R) * C);
+      for (uint32_t r = 0; r < R; ++r)
+        for (uint32_t c = 0; c < C; ++c) ref[size_t(r) * C + c] = a[c];
+      Guarded g = guarded(s.ctx, R, C, C + 3);
+      run(s.ctx, [&](Cmd& cmd) { copy(cmd, ad.row_slice(0, 1), g.view); });
+      expect_close("copy broadcast", read_checked(s.ctx, g), ref, 1e-30);  // exact
+    }
+    {  // silu(a) -> y, a untouched
+      std::vector<float> ref = a;
+      evla::cpu::silu(ref.data(), int64_t(ref.size()));
+      Guarded g = guarded(s.ctx, R, C);
+      run(s.ctx, [&](Cmd& cmd) { silu(cmd, ad, g.view); });
+      expect_close("silu (out of place)", read_checked(s.ctx, g), ref);
+      expect_close("silu leaves its input", read_buffer(s.ctx, ad.buf, a.size()), a, 1e-30);  // exact
+    }
+    {  // y = a + s b
+      std::vector<float> ref(a.size());
+      for (size_t i = 0; i < a.size(); ++i) ref[i] = a[i] + 2.5f * b[i];
+      Guarded g = guarded(s.ctx, R, C);
+      run(s.ctx, [&](Cmd& cmd) { axpy(cmd, ad, bd, 2.5f, g.view); });
+      expect_close("axpy", read_checked(s.ctx, g), ref);
+    }
+    {  // column means over the rows of a strided view (the first C - 1 columns)
+      const uint32_t W = C > 1 ? C - 1 : 1;
+      std::vector<float> ref(W, 0.f);
+      for (uint32_t c = 0; c < W; ++c) {
+        double acc = 0;
+        for (uint32_t r = 0; r < R; ++r) acc += a[size_t(r) * C + c];
+        ref[c] = float(acc / R);
+      }
+      Guarded g = guarded(s.ctx, 1, W);
+      run(s.ctx, [&](Cmd& cmd) { mean_rows(cmd, ad.col_slice(0, W), g.view.buf); });
+      expect_close("mean_rows", read_checked(s.ctx, g), ref, 1e-12);
+    }
+  }
+  Mat a = alloc_mat(s.ctx, 4, 6), b = alloc_mat(s.ctx, 3, 6);
+  auto cmd = s.ctx.new_cmd();
+  CHECK_THROWS_WITH_AS(copy(*cmd, a.col_slice(0, 5), a), doctest::Contains("widths differ"), evla::Error);
+  CHECK_THROWS_WITH_AS(copy(*cmd, a, b), doctest::Contains("one row"), evla::Error);
+}

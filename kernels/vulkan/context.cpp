@@ -536,6 +536,25 @@ std::unique_ptr<Pool> Context::create_pool(uint64_t bytes, MemoryKind kind,
   return std::make_unique<Pool>(*this, bytes, kind, name);
 }
 
+}  // namespace evla::vk
+
+// The allocation counter's driver-call markers (tools/evla/alloc_counter.h); weak, so that a
+// program without the counter links and calls nothing.
+extern "C" void evla_driver_call_enter() __attribute__((weak));
+extern "C" void evla_driver_call_exit() __attribute__((weak));
+
+namespace evla::vk {
+namespace {
+struct DriverCall {
+  DriverCall() {
+    if (evla_driver_call_enter) evla_driver_call_enter();
+  }
+  ~DriverCall() {
+    if (evla_driver_call_exit) evla_driver_call_exit();
+  }
+};
+}  // namespace
+
 void Context::submit(const Cmd& cmd) {
   if (cmd.recording()) fail(ErrorKind::Runtime, "submit: command buffer still recording");
   if (fence_pending_) wait();
@@ -543,12 +562,16 @@ void Context::submit(const Cmd& cmd) {
   VkSubmitInfo si{VK_STRUCTURE_TYPE_SUBMIT_INFO};
   si.commandBufferCount = 1;
   si.pCommandBuffers = &cb;
-  check(vkQueueSubmit(queue_, 1, &si, fence_), "vkQueueSubmit");
+  {
+    DriverCall dc;
+    check(vkQueueSubmit(queue_, 1, &si, fence_), "vkQueueSubmit");
+  }
   fence_pending_ = true;
 }
 
 void Context::wait() {
   if (!fence_pending_) return;
+  DriverCall dc;
   VkResult r = vkWaitForFences(device_, 1, &fence_, VK_TRUE, 120ull * 1000 * 1000 * 1000);
   fence_pending_ = false;
   if (r == VK_TIMEOUT) fail(ErrorKind::Runtime, "the device did not finish within 120 s");

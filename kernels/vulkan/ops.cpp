@@ -267,6 +267,30 @@ void mul(Cmd& cmd, const Mat& a, const Mat& b, const Mat& y) { eltwise(cmd, 3, a
 void silu_mul(Cmd& cmd, const Mat& a, const Mat& b, const Mat& y) {
   eltwise(cmd, 7, a, &b, nullptr, y);
 }
+void silu(Cmd& cmd, const Mat& a, const Mat& y) { eltwise(cmd, 1, a, nullptr, nullptr, y); }
+void axpy(Cmd& cmd, const Mat& a, const Mat& b, float s, const Mat& y) {
+  eltwise(cmd, 4, a, &b, nullptr, y, s);
+}
+void copy(Cmd& cmd, const Mat& src, const Mat& dst) {
+  if (src.cols != dst.cols) bad("copy: src and dst widths differ");
+  if (src.rows != dst.rows && src.rows != 1) bad("copy: src must have dst's rows or one row");
+  Mat a = src;
+  if (src.rows != dst.rows) {  // broadcast: every output row reads row 0
+    a.rows = dst.rows;
+    a.stride = 0;
+  }
+  eltwise(cmd, 8, a, nullptr, nullptr, dst);
+}
+void mean_rows(Cmd& cmd, const Mat& x, const Buffer& out) {
+  need_f32("mean_rows", {&x});
+  if (x.rows == 0) bad("mean_rows: no rows");
+  if (out.floats() < x.cols) bad("mean_rows: output shorter than cols");
+  struct { uint32_t T, D, x_off, x_stride, y_off, mode; } pc{x.rows, x.cols, x.off(), x.stride,
+                                                             out.word_offset(), 1};
+  const uint32_t l = 64;
+  cmd.dispatch("center", {l}, {x.buf, out}, &pc, sizeof pc, groups_1d(x.cols, l), 1, 1,
+               {x.range()}, {Range{out.handle(), out.offset, out.offset + uint64_t(x.cols) * 4}});
+}
 void add(Cmd& cmd, const Buffer& a, const Buffer& b, const Buffer& y, uint32_t n) {
   Mat bm = vec(b, n);
   eltwise(cmd, 2, vec(a, n), &bm, nullptr, vec(y, n));
@@ -344,7 +368,7 @@ uint64_t cka_scratch_floats(uint32_t T, uint32_t D) {
 namespace {
 void center(Cmd& cmd, const Mat& x, const Mat& xc) {
   need_f32("cka", {&x});
-  struct { uint32_t T, D, x_off, x_stride, y_off; } pc{x.rows, x.cols, x.off(), x.stride, xc.off()};
+  struct { uint32_t T, D, x_off, x_stride, y_off, mode; } pc{x.rows, x.cols, x.off(), x.stride, xc.off(), 0};
   const uint32_t l = 64;
   cmd.dispatch("center", {l}, {x.buf, xc.buf}, &pc, sizeof pc, groups_1d(x.cols, l), 1, 1,
                {x.range()}, {xc.range()});

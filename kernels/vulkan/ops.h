@@ -80,6 +80,12 @@ void silu(Cmd& cmd, const Mat& x);
 void add(Cmd& cmd, const Mat& a, const Mat& b, const Mat& y);
 void mul(Cmd& cmd, const Mat& a, const Mat& b, const Mat& y);
 void silu_mul(Cmd& cmd, const Mat& a, const Mat& b, const Mat& y);
+// y = silu(a); y = a + s * b; dst = src (src with one row broadcasts it to every row of dst).
+void silu(Cmd& cmd, const Mat& a, const Mat& y);
+void axpy(Cmd& cmd, const Mat& a, const Mat& b, float s, const Mat& y);
+void copy(Cmd& cmd, const Mat& src, const Mat& dst);
+// out[0..cols) = mean over the rows of x (the ddim head's pooled z).
+void mean_rows(Cmd& cmd, const Mat& x, const Buffer& out);
 // 1-D forms over n floats (kernels.h signatures).
 void add(Cmd& cmd, const Buffer& a, const Buffer& b, const Buffer& y, uint32_t n);
 void euler_step(Cmd& cmd, const Buffer& x, const Buffer& v, float dt, uint32_t n);

@@ -1,0 +1,56 @@
+// The model graph on the Vulkan kernels: the same plan of segments as the CPU (runtime/
+// vla_model.h), each segment one command buffer recorded at load for every sequence length the
+// model accepts, resubmitted per step. Weights are uploaded once into device-local memory;
+// activations and caches are suballocated from pools sized at load; the segment inputs and
+// outputs (ModelIo) are host-visible, so hooks and the scheduler work on them unchanged.
+// docs/VULKAN.md, "The model on Vulkan".
+#pragma once
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "runtime/segment_device.h"
+#include "runtime/vla_model.h"
+
+namespace evla::vk {
+class Context;
+}
+
+namespace evla {
+
+struct VulkanGraphOptions {
+  // Linear weights stored as F16 (F32 arithmetic); needs 16-bit storage (else MissingFeature).
+  bool f16_weights = false;
+  // Segment groups kept on the CPU: a comma list of vision, llm, head (tests and debugging;
+  // EVLA_VULKAN_CPU_SEGMENTS sets it from the environment when empty).
+  std::string cpu_segments;
+};
+
+class VulkanGraph : public SegmentDevice {
+ public:
+  // Uploads the weights, allocates the pools, moves the model's ModelIo into host-visible memory
+  // and records every command buffer. A group whose recording needs a feature the device lacks
+  // (VulkanError MissingFeature) stays on the CPU and fallback_log() says why; any other
+  // failure throws.
+  VulkanGraph(vk::Context& ctx, VlaModel& model, const VulkanGraphOptions& options = {});
+  ~VulkanGraph() override;
+  VulkanGraph(const VulkanGraph&) = delete;
+  VulkanGraph& operator=(const VulkanGraph&) = delete;
+
+  std::string name() const override;
+  bool runs(const SegmentId& s) const override;
+  void run(const SegmentId& s, int tokens, bool with_kv) override;
+
+  struct Memory { uint64_t weights = 0, activations = 0, io = 0; };  // bytes per pool
+  Memory memory() const;
+  size_t command_buffers() const;
+  // One line per segment group kept on the CPU ("" when the device runs everything).
+  const std::string& fallback_log() const;
+
+  struct Impl;
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace evla

@@ -1,0 +1,180 @@
+// The whole model on the Vulkan backend (runtime/vulkan_graph.h): golden parity for both head
+// types, the per-segment CPU fallback, F16 weights, the scheduler's ladder unchanged, no heap
+// allocation per step, and the backend choice rules. Validation layer on (testing.h context).
+#include <doctest/doctest.h>
+
+#include "kernels/vulkan/testing.h"
+#include "runtime/vulkan_graph.h"
+#include "scheduler/scheduled_policy.h"
+#include "tests/golden_check.h"
+#include "tools/evla/alloc_counter.h"
+
+using namespace evla;
+using namespace evla::vk::testing;
+
+namespace {
+
+PolicyOptions on_vulkan(const std::string& cpu_segments = "", bool f16 = false) {
+  PolicyOptions o;
+  o.threads = 2;
+  o.backend = "vulkan";
+  o.vulkan_context = &context();
+  o.vulkan_cpu_segments = cpu_segments;
+  o.vulkan_f16 = f16;
+  return o;
+}
+
+// One step from the golden observation and noise; the un-normalised chunk.
+std::vector<float> golden_chunk(const char* name, const PolicyOptions& opt) {
+  auto p = Policy::load(test::data_path(name), opt);
+  tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
+  p->reset(5);
+  ActionChunk chunk = p->make_chunk();
+  p->step(obs.view(), chunk);
+  return chunk.data;
+}
+
+struct ScriptedPolicy : sched::SchedulingPolicy {
+  std::vector<sched::Decision> script;
+  size_t next = 0;
+  sched::Decision decide(const sched::Signals&, const sched::ActionMask&) override {
+    return script.at(next++);
+  }
+  std::string name() const override { return "scripted"; }
+};
+
+}  // namespace
+
+EVLA_VK_TEST("vulkan: whole model, golden flow_dit and ddim_dit match the PyTorch float64 reference") {
+  Scope s;
+  // The same 1e-5 relative error per segment as the CPU (tests/test_model_golden.cpp).
+  const double flow = test::check_golden("golden_flow", "", "", on_vulkan());
+  const double ddim = test::check_golden("golden_ddim", "", "", on_vulkan());
+  MESSAGE("vulkan golden: worst relative error flow_dit " << flow << ", ddim_dit " << ddim);
+}
+
+EVLA_VK_TEST("vulkan: the trained tiny-gr00t agrees with PyTorch float64 on the device too") {
+  Scope s;
+  test::check_golden("agreement_tiny_gr00t", test::source_dir() + "/models/tiny-gr00t",
+                     test::data_path("agreement_tiny_gr00t/io.safetensors"), on_vulkan());
+}
+
+EVLA_VK_TEST("vulkan: segment groups kept on the CPU give the all-device chunk (per-segment fallback)") {
+  Scope s;
+  for (const char* model : {"golden_flow", "golden_ddim"}) {
+    const std::vector<float> device = golden_chunk(model, on_vulkan());
+    PolicyOptions cpu;
+    cpu.threads = 2;
+    const std::vector<float> host = golden_chunk(model, cpu);
+    CHECK(test::rel_error(device.data(), host.data(), host.size()) < 1e-5);
+    for (const char* groups : {"vision", "llm", "head", "vision,head", "vision,llm,head"}) {
+      INFO(model << " with " << groups << " on the CPU");
+      auto p = Policy::load(test::data_path(model), on_vulkan(groups));
+      CHECK(p->backend_log().find("run on the CPU") != std::string::npos);
+      const std::vector<float> mixed = golden_chunk(model, on_vulkan(groups));
+      CHECK(test::rel_error(mixed.data(), device.data(), device.size()) < 1e-5);
+      CHECK(mixed != device);  // some segment really moved: the result is not bit-identical
+    }
+  }
+  CHECK_THROWS_WITH_AS(Policy::load(test::data_path("golden_flow"), on_vulkan("vision,decoder")),
+                       doctest::Contains("'decoder' is not one of vision, llm, head"), Error);
+}
+
+EVLA_VK_TEST("vulkan: F16 weights (F32 arithmetic) stay within F16 rounding of the reference") {
+  Scope s;
+  if (!context().device().storage_16bit) {
+    MESSAGE("SKIPPED vulkan F16 weights: the device has no 16-bit storage");
+    return;
+  }
+  // F16 keeps 11 significant bits (relative rounding 2^-11 = 4.9e-4 per weight); through the
+  // layers the outputs move by a few times that, never 1e-2.
+  const double flow = test::check_golden("golden_flow", "", "", on_vulkan("", true), 1e-2);
+  const double ddim = test::check_golden("golden_ddim", "", "", on_vulkan("", true), 1e-2);
+  MESSAGE("vulkan F16 weights: worst relative error flow_dit " << flow << ", ddim_dit " << ddim);
+  CHECK(flow > 1e-5);  // the weights really were F16 (an F32 run is below 1e-5)
+}
+
+EVLA_VK_TEST("vulkan: the scheduler's ladder runs unchanged: same skips, same chunks as the CPU") {
+  Scope s;
+  for (const char* model : {"golden_flow", "golden_ddim"}) {
+    INFO(model);
+    tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
+    PolicyOptions cpu;
+    cpu.threads = 2;
+    std::unique_ptr<Policy> pols[2] = {Policy::load(test::data_path(model), cpu),
+                                       Policy::load(test::data_path(model), on_vulkan())};
+    ScriptedPolicy scripts[2];
+    std::vector<std::unique_ptr<sched::ScheduledPolicy>> runs;
+    for (int b = 0; b < 2; ++b) {
+      scripts[b].script = {{0, 0}, {1, 0}, {0, 1}, {0, 2}, {3, 0}, {3, 1}, {0, 0}, {4, 2}};
+      runs.push_back(std::make_unique<sched::ScheduledPolicy>(*pols[b], scripts[b]));
+      runs[b]->reset(3, 100);
+    }
+    for (size_t i = 0; i < scripts[0].script.size(); ++i) {
+      obs.state[0] += 0.02f;  // a moving robot, so reuse is not exact
+      ActionChunk c[2] = {pols[0]->make_chunk(), pols[1]->make_chunk()};
+      std::string pattern[2];
+      for (int b = 0; b < 2; ++b) {
+        runs[b]->step(obs.view(), c[b]);
+        for (const auto& st : pols[b]->model().last_stats()) pattern[b] += st.skipped ? 's' : 'R';
+      }
+      INFO("step " << i << ": cpu " << pattern[0] << ", vulkan " << pattern[1]);
+      CHECK(pattern[0] == pattern[1]);
+      CHECK(test::rel_error(c[1].data.data(), c[0].data.data(), c[0].data.size()) < 1e-5);
+    }
+  }
+}
+
+EVLA_VK_TEST("vulkan: no heap allocation by the runtime in 25 steps after warm-up, both head types") {
+  Scope s;
+  if (!diag::alloc_counting_available()) {
+    MESSAGE("SKIPPED vulkan zero allocations: malloc counting is unavailable under sanitizers");
+    return;
+  }
+  // The stepping thread's allocations outside driver calls (tools/evla/alloc_counter.h): lavapipe
+  // itself allocates inside vkQueueSubmit and on its worker threads, reported, not counted.
+  // 25 steps, not the CPU test's 100: each step is ~80 ms on lavapipe under the validation layer.
+  for (const char* name : {"golden_flow", "golden_ddim"}) {
+    auto p = Policy::load(test::data_path(name), on_vulkan());
+    tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
+    ActionChunk chunk = p->make_chunk();
+    const Observation o = obs.view();
+    p->step(o, chunk);
+    p->step(o, chunk);
+    const uint64_t before = diag::thread_alloc_count(), driver = diag::thread_driver_alloc_count();
+    for (int i = 0; i < 25; ++i) {
+      obs.state[0] += 0.01f;
+      p->step(o, chunk);
+    }
+    const uint64_t allocs = diag::thread_alloc_count() - before;
+    MESSAGE(std::string(name) << ": " << allocs << " runtime allocations in 25 Vulkan steps; the driver made "
+                 << diag::thread_driver_alloc_count() - driver << " inside its calls on this thread");
+    CHECK(allocs == 0);
+  }
+  // The counter sees this thread's allocations (the check above could fail).
+  const uint64_t before = diag::thread_alloc_count();
+  void* (*volatile m)(size_t) = std::malloc;
+  std::free(m(32));
+  CHECK(diag::thread_alloc_count() - before == 1);
+}
+
+EVLA_VK_TEST("vulkan: backend rules: auto keeps a CPU-type device off, vulkan names a bad device") {
+  Scope s;
+  PolicyOptions o;
+  o.backend = "auto";
+  auto p = Policy::load(test::data_path("golden_flow"), o);
+  if (context().device().type == VK_PHYSICAL_DEVICE_TYPE_CPU) {
+    CHECK(p->backend_name() == "cpu");
+    CHECK(p->backend_log().find("is a CPU device") != std::string::npos);
+  } else {
+    CHECK(p->backend_name().rfind("vulkan", 0) == 0);
+  }
+  PolicyOptions bad;
+  bad.backend = "vulkan";
+  bad.vulkan_device = 99;
+  CHECK_THROWS_WITH_AS(Policy::load(test::data_path("golden_flow"), bad),
+                       doctest::Contains("device 99 is not usable"), vk::VulkanError);
+  auto v = Policy::load(test::data_path("golden_ddim"), on_vulkan());
+  CHECK(v->backend_name() == "vulkan (" + context().device().name + ")");
+  CHECK(v->backend_log().empty());
+}
