@@ -11,6 +11,10 @@
 #include "runtime/vulkan_graph.h"
 #if EVLA_HAVE_VULKAN
 #include "kernels/vulkan/backend.h"
+#else
+namespace evla::vk {
+class Context {};  // never created in a build without the Vulkan backend
+}  // namespace evla::vk
 #endif
 
 namespace evla {

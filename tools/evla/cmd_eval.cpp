@@ -13,6 +13,7 @@
 #include "sim/record.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"
+#include "tools/evla/backend_args.h"
 #include "tools/evla/command.h"
 #include "tools/evla/eval_trace.h"
 #include "tools/evla/policy_agent.h"
@@ -24,7 +25,8 @@ namespace {
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
   std::string probe = "probe-first", level1 = "residual", latency = "none", profile = "robot-72ms";
-  std::string json, markdown, backend = "cpu", trace, plot;
+  std::string json, markdown, trace, plot;
+  BackendArgs backend;
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
   bool deviation = false, wrist = false;
@@ -89,7 +91,7 @@ int run_eval() {
   const std::vector<sim::TaskId> tasks = sim::parse_task_list(args.tasks);
   PolicyOptions popt;
   popt.threads = args.threads;
-  popt.backend = args.backend;
+  args.backend.apply(popt);
   auto policy = Policy::load(args.model, popt);
   std::unique_ptr<Policy> shadow;
   if (args.deviation && args.scheduler != "full") shadow = Policy::load(args.model, popt);
@@ -227,7 +229,7 @@ Registrar reg{"eval",
                 c->add_option("--profile", args.profile, "device profile for --latency flops (robot-72ms, <N>ms)");
                 c->add_option("--execute-actions", args.execute_actions, "actions of each chunk executed per call");
                 c->add_option("--threads", args.threads, "threads (0: all cores)");
-                c->add_option("--backend", args.backend, "cpu | auto | vulkan");
+                args.backend.add_options(c);
                 c->add_flag("--deviation", args.deviation, "also run full compute on the same observations and report the chunk deviation");
                 c->add_flag("--wrist-camera", args.wrist, "render the wrist camera too");
                 c->add_option("--json", args.json, "write the results as JSON");

@@ -30,11 +30,12 @@ bool no_verify = false, quiet = false, checksum_only = false;
 // episode's checksum it prints.
 uint64_t fresh_process_checksum(const std::string& scheduler) {
   std::vector<std::string> a = {"evla", "soak", "--model", opt.model, "--scheduler", scheduler,
-                                "--backend", opt.backend, "--tasks", opt.tasks, "--variant", opt.variant,
+                                "--tasks", opt.tasks, "--variant", opt.variant,
                                 "--threads", std::to_string(opt.threads),
                                 "--execute-actions", std::to_string(opt.execute_actions),
                                 "--max-reuse", std::to_string(opt.max_reuse), "--seed", std::to_string(opt.seed),
                                 "--steps", "1", "--warmup", "0", "--checksum-only"};
+  for (const std::string& b : opt.backend.argv()) a.push_back(b);
   std::vector<char*> argv;
   for (auto& s : a) argv.push_back(s.data());
   argv.push_back(nullptr);
@@ -75,7 +76,7 @@ int run_soak_cmd() {
   }
   opt.progress = !quiet;
   std::printf("evla soak: model %s, scheduler %s, backend %s, %lld steps (warm-up %lld), tasks %s, threads %d\n",
-              opt.model.c_str(), resolve_soak_scheduler(opt.scheduler, opt.model).c_str(), opt.backend.c_str(),
+              opt.model.c_str(), resolve_soak_scheduler(opt.scheduler, opt.model).c_str(), opt.backend.backend.c_str(),
               (long long)opt.steps, (long long)opt.warmup, opt.tasks.c_str(), opt.threads);
   std::fflush(stdout);
   const SoakReport r = run_soak(opt);
@@ -99,9 +100,9 @@ int run_soak_cmd() {
               r.rss_warm_mib, (long long)r.warmup_steps, r.rss_max_mib, r.rss_end_mib, r.rss_growth_mib(),
               max_growth_mib, verdict(mem_ok));
   if (r.alloc_counting)
-    std::printf("heap allocations per step after warm-up: %lld in %lld steps %s (warm-up: %lld)\n",
-                (long long)r.allocs_after_warmup, (long long)(r.steps - r.warmup_steps), verdict(alloc_ok),
-                (long long)r.allocs_warmup);
+    std::printf("heap allocations per step after warm-up (%s): %lld in %lld steps %s (warm-up: %lld)\n",
+                r.alloc_scope.c_str(), (long long)r.allocs_after_warmup, (long long)(r.steps - r.warmup_steps),
+                verdict(alloc_ok), (long long)r.allocs_warmup);
   else
     std::printf("heap allocations: not counted in this build (sanitizer allocator)\n");
   std::printf("first episode (%lld steps) checksum %s; rerun after the soak %s %s",
@@ -112,7 +113,7 @@ int run_soak_cmd() {
   const bool ok = mem_ok && alloc_ok && rerun_ok && fresh_ok;
   std::printf("soak: %s\n", ok ? "PASS" : "FAIL");
   if (!json_path.empty()) {
-    nlohmann::json j = {{"model", opt.model}, {"scheduler", r.scheduler}, {"backend", opt.backend},
+    nlohmann::json j = {{"model", opt.model}, {"scheduler", r.scheduler}, {"backend", r.backend_name}, {"alloc_scope", r.alloc_scope},
                         {"threads", opt.threads}, {"steps", r.steps}, {"episodes", r.episodes},
                         {"successes", r.successes}, {"warmup_steps", r.warmup_steps},
                         {"rss_warm_mib", r.rss_warm_mib}, {"rss_max_mib", r.rss_max_mib},
@@ -138,7 +139,7 @@ Registrar reg{"soak",
                 c->add_option("--steps", opt.steps, "policy calls (whole episodes run until at least this many)");
                 c->add_option("--warmup", opt.warmup, "calls before memory and allocations are judged (at least one episode per task)");
                 c->add_option("--scheduler", opt.scheduler, "auto (learned:MODEL/scheduler.safetensors if present, else threshold) or any evla eval spec");
-                c->add_option("--backend", opt.backend, "cpu | auto | vulkan");
+                opt.backend.add_options(c);
                 c->add_option("--tasks", opt.tasks, "all, or a comma-separated list (episodes cycle over them)");
                 c->add_option("--variant", opt.variant, "visual_matching | variant_aggregation");
                 c->add_option("--threads", opt.threads, "threads (default 1; 0: all cores)");

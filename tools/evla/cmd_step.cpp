@@ -6,6 +6,7 @@
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 
+#include "tools/evla/backend_args.h"
 #include "tools/evla/command.h"
 #include "tools/evla/model_source.h"
 #include "tools/evla/step_timing.h"
@@ -19,7 +20,7 @@ struct StepArgs {
   std::string observation;
   int steps = 20, warmup = 3, threads = 0;
   uint64_t seed = 0;
-  std::string backend = "cpu";
+  BackendArgs backend;
   bool print_actions = false;
   std::string trace, scheduler;  // --trace FILE (Chrome trace JSON), --scheduler SPEC
 } args;
@@ -27,7 +28,7 @@ struct StepArgs {
 int run_step() {
   PolicyOptions opt;
   opt.threads = args.threads;
-  opt.backend = args.backend;
+  args.backend.apply(opt);
   auto policy = Policy::load(args.source.resolve(), opt);
   policy->reset(args.seed);
   OwnedObservation obs = args.observation.empty() ? synthetic_observation(*policy, args.seed)
@@ -82,7 +83,7 @@ Registrar reg{"step",
                 c->add_option("--warmup", args.warmup, "untimed warm-up steps")->check(CLI::NonNegativeNumber);
                 c->add_option("--threads", args.threads, "threads (0: all cores)")->check(CLI::NonNegativeNumber);
                 c->add_option("--seed", args.seed, "episode seed (initial noise, synthetic image)");
-                c->add_option("--backend", args.backend, "cpu | auto | vulkan");
+                args.backend.add_options(c);
                 c->add_flag("--print-actions", args.print_actions, "print the last action chunk");
                 c->add_option("--trace", args.trace,
                               "write a Chrome trace JSON of the timed steps (segments, scheduler decisions)");

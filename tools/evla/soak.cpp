@@ -21,15 +21,15 @@ namespace {
 // Wraps the policy agent: counts heap allocations inside each call and checksums the chunks.
 class SoakAgent : public sim::Agent {
  public:
-  explicit SoakAgent(PolicyAgent& inner) : inner_(inner) {}
+  SoakAgent(PolicyAgent& inner, bool thread_only) : inner_(inner), thread_only_(thread_only) {}
   void reset(uint64_t seed) override {
     hash_ = 0xcbf29ce484222325ull;
     inner_.reset(seed);
   }
   sim::StepResult act(const sim::SimObservation& obs, float* chunk) override {
-    const uint64_t before = diag::alloc_count();
+    const uint64_t before = count();
     sim::StepResult r = inner_.act(obs, chunk);
-    allocs_ += static_cast<int64_t>(diag::alloc_count() - before);
+    allocs_ += static_cast<int64_t>(count() - before);
     const auto* b = reinterpret_cast<const uint8_t*>(chunk);
     for (size_t i = 0; i < size_t(horizon()) * sim::kActionDim * sizeof(float); ++i) {
       hash_ ^= b[i];
@@ -44,7 +44,9 @@ class SoakAgent : public sim::Agent {
   int64_t calls() const { return calls_; }
 
  private:
+  uint64_t count() const { return thread_only_ ? diag::thread_alloc_count() : diag::alloc_count(); }
   PolicyAgent& inner_;
+  bool thread_only_;
   uint64_t hash_ = 0;
   int64_t allocs_ = 0, calls_ = 0;
 };
@@ -73,8 +75,11 @@ SoakReport run_soak(const SoakOptions& opt) {
   rep.scheduler = resolve_soak_scheduler(opt.scheduler, opt.model);
   PolicyOptions popt;
   popt.threads = opt.threads;
-  popt.backend = opt.backend;
+  opt.backend.apply(popt);
   auto policy = Policy::load(opt.model, popt);
+  rep.backend_name = policy->backend_name();
+  const bool on_vulkan = rep.backend_name.rfind("vulkan", 0) == 0;
+  if (on_vulkan) rep.alloc_scope = "stepping thread, outside driver calls";
   std::unique_ptr<sched::SchedulingPolicy> scheduler;
   if (rep.scheduler != "full") scheduler = sched::make_scheduling_policy(rep.scheduler);
   sched::LadderOptions lopt;
@@ -96,7 +101,7 @@ SoakReport run_soak(const SoakOptions& opt) {
     l.ro.execute_actions = opt.execute_actions;
     const int max_calls = l.env->step_limit() / std::max(1, opt.execute_actions) + 2;
     l.agent = std::make_unique<PolicyAgent>(*policy, scheduler.get(), lopt, max_calls);
-    l.soak = std::make_unique<SoakAgent>(*l.agent);
+    l.soak = std::make_unique<SoakAgent>(*l.agent, on_vulkan);
     lanes.push_back(std::move(l));
   }
 

@@ -7,11 +7,14 @@
 #include <string>
 #include <vector>
 
+#include "tools/evla/backend_args.h"
+
 namespace evla::tool {
 
 struct SoakOptions {
   std::string model, scheduler = "auto";  // auto: learned:MODEL/scheduler.safetensors if present, else threshold
-  std::string backend = "cpu", tasks = "all", variant = "visual_matching";
+  BackendArgs backend;
+  std::string tasks = "all", variant = "visual_matching";
   int64_t steps = 20000;   // policy calls; whole episodes run until at least this many
   int64_t warmup = 500;    // calls before memory and allocations are judged (at least one episode per task)
   int threads = 1, execute_actions = 8, max_reuse = 0;
@@ -29,6 +32,10 @@ struct SoakReport {
   bool alloc_counting = false;      // false under sanitizers (their allocator replaces malloc)
   int64_t allocs_after_warmup = 0;  // heap allocations inside the agent's calls after the warm-up
   int64_t allocs_warmup = 0;
+  // Whose allocations: the whole process (CPU backend), or the stepping thread outside driver
+  // calls (Vulkan: a software driver allocates inside vkQueueSubmit; tools/evla/alloc_counter.h).
+  std::string alloc_scope = "process";
+  std::string backend_name;  // Policy::backend_name()
   int64_t forced_full = 0;          // steps forced to full compute (non-finite signals)
   std::vector<int64_t> backbone_hist, head_hist;
   uint64_t first_episode_checksum = 0;  // FNV-1a over every chunk of the first episode
