@@ -40,6 +40,7 @@ class VulkanGraph : public SegmentDevice {
   std::string name() const override;
   bool runs(const SegmentId& s) const override;
   void run(const SegmentId& s, int tokens, bool with_kv) override;
+  DeviceCka* cka() override;  // the probe on the device when the LLM runs here
 
   struct Memory { uint64_t weights = 0, activations = 0, io = 0; };  // bytes per pool
   Memory memory() const;

@@ -7,6 +7,14 @@
 #include "runtime/error.h"
 
 namespace evla::sched {
+
+namespace {
+// The device's CKA probe when the layer-0 output is computed there (CKA where the model runs).
+DeviceCka* device_cka(VlaModel& model) {
+  SegmentDevice* d = model.device();
+  return d && d->runs(SegmentId{SegmentKind::LlmLayer, 0}) ? d->cka() : nullptr;
+}
+}  // namespace
 namespace {
 
 bool all_finite(const Tensor& t) {
@@ -28,7 +36,7 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
     : model_(model),
       policy_(policy),
       opt_(opt),
-      probe_(model.pool(), model.config().max_tokens(), model.config().llm.width),
+      probe_(model.pool(), model.config().max_tokens(), model.config().llm.width, device_cka(model)),
       motion_(opt.motion) {
   const ModelConfig& c = model.config();
   L_ = c.llm.layers;

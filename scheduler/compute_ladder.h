@@ -64,6 +64,7 @@ class ComputeLadder : public ExecutionHooks {
 
   SchedulingPolicy& policy() { return policy_; }
   const LadderOptions& options() const { return opt_; }
+  bool probe_on_device() const { return probe_.on_device(); }
   size_t cache_bytes() const { return arena_.capacity() + probe_cache_bytes_; }
 
  private:

@@ -4,6 +4,7 @@
 #include <cstdint>
 #include <span>
 
+#include "runtime/segment_device.h"
 #include "runtime/arena.h"
 #include "runtime/tensor.h"
 #include "runtime/thread_pool.h"
@@ -53,7 +54,10 @@ class MotionSignals {
 // Gram and norm cached (kernels: centred_gram). Buffers sized for max_tokens at construction.
 class CkaProbe {
  public:
-  CkaProbe(ThreadPool& pool, int max_tokens, int width);
+  // With `device`, the Grams and the product are computed where the model runs (the layer-0
+  // output must then be on that device: SegmentDevice::runs(llm_layer(0))).
+  CkaProbe(ThreadPool& pool, int max_tokens, int width, DeviceCka* device = nullptr);
+  bool on_device() const { return device_ != nullptr; }
   // Gram of H_t (kept as the candidate anchor) and rho against the current anchor (1 if none).
   double measure(const Tensor& h);
   // Makes the last measured H_t the anchor (after a full step).
@@ -66,6 +70,7 @@ class CkaProbe {
 
  private:
   ThreadPool& pool_;
+  DeviceCka* device_ = nullptr;
   int width_;
   Arena arena_;
   float *gram_now_, *gram_anchor_, *scratch_;

@@ -68,7 +68,7 @@ EVLA_VK_TEST("vulkan: segment groups kept on the CPU give the all-device chunk (
     const std::vector<float> host = golden_chunk(model, cpu);
     CHECK(test::rel_error(device.data(), host.data(), host.size()) < 1e-5);
     for (const char* groups : {"vision", "llm", "head", "vision,head", "vision,llm,head"}) {
-      INFO(model << " with " << groups << " on the CPU");
+      INFO(std::string(model) << " with " << groups << " on the CPU");
       auto p = Policy::load(test::data_path(model), on_vulkan(groups));
       CHECK(p->backend_log().find("run on the CPU") != std::string::npos);
       const std::vector<float> mixed = golden_chunk(model, on_vulkan(groups));
@@ -97,7 +97,7 @@ EVLA_VK_TEST("vulkan: F16 weights (F32 arithmetic) stay within F16 rounding of t
 EVLA_VK_TEST("vulkan: the scheduler's ladder runs unchanged: same skips, same chunks as the CPU") {
   Scope s;
   for (const char* model : {"golden_flow", "golden_ddim"}) {
-    INFO(model);
+    INFO(std::string(model));
     tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
     PolicyOptions cpu;
     cpu.threads = 2;
@@ -110,8 +110,12 @@ EVLA_VK_TEST("vulkan: the scheduler's ladder runs unchanged: same skips, same ch
       runs.push_back(std::make_unique<sched::ScheduledPolicy>(*pols[b], scripts[b]));
       runs[b]->reset(3, 100);
     }
+    CHECK_FALSE(runs[0]->ladder().probe_on_device());
+    CHECK(runs[1]->ladder().probe_on_device());  // CKA where the model runs
+    double rho_min = 1;
     for (size_t i = 0; i < scripts[0].script.size(); ++i) {
       obs.state[0] += 0.02f;  // a moving robot, so reuse is not exact
+      for (size_t p = 0; p < obs.pixels[0].size(); p += 7) obs.pixels[0][p] += uint8_t(3 + i);  // a changing scene
       ActionChunk c[2] = {pols[0]->make_chunk(), pols[1]->make_chunk()};
       std::string pattern[2];
       for (int b = 0; b < 2; ++b) {
@@ -121,7 +125,12 @@ EVLA_VK_TEST("vulkan: the scheduler's ladder runs unchanged: same skips, same ch
       INFO("step " << i << ": cpu " << pattern[0] << ", vulkan " << pattern[1]);
       CHECK(pattern[0] == pattern[1]);
       CHECK(test::rel_error(c[1].data.data(), c[0].data.data(), c[0].data.size()) < 1e-5);
+      const float rho_cpu = runs[0]->record().xi.rho, rho_vk = runs[1]->record().xi.rho;
+      CHECK(std::fabs(rho_cpu - rho_vk) < 1e-5);
+      rho_min = std::min(rho_min, double(rho_cpu));
     }
+    MESSAGE(std::string(model) << ": lowest rho " << rho_min);
+    CHECK(rho_min < 0.999);  // the probe saw a different scene (the check above is not 1 == 1)
   }
 }
 
