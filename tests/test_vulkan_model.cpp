@@ -187,3 +187,28 @@ EVLA_VK_TEST("vulkan: backend rules: auto keeps a CPU-type device off, vulkan na
   CHECK(v->backend_name() == "vulkan (" + context().device().name + ")");
   CHECK(v->backend_log().empty());
 }
+
+EVLA_VK_TEST("vulkan: out of device memory or a failing pipeline at load: auto takes the CPU, vulkan says why") {
+  Scope s;
+  PolicyOptions cpu;
+  cpu.threads = 2;
+  const std::vector<float> host = golden_chunk("golden_flow", cpu);
+  for (const char* fault : {"pool", "pipeline"}) {
+    INFO("EVLA_VULKAN_FAULT=" << std::string(fault));
+    ::setenv("EVLA_VULKAN_FAULT", fault, 1);
+    PolicyOptions o;
+    o.threads = 2;
+    o.backend = "auto";
+    o.vulkan_device = 0;  // an explicit device: auto would take it, even lavapipe
+    auto p = Policy::load(test::data_path("golden_flow"), o);
+    CHECK(p->backend_name() == "cpu");
+    CHECK(p->backend_log().find("backend auto: using the CPU") != std::string::npos);
+    CHECK(p->backend_log().find("injected") != std::string::npos);
+    const std::vector<float> got = golden_chunk("golden_flow", o);
+    CHECK(got == host);  // really the CPU path, model reloaded intact
+    o.backend = "vulkan";
+    const char* want = std::string(fault) == "pool" ? "vkAllocateMemory failed" : "vkCreateComputePipelines failed";
+    CHECK_THROWS_WITH_AS(Policy::load(test::data_path("golden_flow"), o), doctest::Contains(want), vk::VulkanError);
+    ::unsetenv("EVLA_VULKAN_FAULT");
+  }
+}

@@ -325,6 +325,8 @@ Pool::Pool(Context& ctx, uint64_t bytes, MemoryKind kind, std::string name)
     : ctx_(ctx), name_(std::move(name)), kind_(kind), size_((bytes + 255) & ~uint64_t{255}) {
   const DeviceInfo& d = ctx.device();
   if (size_ == 0) size_ = 256;
+  if (ctx.injected_fault() == "pool" && ctx.pool_count_++ >= 2)  // the context's own two pools pass
+    throw VulkanError(ErrorKind::OutOfMemory, "pool '" + name_ + "': vkAllocateMemory failed (injected by EVLA_VULKAN_FAULT=pool)");
   if (size_ > d.max_storage_buffer_range)
     throw VulkanError(ErrorKind::OutOfMemory,
                       "pool '" + name_ + "' of " + std::to_string(size_ >> 20) +
@@ -417,6 +419,10 @@ bool Context::subgroups() const {
 }
 
 void Context::create_instance(const ContextOptions& opts) {
+  fault_ = opts.fault;
+  if (fault_.empty() && std::getenv("EVLA_VULKAN_FAULT")) fault_ = std::getenv("EVLA_VULKAN_FAULT");
+  if (!fault_.empty() && fault_ != "pool" && fault_ != "pipeline")
+    throw VulkanError(ErrorKind::Runtime, "EVLA_VULKAN_FAULT must be pool or pipeline, not '" + fault_ + "'");
   subgroups_allowed_ = opts.use_subgroups && std::getenv("EVLA_VULKAN_NO_SUBGROUPS") == nullptr;
   std::string why;
   const char* env_val = std::getenv("EVLA_VULKAN_VALIDATION");
@@ -746,6 +752,9 @@ const Pipeline& Context::pipeline(const char* shader, const uint32_t* spec, uint
   for (uint32_t i = 0; i < nspec; ++i) key += ":" + std::to_string(spec[i]);
   auto it = pipelines_.find(key);
   if (it != pipelines_.end()) return it->second;
+  if (fault_ == "pipeline")
+    throw VulkanError(ErrorKind::Pipeline, std::string("shader '") + shader +
+                                               "': vkCreateComputePipelines failed (injected by EVLA_VULKAN_FAULT=pipeline)");
   VkShaderModule sm = shader_module(shader);
   std::vector<VkSpecializationMapEntry> entries(nspec);
   for (uint32_t i = 0; i < nspec; ++i) entries[i] = {i, i * 4, 4};

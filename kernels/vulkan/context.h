@@ -179,6 +179,9 @@ struct ContextOptions {
   uint64_t staging_bytes = 8ull << 20;       // host-visible staging / readback
   uint32_t min_shared_memory = 16384;        // required maxComputeSharedMemorySize
   bool require_16bit_storage = false;
+  // Fault injection for the error-path tests: "pool" makes every pool made after the context
+  // fail as out of memory, "pipeline" every pipeline creation. Default: EVLA_VULKAN_FAULT.
+  std::string fault;
   bool use_subgroups = true;  // subgroup reductions where the device has them
                               // (EVLA_VULKAN_NO_SUBGROUPS=1 turns them off)
 };
@@ -200,6 +203,7 @@ class Context {
   Context& operator=(const Context&) = delete;
 
   const DeviceInfo& device() const { return info_; }
+  const std::string& injected_fault() const { return fault_; }
   // True when kernels should use the subgroup variants of their reductions: the option is on and
   // the device supports basic + arithmetic subgroup operations in compute shaders.
   bool subgroups() const;
@@ -268,6 +272,9 @@ class Context {
   VkFence fence_ = VK_NULL_HANDLE;
   bool fence_pending_ = false;
   bool use_subgroups_ = true;
+  std::string fault_;  // ContextOptions::fault
+  int pool_count_ = 0;  // pools made so far (fault injection)
+  friend class Pool;
   bool subgroups_allowed_ = true;  // ContextOptions::use_subgroups and not EVLA_VULKAN_NO_SUBGROUPS
   VkPipelineCache pipeline_cache_ = VK_NULL_HANDLE;
   DeviceInfo info_;
