@@ -619,7 +619,7 @@ VulkanGraph::VulkanGraph(vk::Context& ctx, VlaModel& model, const VulkanGraphOpt
   m.alloc_io(im);
   m.wpool = ctx.create_pool(wm.total(), vk::MemoryKind::DeviceLocal, "weights");
   m.apool = ctx.create_pool(am.total(), vk::MemoryKind::DeviceLocal, "activations");
-  m.iopool = ctx.create_pool(im.total(), vk::MemoryKind::HostVisible, "segment io");
+  m.iopool = ctx.create_pool(im.total(), vk::MemoryKind::Shared, "segment io");
   Planner wr(m.wpool.get()), ar(m.apool.get()), ir(m.iopool.get());
   m.upload_weights(wr);
   m.alloc_activations(ar);

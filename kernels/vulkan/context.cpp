@@ -200,6 +200,10 @@ uint32_t find_memory_type(VkPhysicalDevice pd, uint32_t type_bits, MemoryKind ki
   if (kind == MemoryKind::DeviceLocal) {
     t = pick(VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT);
     if (t < 0) t = pick(0);
+  } else if (kind == MemoryKind::Shared) {
+    t = pick(VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT | VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT |
+             VK_MEMORY_PROPERTY_HOST_COHERENT_BIT);
+    if (t < 0) t = pick(VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT);
   } else {
     t = pick(VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT |
              VK_MEMORY_PROPERTY_HOST_CACHED_BIT);
@@ -371,7 +375,7 @@ Pool::Pool(Context& ctx, uint64_t bytes, MemoryKind kind, std::string name)
                                                   " MiB: " + vk_result_name(r));
   }
   check(vkBindBufferMemory(dev, buffer_, memory_, 0), "vkBindBufferMemory");
-  if (kind == MemoryKind::HostVisible)
+  if (kind != MemoryKind::DeviceLocal)
     check(vkMapMemory(dev, memory_, 0, VK_WHOLE_SIZE, 0, &mapped_), "vkMapMemory");
 }
 

@@ -75,7 +75,10 @@ bool vulkan_available(std::string* why = nullptr);
 class Context;
 class Pool;
 
-enum class MemoryKind { DeviceLocal, HostVisible };
+// DeviceLocal: kernels only. HostVisible: mapped, host-cached where possible (staging, readback).
+// Shared: mapped and read/written by both: device-local host-visible memory where the device has
+// it (all memory on the UMA boards, the BAR window on a discrete GPU), else host-visible.
+enum class MemoryKind { DeviceLocal, HostVisible, Shared };
 
 // A byte range of a pool's VkBuffer. Offsets are multiples of 4 (kernels index F32 elements).
 struct Buffer {
