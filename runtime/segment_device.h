@@ -23,6 +23,23 @@ class DeviceCka {
   virtual void promote() = 0;
 };
 
+// The compute ladder's caches on the device (scheduler/compute_ladder.h): h1 (llm_layer(0)'s
+// output) now and at the last full step, u (the last layer's input at the last full step) and the
+// head deltas, with the ops the ladder applies to them. Each op is a recorded command buffer.
+class DeviceLadder {
+ public:
+  virtual ~DeviceLadder() = default;
+  // h1_now <- llm_layer(0)'s output rows; also h1_tau <- them when `anchor` (a full step).
+  virtual void save_h1(int tokens, bool anchor) = 0;
+  // u <- the last layer's input (a full step).
+  virtual void save_u(int tokens) = 0;
+  // The last layer's input <- h1_now + (u - h1_tau) (residual) or u (plain): backbone level 1.
+  virtual void level1_input(int tokens, bool residual) = 0;
+  // delta^m <- x^{m+1} - x^m (after a computed step); x^{m+1} <- x^m + delta^m (a reused step).
+  virtual void save_delta(int m) = 0;
+  virtual void apply_delta(int m) = 0;
+};
+
 class SegmentDevice {
  public:
   virtual ~SegmentDevice() = default;
@@ -35,6 +52,8 @@ class SegmentDevice {
   virtual void run(const SegmentId& s, int tokens, bool with_kv) = 0;
   // The device's CKA probe, or null (then the probe runs on the host).
   virtual DeviceCka* cka() { return nullptr; }
+  // The ladder's caches on the device, or null (host arrays). Needs the LLM and the head here.
+  virtual DeviceLadder* ladder() { return nullptr; }
 };
 
 }  // namespace evla

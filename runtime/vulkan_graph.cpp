@@ -67,7 +67,7 @@ const char* group_name(int g) { return g == kVision ? "vision" : g == kLlm ? "ll
 
 }  // namespace
 
-struct VulkanGraph::Impl : DeviceCka {
+struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   vk::Context& ctx;
   VlaModel& model;
   const ModelConfig& c;
@@ -105,6 +105,11 @@ struct VulkanGraph::Impl : DeviceCka {
   Buffer gram_now, gram_anchor, norm_now, norm_anchor, cka_scratch, cka_out;
   std::vector<std::unique_ptr<vk::Cmd>> cka_measure;  // [n_text]
   std::unique_ptr<vk::Cmd> cka_promote;
+  // The ladder's caches and their ops: [n_text] for the backbone ones, [m] for the head ones.
+  Mat h1_now, h1_tau, u_cache, l1_tmp;
+  std::vector<Mat> delta;
+  std::vector<std::unique_ptr<vk::Cmd>> save_h1_now, save_h1_both, save_u_cmd, level1_res, level1_plain;
+  std::vector<std::unique_ptr<vk::Cmd>> save_delta_cmd, apply_delta_cmd;
 
   // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0;
   // flow head_prepare without K/V at [index][max_text + n_text].
@@ -264,6 +269,12 @@ struct VulkanGraph::Impl : DeviceCka {
     norm_now = p.alloc(16);
     norm_anchor = p.alloc(16);
     cka_scratch = p.alloc(vk::cka_scratch_floats(uint32_t(Tm), uint32_t(Dl)) * 4);
+    h1_now = p.mat(Tm, Dl);
+    h1_tau = p.mat(Tm, Dl);
+    u_cache = p.mat(Tm, Dl);
+    l1_tmp = p.mat(Tm, Dl);
+    delta.clear();
+    for (int m = 0; m < c.head.steps; ++m) delta.push_back(p.mat(K, A));
   }
 
   void alloc_io(Planner& p) {
@@ -546,6 +557,63 @@ struct VulkanGraph::Impl : DeviceCka {
     ++n_cmds;
   }
 
+  template <class F>
+  std::unique_ptr<vk::Cmd> record_op(F&& body) {
+    auto cmd = ctx.new_cmd();
+    cmd->begin();
+    body(*cmd);
+    cmd->end();
+    ++n_cmds;
+    return cmd;
+  }
+
+  // The ladder's ops (only when both the LLM and the head run here).
+  void record_ladder() {
+    if (!on_device[kLlm] || !on_device[kHead]) return;
+    const int max_text = c.llm.max_text_tokens, vis = c.vision_tokens(), L = c.llm.layers;
+    const Mat& h1 = L == 1 ? z : hid[1];  // llm_layer(0)'s output
+    const Mat& last_in = hid[(L - 1) % 2];  // the last layer's input
+    for (auto* v : {&save_h1_now, &save_h1_both, &save_u_cmd, &level1_res, &level1_plain}) {
+      v->clear();
+      v->resize(max_text + 1);
+    }
+    for (int n = 1; n <= max_text; ++n) {
+      const uint32_t T = uint32_t(vis + n);
+      const uint64_t bytes = uint64_t(T) * c.llm.width * 4;
+      save_h1_now[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(h1.buf, h1_now.buf, bytes); });
+      save_h1_both[n] = record_op([&](vk::Cmd& cmd) {
+        cmd.copy(h1.buf, h1_now.buf, bytes);
+        cmd.copy(h1.buf, h1_tau.buf, bytes);
+      });
+      save_u_cmd[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(last_in.buf, u_cache.buf, bytes); });
+      level1_plain[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(u_cache.buf, last_in.buf, bytes); });
+      level1_res[n] = record_op([&](vk::Cmd& cmd) {  // h1 + (u - h1_tau), the CPU's order
+        vk::axpy(cmd, u_cache.row_slice(0, T), h1_tau.row_slice(0, T), -1.f, l1_tmp.row_slice(0, T));
+        vk::add(cmd, h1_now.row_slice(0, T), l1_tmp.row_slice(0, T), last_in.row_slice(0, T));
+      });
+    }
+    save_delta_cmd.clear();
+    apply_delta_cmd.clear();
+    for (int m = 0; m < c.head.steps; ++m) {
+      save_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::axpy(cmd, xs[m + 1], xs[m], -1.f, delta[m]); }));
+      apply_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, xs[m], delta[m], xs[m + 1]); }));
+    }
+  }
+
+  const vk::Cmd& by_tokens(const std::vector<std::unique_ptr<vk::Cmd>>& v, int tokens) const {
+    const int n_text = tokens - c.vision_tokens();
+    if (n_text < 1 || n_text >= int(v.size()) || !v[n_text])
+      throw Error("vulkan: no ladder command buffer for " + std::to_string(tokens) + " tokens");
+    return *v[n_text];
+  }
+  void save_h1(int tokens, bool anchor) override { ctx.run(by_tokens(anchor ? save_h1_both : save_h1_now, tokens)); }
+  void save_u(int tokens) override { ctx.run(by_tokens(save_u_cmd, tokens)); }
+  void level1_input(int tokens, bool residual) override {
+    ctx.run(by_tokens(residual ? level1_res : level1_plain, tokens));
+  }
+  void save_delta(int m) override { ctx.run(*save_delta_cmd.at(m)); }
+  void apply_delta(int m) override { ctx.run(*apply_delta_cmd.at(m)); }
+
   double measure(int tokens) override {
     const int n_text = tokens - c.vision_tokens();
     if (n_text < 1 || n_text > c.llm.max_text_tokens || !cka_measure[n_text])
@@ -627,6 +695,7 @@ VulkanGraph::VulkanGraph(vk::Context& ctx, VlaModel& model, const VulkanGraphOpt
   m.share_io();
   m.record_all();
   m.record_cka();
+  m.record_ladder();
 }
 
 VulkanGraph::~VulkanGraph() {
@@ -635,6 +704,9 @@ VulkanGraph::~VulkanGraph() {
   impl_->cmds.clear();
   impl_->cka_measure.clear();
   impl_->cka_promote.reset();
+  for (auto* v : {&impl_->save_h1_now, &impl_->save_h1_both, &impl_->save_u_cmd, &impl_->level1_res,
+                  &impl_->level1_plain, &impl_->save_delta_cmd, &impl_->apply_delta_cmd})
+    v->clear();
   // The pools' destructors free the cached descriptor sets that name their buffers.
 }
 
@@ -643,6 +715,7 @@ std::string VulkanGraph::name() const { return "vulkan (" + impl_->ctx.device().
 bool VulkanGraph::runs(const SegmentId& s) const { return impl_->on_device[group_of(s.kind)]; }
 
 DeviceCka* VulkanGraph::cka() { return impl_->cka_promote ? impl_.get() : nullptr; }
+DeviceLadder* VulkanGraph::ladder() { return impl_->save_delta_cmd.empty() ? nullptr : impl_.get(); }
 
 void VulkanGraph::run(const SegmentId& s, int tokens, bool with_kv) {
   Impl& m = *impl_;

@@ -41,6 +41,7 @@ class VulkanGraph : public SegmentDevice {
   bool runs(const SegmentId& s) const override;
   void run(const SegmentId& s, int tokens, bool with_kv) override;
   DeviceCka* cka() override;  // the probe on the device when the LLM runs here
+  DeviceLadder* ladder() override;  // the ladder's caches here when the LLM and the head are
 
   struct Memory { uint64_t weights = 0, activations = 0, io = 0; };  // bytes per pool
   Memory memory() const;

@@ -14,6 +14,10 @@ DeviceCka* device_cka(VlaModel& model) {
   SegmentDevice* d = model.device();
   return d && d->runs(SegmentId{SegmentKind::LlmLayer, 0}) ? d->cka() : nullptr;
 }
+DeviceLadder* device_ladder(VlaModel& model) {
+  SegmentDevice* d = model.device();
+  return d ? d->ladder() : nullptr;
+}
 }  // namespace
 namespace {
 
@@ -37,7 +41,8 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
       policy_(policy),
       opt_(opt),
       probe_(model.pool(), model.config().max_tokens(), model.config().llm.width, device_cka(model)),
-      motion_(opt.motion) {
+      motion_(opt.motion),
+      dev_(device_ladder(model)) {
   const ModelConfig& c = model.config();
   L_ = c.llm.layers;
   M_ = c.head.steps;
@@ -135,6 +140,12 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
       if (seg.index == 0) return false;
       if (seg.index < L_ - 1) return lb == 1;
       // The last layer.
+      const int T_in = static_cast<int>(io.input.rows());
+      if (dev_) {
+        if (lb == 1) dev_->level1_input(T_in, opt_.level1 != Level1Form::PlainReuse);
+        else dev_->save_u(T_in);
+        return false;
+      }
       if (lb == 1) {
         const int64_t T = io.input.rows();
         if (opt_.level1 == Level1Form::PlainReuse) {
@@ -158,7 +169,8 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
       return false;
     case SegmentKind::HeadStep: {
       if (!head_step_reused(rec_.decision.head, seg.index, M_)) return false;
-      cpu::add(io.input.data, delta_[seg.index].data, io.output.data, io.output.numel());
+      if (dev_) dev_->apply_delta(seg.index);
+      else cpu::add(io.input.data, delta_[seg.index].data, io.output.data, io.output.numel());
       return true;
     }
   }
@@ -176,8 +188,10 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
   switch (seg.kind) {
     case SegmentKind::LlmLayer:
       if (seg.index == 0) {
-        Tensor h1 = h1_now_.row_slice(0, io.output.rows());
-        copy_rows(io.output, h1);
+        if (!dev_) {
+          Tensor h1 = h1_now_.row_slice(0, io.output.rows());
+          copy_rows(io.output, h1);
+        }
         const bool finite = all_finite(io.output);
         const double rho = finite ? probe_.measure(io.output) : NAN;
         rec_.scheduler_flops += probe_.flops(static_cast<int>(io.output.rows()));
@@ -186,20 +200,26 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
           xi_.rho = last_rho_;
           decide();
         }
-        if (rec_.decision.backbone == 0) {
+        if (dev_) {
+          dev_->save_h1(static_cast<int>(io.output.rows()), rec_.decision.backbone == 0);
+        } else if (rec_.decision.backbone == 0) {
           Tensor tau = h1_tau_.row_slice(0, io.output.rows());
           copy_rows(io.output, tau);
-          if (finite) probe_.promote_last_to_anchor();
         }
+        if (rec_.decision.backbone == 0 && finite) probe_.promote_last_to_anchor();
       } else if (seg.index == L_ - 1 && rec_.decision.backbone == 0) {
         have_full_ = all_finite(io.output);
         full_tokens_ = static_cast<int>(io.output.rows());
       }
       break;
     case SegmentKind::HeadStep: {
-      float* d = delta_[seg.index].data;
-      const int64_t n = io.output.numel();
-      for (int64_t i = 0; i < n; ++i) d[i] = io.output.data[i] - io.input.data[i];
+      if (dev_) {
+        dev_->save_delta(seg.index);
+      } else {
+        float* d = delta_[seg.index].data;
+        const int64_t n = io.output.numel();
+        for (int64_t i = 0; i < n; ++i) d[i] = io.output.data[i] - io.input.data[i];
+      }
       if (seg.index == M_ - 1 && rec_.decision.head == 0) have_deltas_ = all_finite(io.output);
       break;
     }

@@ -65,6 +65,8 @@ class ComputeLadder : public ExecutionHooks {
   SchedulingPolicy& policy() { return policy_; }
   const LadderOptions& options() const { return opt_; }
   bool probe_on_device() const { return probe_.on_device(); }
+  // The caches h1, u and the deltas live on the model's device (SegmentDevice::ladder()).
+  bool caches_on_device() const { return dev_ != nullptr; }
   size_t cache_bytes() const { return arena_.capacity() + probe_cache_bytes_; }
 
  private:
@@ -77,6 +79,7 @@ class ComputeLadder : public ExecutionHooks {
   LadderOptions opt_;
   CkaProbe probe_;
   MotionSignals motion_;
+  DeviceLadder* dev_ = nullptr;  // the caches on the device, or null: the host arrays below
   Arena arena_;
   Tensor h1_tau_, h1_now_, u_;
   std::vector<Tensor> delta_;

@@ -94,10 +94,13 @@ EVLA_VK_TEST("vulkan: F16 weights (F32 arithmetic) stay within F16 rounding of t
   CHECK(flow > 1e-5);  // the weights really were F16 (an F32 run is below 1e-5)
 }
 
-EVLA_VK_TEST("vulkan: the scheduler's ladder runs unchanged: same skips, same chunks as the CPU") {
+EVLA_VK_TEST("vulkan: the scheduler's ladder on device caches: same skips, same chunks, same rho as the CPU") {
   Scope s;
-  for (const char* model : {"golden_flow", "golden_ddim"}) {
-    INFO(std::string(model));
+  for (const char* model : {"golden_flow", "golden_ddim"})
+  for (sched::Level1Form form : {sched::Level1Form::ResidualDelta, sched::Level1Form::PlainReuse}) {
+    INFO(std::string(model) << (form == sched::Level1Form::PlainReuse ? ", level 1 plain" : ", level 1 residual"));
+    sched::LadderOptions lopt;
+    lopt.level1 = form;
     tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
     PolicyOptions cpu;
     cpu.threads = 2;
@@ -107,11 +110,13 @@ EVLA_VK_TEST("vulkan: the scheduler's ladder runs unchanged: same skips, same ch
     std::vector<std::unique_ptr<sched::ScheduledPolicy>> runs;
     for (int b = 0; b < 2; ++b) {
       scripts[b].script = {{0, 0}, {1, 0}, {0, 1}, {0, 2}, {3, 0}, {3, 1}, {0, 0}, {4, 2}};
-      runs.push_back(std::make_unique<sched::ScheduledPolicy>(*pols[b], scripts[b]));
+      runs.push_back(std::make_unique<sched::ScheduledPolicy>(*pols[b], scripts[b], lopt));
       runs[b]->reset(3, 100);
     }
     CHECK_FALSE(runs[0]->ladder().probe_on_device());
     CHECK(runs[1]->ladder().probe_on_device());  // CKA where the model runs
+    CHECK_FALSE(runs[0]->ladder().caches_on_device());
+    CHECK(runs[1]->ladder().caches_on_device());  // h1, u, deltas in device memory
     double rho_min = 1;
     for (size_t i = 0; i < scripts[0].script.size(); ++i) {
       obs.state[0] += 0.02f;  // a moving robot, so reuse is not exact
