@@ -11,9 +11,19 @@ namespace {
 struct InfoArgs {
   ModelSource source;
   std::string positional;
+  bool devices = false;
 } args;
 
+}  // namespace
+int print_vulkan_devices(FILE* out, int device = -1);  // tools/evla/cmd_devices.cpp
+namespace {
+
 int run_info() {
+  if (args.devices) {
+    print_vulkan_devices(stdout);
+    if (args.positional.empty() && args.source.model_dir.empty() && args.source.config_path.empty()) return 0;
+    std::printf("\n");
+  }
   if (!args.positional.empty()) args.source.model_dir = args.positional;
   const std::string dir = args.source.resolve();
   PolicyOptions opt;
@@ -60,6 +70,8 @@ Registrar reg{"info",
                 auto* c = app.add_subcommand("info", "print a model's architecture, parameters and FLOPs per module");
                 c->add_option("dir", args.positional, "model directory");
                 args.source.add_options(c);
+                c->add_flag("--devices", args.devices,
+                            "also list the Vulkan devices and their features (as evla devices); alone: only that");
                 return c;
               },
               run_info};
