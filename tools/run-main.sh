@@ -4,7 +4,8 @@
 # latency and Hz side by side. Options: EPISODES (per task, default 3), SCHEDULER (default: the
 # committed learned scheduler if present, else the threshold teacher with the model's tuned
 # thresholds, threshold.txt), MODEL (default
-# models/tiny-gr00t), LATENCY (default flops: the robot-72ms device profile).
+# models/tiny-gr00t), LATENCY (default flops: the robot-72ms device profile), BACKEND (cpu, auto or
+# vulkan; default cpu: on a machine with only lavapipe, Vulkan runs ~50x slower than the CPU).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 [ -x "$here/build/evla" ] || bash "$here/tools/setup.sh"
@@ -13,6 +14,7 @@ evla="$here/build/evla"
 model="${MODEL:-$here/models/tiny-gr00t}"
 episodes="${EPISODES:-3}"
 latency="${LATENCY:-flops}"
+backend="${BACKEND:-cpu}"
 if [ ! -f "$model/model.safetensors" ]; then
   echo "run-main: no trained model at $model; running the bundled test model instead" >&2
   "$evla" info "$here/tests/data/golden_flow"
@@ -27,6 +29,6 @@ if [ -z "$sched" ]; then
 fi
 "$evla" info "$model"
 echo "== full compute"
-"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler full --latency "$latency"
+"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler full --latency "$latency" --backend "$backend"
 echo "== ElegantVLA scheduler: $sched"
-"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --latency "$latency" --deviation
+"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --latency "$latency" --backend "$backend" --deviation
