@@ -38,6 +38,9 @@ class DeviceLadder {
   // delta^m <- x^{m+1} - x^m (after a computed step); x^{m+1} <- x^m + delta^m (a reused step).
   virtual void save_delta(int m) = 0;
   virtual void apply_delta(int m) = 0;
+  // True when the output of llm_layer(0), llm_layer(L-1) (z) or head_step(M-1) (the chunk) has
+  // no NaN or Inf: counted on the device, one float read back.
+  virtual bool output_finite(const SegmentId& s, int tokens) = 0;
 };
 
 class SegmentDevice {

@@ -110,6 +110,9 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   std::vector<Mat> delta;
   std::vector<std::unique_ptr<vk::Cmd>> save_h1_now, save_h1_both, save_u_cmd, level1_res, level1_plain;
   std::vector<std::unique_ptr<vk::Cmd>> save_delta_cmd, apply_delta_cmd;
+  std::vector<std::unique_ptr<vk::Cmd>> finite_h1, finite_z;  // [n_text]
+  std::unique_ptr<vk::Cmd> finite_chunk;
+  Buffer finite_out;  // host-visible: the count
 
   // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0;
   // flow head_prepare without K/V at [index][max_text + n_text].
@@ -289,6 +292,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     images.clear();
     for (int cam = 0; cam < c.image.cameras; ++cam) images.push_back(p.alloc(image_bytes));
     cka_out = p.alloc(16);
+    finite_out = p.alloc(16);
   }
 
   Tensor host(const Mat& m, std::initializer_list<int64_t> shape) {
@@ -573,7 +577,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     const int max_text = c.llm.max_text_tokens, vis = c.vision_tokens(), L = c.llm.layers;
     const Mat& h1 = L == 1 ? z : hid[1];  // llm_layer(0)'s output
     const Mat& last_in = hid[(L - 1) % 2];  // the last layer's input
-    for (auto* v : {&save_h1_now, &save_h1_both, &save_u_cmd, &level1_res, &level1_plain}) {
+    for (auto* v : {&save_h1_now, &save_h1_both, &save_u_cmd, &level1_res, &level1_plain, &finite_h1, &finite_z}) {
       v->clear();
       v->resize(max_text + 1);
     }
@@ -587,6 +591,8 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
       });
       save_u_cmd[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(last_in.buf, u_cache.buf, bytes); });
       level1_plain[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(u_cache.buf, last_in.buf, bytes); });
+      finite_h1[n] = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, h1.row_slice(0, T), finite_out); });
+      finite_z[n] = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, z.row_slice(0, T), finite_out); });
       level1_res[n] = record_op([&](vk::Cmd& cmd) {  // h1 + (u - h1_tau), the CPU's order
         vk::axpy(cmd, u_cache.row_slice(0, T), h1_tau.row_slice(0, T), -1.f, l1_tmp.row_slice(0, T));
         vk::add(cmd, h1_now.row_slice(0, T), l1_tmp.row_slice(0, T), last_in.row_slice(0, T));
@@ -598,6 +604,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
       save_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::axpy(cmd, xs[m + 1], xs[m], -1.f, delta[m]); }));
       apply_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, xs[m], delta[m], xs[m + 1]); }));
     }
+    finite_chunk = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, xs[c.head.steps], finite_out); });
   }
 
   const vk::Cmd& by_tokens(const std::vector<std::unique_ptr<vk::Cmd>>& v, int tokens) const {
@@ -613,6 +620,13 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   }
   void save_delta(int m) override { ctx.run(*save_delta_cmd.at(m)); }
   void apply_delta(int m) override { ctx.run(*apply_delta_cmd.at(m)); }
+  bool output_finite(const SegmentId& s, int tokens) override {
+    if (s.kind == SegmentKind::LlmLayer && s.index == 0) ctx.run(by_tokens(finite_h1, tokens));
+    else if (s.kind == SegmentKind::LlmLayer && s.index == c.llm.layers - 1) ctx.run(by_tokens(finite_z, tokens));
+    else if (s.kind == SegmentKind::HeadStep && s.index == c.head.steps - 1) ctx.run(*finite_chunk);
+    else throw Error("vulkan: no finiteness check for this segment");
+    return static_cast<const float*>(ctx.host_ptr(finite_out))[0] == 0.f;
+  }
 
   double measure(int tokens) override {
     const int n_text = tokens - c.vision_tokens();
@@ -705,8 +719,10 @@ VulkanGraph::~VulkanGraph() {
   impl_->cka_measure.clear();
   impl_->cka_promote.reset();
   for (auto* v : {&impl_->save_h1_now, &impl_->save_h1_both, &impl_->save_u_cmd, &impl_->level1_res,
-                  &impl_->level1_plain, &impl_->save_delta_cmd, &impl_->apply_delta_cmd})
+                  &impl_->level1_plain, &impl_->save_delta_cmd, &impl_->apply_delta_cmd, &impl_->finite_h1,
+                  &impl_->finite_z})
     v->clear();
+  impl_->finite_chunk.reset();
   // The pools' destructors free the cached descriptor sets that name their buffers.
 }
 

@@ -77,6 +77,10 @@ void ComputeLadder::begin_step(std::span<const float> state) {
   xi_.rho = last_rho_;
 }
 
+bool ComputeLadder::output_finite(const SegmentId& seg, const SegmentIO& io) const {
+  return dev_ ? dev_->output_finite(seg, static_cast<int>(io.output.rows())) : all_finite(io.output);
+}
+
 bool ComputeLadder::backbone_ready() const { return have_full_ && full_tokens_ == model_.tokens(); }
 
 ActionMask ComputeLadder::current_mask() const {
@@ -192,7 +196,7 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
           Tensor h1 = h1_now_.row_slice(0, io.output.rows());
           copy_rows(io.output, h1);
         }
-        const bool finite = all_finite(io.output);
+        const bool finite = output_finite(seg, io);
         const double rho = finite ? probe_.measure(io.output) : NAN;
         rec_.scheduler_flops += probe_.flops(static_cast<int>(io.output.rows()));
         last_rho_ = static_cast<float>(rho);
@@ -208,7 +212,7 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
         }
         if (rec_.decision.backbone == 0 && finite) probe_.promote_last_to_anchor();
       } else if (seg.index == L_ - 1 && rec_.decision.backbone == 0) {
-        have_full_ = all_finite(io.output);
+        have_full_ = output_finite(seg, io);
         full_tokens_ = static_cast<int>(io.output.rows());
       }
       break;
@@ -220,7 +224,7 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
         const int64_t n = io.output.numel();
         for (int64_t i = 0; i < n; ++i) d[i] = io.output.data[i] - io.input.data[i];
       }
-      if (seg.index == M_ - 1 && rec_.decision.head == 0) have_deltas_ = all_finite(io.output);
+      if (seg.index == M_ - 1 && rec_.decision.head == 0) have_deltas_ = output_finite(seg, io);
       break;
     }
     default: break;

@@ -73,6 +73,8 @@ class ComputeLadder : public ExecutionHooks {
   ActionMask current_mask() const;
   void decide();
   bool backbone_ready() const;
+  // No NaN / Inf in a segment's output (on the device when the caches are there).
+  bool output_finite(const SegmentId& seg, const SegmentIO& io) const;
 
   VlaModel& model_;
   SchedulingPolicy& policy_;

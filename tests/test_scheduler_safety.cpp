@@ -11,40 +11,15 @@
 #include "runtime/safetensors.h"
 #include "scheduler/compute_ladder.h"
 #include "scheduler/policies.h"
+#include "tests/safety_helpers.h"
 #include "tests/test_helpers.h"
 #include "tools/evla/model_source.h"
 
 using namespace evla;
 using namespace evla::sched;
+using test::Level1Policy;
+using test::NanInjector;
 
-namespace {
-
-// Passes every call to the ladder, but shows it a NaN in the layer-0 hidden state on chosen
-// steps (and restores the value, so the model itself computes on clean numbers).
-struct NanInjector : ExecutionHooks {
-  ComputeLadder& ladder;
-  bool inject = false;
-  explicit NanInjector(ComputeLadder& l) : ladder(l) {}
-  bool before(const SegmentId& seg, SegmentIO& io) override { return ladder.before(seg, io); }
-  void after(const SegmentId& seg, SegmentIO& io, bool skipped) override {
-    if (inject && !skipped && seg.kind == SegmentKind::LlmLayer && seg.index == 0) {
-      const float keep = io.output.data[3];
-      io.output.data[3] = NAN;
-      ladder.after(seg, io, skipped);
-      io.output.data[3] = keep;
-      return;
-    }
-    ladder.after(seg, io, skipped);
-  }
-};
-
-// Always the residual level 1 with fresh head (runs layer 0 every step, so rho is measured).
-struct Level1Policy : SchedulingPolicy {
-  Decision decide(const Signals&, const ActionMask& m) override { return {clamp_backbone(1, m), clamp_head(0, m)}; }
-  std::string name() const override { return "level1"; }
-};
-
-}  // namespace
 
 TEST_CASE("safety: a NaN hidden state makes rho non-finite; the step runs at full compute and is counted") {
   auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});

@@ -298,3 +298,24 @@ EVLA_VK_TEST("vulkan: copy (and row broadcast), silu to another buffer, axpy and
   CHECK_THROWS_WITH_AS(copy(*cmd, a.col_slice(0, 5), a), doctest::Contains("widths differ"), evla::Error);
   CHECK_THROWS_WITH_AS(copy(*cmd, a, b), doctest::Contains("one row"), evla::Error);
 }
+
+EVLA_VK_TEST("vulkan: count_nonfinite finds every NaN and Inf of a strided view, nothing else") {
+  Scope s;
+  for (auto [R, C] : {std::pair<uint32_t, uint32_t>{1, 1}, {7, 3}, {81, 128}, {300, 65}}) {
+    INFO("shape " << R << " x " << C);
+    std::vector<float> a = random_vec(size_t(R) * C, 5 + R, -1e30f, 1e30f);  // huge but finite
+    Mat clean = upload_mat(s.ctx, a, R, C, C + 2);
+    Guarded out = guarded(s.ctx, 1, 1);
+    run(s.ctx, [&](Cmd& cmd) { count_nonfinite(cmd, clean, out.view.buf); });
+    CHECK(read_checked(s.ctx, out)[0] == 0.f);
+    size_t want = 0;
+    for (size_t i = 0; i < a.size(); i += 37, ++want)
+      a[i] = (want % 3 == 0) ? NAN : (want % 3 == 1 ? INFINITY : -INFINITY);
+    a.back() = NAN;
+    if (a.size() % 37 != 1) ++want;  // the last element was not already counted
+    Mat bad = upload_mat(s.ctx, a, R, C, C + 2);
+    Guarded out2 = guarded(s.ctx, 1, 1);
+    run(s.ctx, [&](Cmd& cmd) { count_nonfinite(cmd, bad, out2.view.buf); });
+    CHECK(read_checked(s.ctx, out2)[0] == float(want));
+  }
+}

@@ -281,6 +281,14 @@ void copy(Cmd& cmd, const Mat& src, const Mat& dst) {
   }
   eltwise(cmd, 8, a, nullptr, nullptr, dst);
 }
+void count_nonfinite(Cmd& cmd, const Mat& x, const Buffer& out) {
+  need_f32("count_nonfinite", {&x});
+  if (out.floats() < 1) bad("count_nonfinite: no room for the count");
+  struct { uint32_t rows, cols, x_off, x_stride, o_off; } pc{x.rows, x.cols, x.off(), x.stride, out.word_offset()};
+  const uint32_t l = local_1d(cmd.context().device());
+  cmd.dispatch("nonfinite", {l}, {x.buf, out}, &pc, sizeof pc, 1, 1, 1, {x.range()},
+               {Range{out.handle(), out.offset, out.offset + 4}});
+}
 void mean_rows(Cmd& cmd, const Mat& x, const Buffer& out) {
   need_f32("mean_rows", {&x});
   if (x.rows == 0) bad("mean_rows: no rows");

@@ -84,6 +84,8 @@ void silu_mul(Cmd& cmd, const Mat& a, const Mat& b, const Mat& y);
 void silu(Cmd& cmd, const Mat& a, const Mat& y);
 void axpy(Cmd& cmd, const Mat& a, const Mat& b, float s, const Mat& y);
 void copy(Cmd& cmd, const Mat& src, const Mat& dst);
+// out[0] = the number of NaN / Inf floats in x (as a float; one workgroup).
+void count_nonfinite(Cmd& cmd, const Mat& x, const Buffer& out);
 // out[0..cols) = mean over the rows of x (the ddim head's pooled z).
 void mean_rows(Cmd& cmd, const Mat& x, const Buffer& out);
 // 1-D forms over n floats (kernels.h signatures).
