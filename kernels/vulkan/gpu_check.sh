@@ -34,6 +34,16 @@ log "parity rc=$rc"
 log "kernel benchmark (Vulkan)"
 "$BUILD/evla" devices --bench --reps 50 | tee "$OUT/bench_vulkan.txt"
 
+log "whole model: evla step on Vulkan and on the CPU (tiny-gr00t, tiny-cogact)"
+for m in models/tiny-gr00t models/tiny-cogact; do
+  for b in vulkan cpu; do
+    "$BUILD/evla" step --model "$m" --steps 200 --warmup 20 --backend "$b" --threads 1 2>&1 | grep -E "evla step|step:" | tee -a "$OUT/step.txt"
+  done
+done
+log "closed loop on Vulkan: evla eval, learned scheduler, 5 episodes per task"
+"$BUILD/evla" eval --model models/tiny-gr00t --tasks all --episodes 5 --latency flops --backend vulkan \
+  --scheduler learned:models/tiny-gr00t/scheduler.safetensors 2>&1 | tail -9 | tee "$OUT/eval_vulkan.txt"
+
 log "PyTorch CUDA on the same shapes (if available)"
 python3 - <<'PY' 2>&1 | tee "$OUT/bench_torch.txt"
 try:
