@@ -27,7 +27,8 @@ struct PolicyOptions {
   bool vulkan_f16 = false;         // linear weights as F16 on the device (16-bit storage)
   std::string vulkan_cpu_segments;  // groups kept on the CPU: vision,llm,head (debugging)
   // A Vulkan context to use instead of creating one (borrowed; must outlive the policy). Tests
-  // share one context under the validation layer this way.
+  // share one context under the validation layer this way. A context has one queue and one
+  // fence: policies that share it must step from one thread (one policy per thread otherwise).
   vk::Context* vulkan_context = nullptr;
 };
 
