@@ -95,49 +95,60 @@ EVLA_VK_TEST("vulkan: F16 weights (F32 arithmetic) stay within F16 rounding of t
   CHECK(flow > 1e-5);  // the weights really were F16 (an F32 run is below 1e-5)
 }
 
+namespace {
+
+// One model and level-1 form of the ladder parity test below. A function of its own: the test's
+// frame stays small (GCC 12 ASan with detect_stack_use_after_return crashed once, intermittently,
+// on a zmm store into the fake stack frame of the one big test function).
+__attribute__((noinline)) void check_ladder_parity(const char* model, sched::Level1Form form) {
+  const std::string what = std::string(model) + (form == sched::Level1Form::PlainReuse ? ", level 1 plain" : ", level 1 residual");
+  INFO(what);
+  sched::LadderOptions lopt;
+  lopt.level1 = form;
+  tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
+  PolicyOptions cpu;
+  cpu.threads = 2;
+  std::unique_ptr<Policy> pols[2] = {Policy::load(test::data_path(model), cpu),
+                                     Policy::load(test::data_path(model), on_vulkan())};
+  ScriptedPolicy scripts[2];
+  std::vector<std::unique_ptr<sched::ScheduledPolicy>> runs;
+  for (int b = 0; b < 2; ++b) {
+    scripts[b].script = {{0, 0}, {1, 0}, {0, 1}, {0, 2}, {3, 0}, {3, 1}, {0, 0}, {4, 2}};
+    runs.push_back(std::make_unique<sched::ScheduledPolicy>(*pols[b], scripts[b], lopt));
+    runs[b]->reset(3, 100);
+  }
+  CHECK_FALSE(runs[0]->ladder().probe_on_device());
+  CHECK(runs[1]->ladder().probe_on_device());  // CKA where the model runs
+  CHECK_FALSE(runs[0]->ladder().caches_on_device());
+  CHECK(runs[1]->ladder().caches_on_device());  // h1, u, deltas in device memory
+  double rho_min = 1;
+  for (size_t i = 0; i < scripts[0].script.size(); ++i) {
+    obs.state[0] += 0.02f;  // a moving robot, so reuse is not exact
+    for (size_t p = 0; p < obs.pixels[0].size(); p += 7) obs.pixels[0][p] += uint8_t(3 + i);  // a changing scene
+    ActionChunk c[2] = {pols[0]->make_chunk(), pols[1]->make_chunk()};
+    std::string pattern[2];
+    for (int b = 0; b < 2; ++b) {
+      runs[b]->step(obs.view(), c[b]);
+      for (const auto& st : pols[b]->model().last_stats()) pattern[b] += st.skipped ? 's' : 'R';
+    }
+    INFO("step " << i << ": cpu " << pattern[0] << ", vulkan " << pattern[1]);
+    CHECK(pattern[0] == pattern[1]);
+    CHECK(test::rel_error(c[1].data.data(), c[0].data.data(), c[0].data.size()) < 1e-5);
+    const float rho_cpu = runs[0]->record().xi.rho, rho_vk = runs[1]->record().xi.rho;
+    CHECK(std::fabs(rho_cpu - rho_vk) < 1e-5);
+    rho_min = std::min(rho_min, double(rho_cpu));
+  }
+  MESSAGE(std::string(model) << ": lowest rho " << rho_min);
+  CHECK(rho_min < 0.999);  // the probe saw a different scene (the check above is not 1 == 1)
+}
+
+}  // namespace
+
 EVLA_VK_TEST("vulkan: the scheduler's ladder on device caches: same skips, same chunks, same rho as the CPU") {
   Scope s;
   for (const char* model : {"golden_flow", "golden_ddim"})
-  for (sched::Level1Form form : {sched::Level1Form::ResidualDelta, sched::Level1Form::PlainReuse}) {
-    INFO(std::string(model) << (form == sched::Level1Form::PlainReuse ? ", level 1 plain" : ", level 1 residual"));
-    sched::LadderOptions lopt;
-    lopt.level1 = form;
-    tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
-    PolicyOptions cpu;
-    cpu.threads = 2;
-    std::unique_ptr<Policy> pols[2] = {Policy::load(test::data_path(model), cpu),
-                                       Policy::load(test::data_path(model), on_vulkan())};
-    ScriptedPolicy scripts[2];
-    std::vector<std::unique_ptr<sched::ScheduledPolicy>> runs;
-    for (int b = 0; b < 2; ++b) {
-      scripts[b].script = {{0, 0}, {1, 0}, {0, 1}, {0, 2}, {3, 0}, {3, 1}, {0, 0}, {4, 2}};
-      runs.push_back(std::make_unique<sched::ScheduledPolicy>(*pols[b], scripts[b], lopt));
-      runs[b]->reset(3, 100);
-    }
-    CHECK_FALSE(runs[0]->ladder().probe_on_device());
-    CHECK(runs[1]->ladder().probe_on_device());  // CKA where the model runs
-    CHECK_FALSE(runs[0]->ladder().caches_on_device());
-    CHECK(runs[1]->ladder().caches_on_device());  // h1, u, deltas in device memory
-    double rho_min = 1;
-    for (size_t i = 0; i < scripts[0].script.size(); ++i) {
-      obs.state[0] += 0.02f;  // a moving robot, so reuse is not exact
-      for (size_t p = 0; p < obs.pixels[0].size(); p += 7) obs.pixels[0][p] += uint8_t(3 + i);  // a changing scene
-      ActionChunk c[2] = {pols[0]->make_chunk(), pols[1]->make_chunk()};
-      std::string pattern[2];
-      for (int b = 0; b < 2; ++b) {
-        runs[b]->step(obs.view(), c[b]);
-        for (const auto& st : pols[b]->model().last_stats()) pattern[b] += st.skipped ? 's' : 'R';
-      }
-      INFO("step " << i << ": cpu " << pattern[0] << ", vulkan " << pattern[1]);
-      CHECK(pattern[0] == pattern[1]);
-      CHECK(test::rel_error(c[1].data.data(), c[0].data.data(), c[0].data.size()) < 1e-5);
-      const float rho_cpu = runs[0]->record().xi.rho, rho_vk = runs[1]->record().xi.rho;
-      CHECK(std::fabs(rho_cpu - rho_vk) < 1e-5);
-      rho_min = std::min(rho_min, double(rho_cpu));
-    }
-    MESSAGE(std::string(model) << ": lowest rho " << rho_min);
-    CHECK(rho_min < 0.999);  // the probe saw a different scene (the check above is not 1 == 1)
-  }
+    for (sched::Level1Form form : {sched::Level1Form::ResidualDelta, sched::Level1Form::PlainReuse})
+      check_ladder_parity(model, form);
 }
 
 EVLA_VK_TEST("vulkan: no heap allocation by the runtime in 25 steps after warm-up, both head types") {
