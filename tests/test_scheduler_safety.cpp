@@ -17,42 +17,10 @@
 
 using namespace evla;
 using namespace evla::sched;
-using test::Level1Policy;
-using test::NanInjector;
-
 
 TEST_CASE("safety: a NaN hidden state makes rho non-finite; the step runs at full compute and is counted") {
   auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  ActionChunk chunk = p->make_chunk();
-  Level1Policy reuse;  // reuses at every step it may
-  ComputeLadder ladder(p->model(), reuse);
-  NanInjector hooks(ladder);
-  p->set_hooks(&hooks);
-  ladder.begin_episode(3, 50);
-  int forced = 0, full = 0;
-  for (int t = 0; t < 8; ++t) {
-    hooks.inject = (t == 3 || t == 5);
-    ladder.begin_step(obs.state);
-    p->step(obs.view(), chunk);
-    const StepRecord& r = ladder.record();
-    forced += r.forced_full;
-    if (hooks.inject) {
-      CHECK(r.forced_full);
-      CHECK(r.decision.backbone == 0);
-      CHECK(r.decision.head == 0);
-      CHECK(std::isnan(r.xi.rho));
-    } else if (t > 0) {
-      CHECK_FALSE(r.forced_full);
-      CHECK(r.decision.backbone != 0);  // the control: without the NaN the policy does reuse
-    }
-    full += r.decision.backbone == 0;
-    for (float v : chunk.data) REQUIRE(std::isfinite(v));
-  }
-  CHECK(forced == 2);
-  CHECK(ladder.non_finite_count() == 2);
-  CHECK(full == 3);  // step 0 (no cache yet) and the two injected steps
-  p->set_hooks(nullptr);
+  test::check_nan_forces_full(*p);
 }
 
 TEST_CASE("safety: an Inf state is an error naming the state, and the next steps run normally") {

@@ -233,34 +233,10 @@ EVLA_VK_TEST("vulkan: out of device memory or a failing pipeline at load: auto t
 EVLA_VK_TEST("vulkan: a NaN hidden state is found on the device; the step runs at full compute and is counted") {
   Scope s;
   auto p = Policy::load(test::data_path("golden_flow"), on_vulkan());
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  ActionChunk chunk = p->make_chunk();
-  test::Level1Policy reuse;
-  sched::ComputeLadder ladder(p->model(), reuse);
-  REQUIRE(ladder.caches_on_device());  // the finiteness checks run on the device
-  test::NanInjector hooks(ladder);
-  p->set_hooks(&hooks);
-  ladder.begin_episode(3, 50);
-  int forced = 0, full = 0;
-  for (int t = 0; t < 8; ++t) {
-    hooks.inject = (t == 3 || t == 5);
-    ladder.begin_step(obs.state);
-    p->step(obs.view(), chunk);
-    const sched::StepRecord& r = ladder.record();
-    forced += r.forced_full;
-    if (hooks.inject) {
-      CHECK(r.forced_full);
-      CHECK(r.decision.backbone == 0);
-      CHECK(std::isnan(r.xi.rho));
-    } else if (t > 0) {
-      CHECK_FALSE(r.forced_full);
-      CHECK(r.decision.backbone != 0);
-    }
-    full += r.decision.backbone == 0;
-    for (float v : chunk.data) REQUIRE(std::isfinite(v));
+  {
+    test::Level1Policy reuse;
+    sched::ComputeLadder probe(p->model(), reuse);
+    REQUIRE(probe.caches_on_device());  // the finiteness checks run on the device
   }
-  CHECK(forced == 2);
-  CHECK(ladder.non_finite_count() == 2);
-  CHECK(full == 3);
-  p->set_hooks(nullptr);
+  test::check_nan_forces_full(*p);
 }
