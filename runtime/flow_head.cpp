@@ -28,9 +28,7 @@ void VlaModel::run_flow_prepare() {
   Tensor s(io_.state.data, {1, cfg_.head.state_dim});
   cpu::linear(pool_, s, h.state_fc1.w, h.state_fc1.b, temb_, cpu::Epilogue::Silu);
   cpu::linear(pool_, temb_, h.state_fc2.w, h.state_fc2.b, s_tok_);
-  prepare_ran_kv_ = kv_version_ != z_version_;
-  if (!prepare_ran_kv_) return;
-  kv_version_ = z_version_;
+  if (!prepare_ran_kv_) return;  // decided in run_segment: z is unchanged since the last prepare
   Tensor z = io_.z.row_slice(0, T);
   for (size_t b = 0; b < h.blocks.size(); ++b) {
     if (!h.blocks[b].cross) continue;

@@ -172,16 +172,14 @@ void VlaModel::attach_device(std::unique_ptr<SegmentDevice> device) { device_ = 
 
 void VlaModel::run_segment(const SegmentId& s, SegmentIO& io) {
   const bool flow = cfg_.head.type == HeadType::FlowDit;
+  if (s.kind == SegmentKind::HeadPrepare) {
+    // The cross-attention K/V (flow_dit) only when z changed since the last prepare.
+    prepare_ran_kv_ = !flow || kv_version_ != z_version_;
+    kv_version_ = z_version_;
+  }
   if (device_ && device_->runs(s)) {
     if (s.kind == SegmentKind::Vision) write_text_rows(io.output);  // host side; the device writes the vision rows
-    bool with_kv = true;
-    if (s.kind == SegmentKind::HeadPrepare) {
-      // The same rule as the CPU: the cross-attention K/V only when z changed (flow_dit).
-      prepare_ran_kv_ = !flow || kv_version_ != z_version_;
-      kv_version_ = z_version_;
-      with_kv = prepare_ran_kv_;
-    }
-    device_->run(s, tokens(), with_kv);
+    device_->run(s, tokens(), prepare_ran_kv_);
     return;
   }
   switch (s.kind) {
