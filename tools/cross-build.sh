@@ -2,14 +2,16 @@
 # Cross-compiles the runtime for aarch64 (arm64) Linux boards into build-aarch64/ and, optionally,
 # runs the aarch64 test suite under qemu-user. Debian 12 host; needs root or sudo for apt-get.
 #
-# Usage: tools/cross-build.sh [--mcpu CPU] [--test none|quick|full] [--no-install] [--no-vulkan]
+# Usage: tools/cross-build.sh [--mcpu CPU] [--test none|cpu|full] [--no-install] [--no-vulkan]
 #                             [--build-dir DIR] [-j N]
 #   --mcpu CPU     tune for a board's core: cortex-a78ae (Jetson Orin), cortex-a76 (Raspberry Pi 5,
 #                  RK3588), or the aliases orin | rpi5 | rk3588; any other -mcpu GCC accepts also
 #                  works. Default: none (generic ARMv8-A, runs on every aarch64 CPU).
-#   --test         none (default): only build. full: ctest in the build dir (the whole doctest
-#                  suite under qemu-aarch64, OPENBLAS_NUM_THREADS=1). quick: the CI subset (see
-#                  EVLA_QEMU_QUICK below and docs/BOARDS.md).
+#   --test         none (default): only build. cpu (what CI runs; 'quick' is the old name): every
+#                  test case except the Vulkan ones under qemu-aarch64 (EVLA_QEMU_CPU below).
+#                  full: ctest in the build dir (the whole doctest suite, Vulkan on arm64 lavapipe
+#                  included; without the arm64 validation layer the Vulkan tests run without it).
+#                  All under OPENBLAS_NUM_THREADS=1 (threaded OpenBLAS hangs under qemu-user).
 #   --no-install   do not touch apt (the packages are already there).
 #   --no-vulkan    configure with -DEVLA_VULKAN=OFF.
 #   --build-dir    default build-aarch64 (relative to the repository root).
@@ -28,7 +30,7 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --mcpu) mcpu="${2:?--mcpu needs a value}"; shift ;;
     --mcpu=*) mcpu="${1#--mcpu=}" ;;
-    --test) test="${2:?--test needs none|quick|full}"; shift ;;
+    --test) test="${2:?--test needs none|cpu|full}"; shift ;;
     --test=*) test="${1#--test=}" ;;
     --no-install) install=0 ;;
     --no-vulkan) vulkan=OFF ;;
@@ -44,15 +46,14 @@ case "$mcpu" in
   orin) mcpu=cortex-a78ae ;;
   rpi5|rk3588) mcpu=cortex-a76 ;;
 esac
-case "$test" in none|quick|full) ;; *) echo "cross-build.sh: --test none|quick|full" >&2; exit 2 ;; esac
+case "$test" in quick) test=cpu ;; esac
+case "$test" in none|cpu|full) ;; *) echo "cross-build.sh: --test none|cpu|full" >&2; exit 2 ;; esac
 case "$bdir" in /*) ;; *) bdir="$here/$bdir" ;; esac
 
-# The CI subset under qemu (doctest -tc filters): the CPU kernels (vector-extension path, i.e. NEON),
-# the model goldens against the PyTorch float64 reference, the scheduler ladders and PPO, config,
-# safetensors, tokenizer, arena and allocation tests. Skipped: "sim:*" (ODE episodes and renders; the
-# slowest part under qemu, and ODE/renderer are not our aarch64-specific code) and "vulkan:*"
-# (lavapipe JIT under qemu). Keep in sync with docs/BOARDS.md.
-EVLA_QEMU_QUICK="${EVLA_QEMU_QUICK:---test-case-exclude=sim:*,vulkan:*}"
+# The CPU suite under qemu (a doctest filter): every test case but "vulkan:*" (lavapipe's LLVM JIT
+# under qemu is slow, docs/BOARDS.md): kernels (the NEON path), model goldens, policy, scheduler,
+# PPO, simulator, io, bench, soak. Keep in sync with docs/BOARDS.md.
+EVLA_QEMU_CPU="${EVLA_QEMU_CPU:-${EVLA_QEMU_QUICK:---test-case-exclude=vulkan:*}}"
 
 sudo_cmd=""
 [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
@@ -128,11 +129,16 @@ if [ "$test" != none ]; then
   command -v qemu-aarch64 >/dev/null ||
     { echo "cross-build: qemu-aarch64 not found (apt-get install qemu-user)" >&2; exit 1; }
   if [ "$test" = full ]; then
+    # The Vulkan tests enable Khronos validation; without the arm64 layer they run without it.
+    if ! ls /usr/lib/aarch64-linux-gnu/libVkLayer_khronos_validation.so >/dev/null 2>&1; then
+      echo "cross-build: no arm64 validation layer: the Vulkan tests run with EVLA_VULKAN_NO_VALIDATION=1"
+      export EVLA_VULKAN_NO_VALIDATION=1
+    fi
     (cd "$bdir" && ctest --output-on-failure)
   else
-    echo "cross-build: quick qemu subset: evla_tests $EVLA_QEMU_QUICK"
+    echo "cross-build: CPU suite under qemu: evla_tests $EVLA_QEMU_CPU"
     (cd "$bdir" && OPENBLAS_NUM_THREADS=1 EVLA_SOURCE_DIR="$here" \
-       qemu-aarch64 ./evla_tests "$EVLA_QEMU_QUICK")   # no -L: see the toolchain file
+       qemu-aarch64 ./evla_tests "$EVLA_QEMU_CPU")   # no -L: see the toolchain file
   fi
   echo "cross-build: qemu tests ($test) passed in $(( $(date +%s) - t1 )) s"
 fi
