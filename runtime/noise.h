@@ -27,4 +27,10 @@ inline void fill_normal(uint64_t seed, float* out, int64_t n) {
   }
 }
 
+// Row `row` of an episode's noise stream (aligned head reuse, docs/MODEL.md "Initial noise"):
+// n standard-normal floats that depend only on (seed, row).
+inline void fill_normal_row(uint64_t seed, int64_t row, float* out, int n) {
+  fill_normal(splitmix64(seed ^ 0xA11C4ED5EEDull) + static_cast<uint64_t>(row), out, n);
+}
+
 }  // namespace evla

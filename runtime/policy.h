@@ -41,6 +41,11 @@ class Policy {
   void reset(uint64_t seed);
   // Sets x^0 explicitly (golden tests, replay). n must be horizon * action_dim.
   void set_noise(std::span<const float> x0);
+  // Aligned head reuse (docs/SCHEDULER.md): moves x^0 up by `rows` rows (row r <- row r + rows)
+  // and fills the freed tail from the episode's noise stream, so that row r of x^0 always belongs
+  // to the same action of the episode however many chunks were taken. No allocation.
+  void advance_noise(int rows);
+  std::span<const float> noise() const { return noise_; }  // x^0 of the next step
 
   // One control step. Validates the observation (sizes, finite state, non-empty instruction),
   // runs the plan, writes the un-normalised chunk. Throws evla::Error naming the bad field.
@@ -74,6 +79,8 @@ class Policy {
   std::string last_instruction_;
   std::vector<int> ids_;
   std::vector<float> noise_;
+  uint64_t noise_seed_ = 0;
+  int64_t noise_next_row_ = 0;  // the stream row that advance_noise appends next
 };
 
 }  // namespace evla

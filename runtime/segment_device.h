@@ -38,6 +38,10 @@ class DeviceLadder {
   // delta^m <- x^{m+1} - x^m (after a computed step); x^{m+1} <- x^m + delta^m (a reused step).
   virtual void save_delta(int m) = 0;
   virtual void apply_delta(int m) = 0;
+  // Aligned head reuse: records the op (at load time) that moves every delta up by `rows` rows,
+  // the tail repeating the last row; shift_deltas() runs it.
+  virtual void prepare_shift(int rows) = 0;
+  virtual void shift_deltas() = 0;
   // True when the output of llm_layer(0), llm_layer(L-1) (z) or head_step(M-1) (the chunk) has
   // no NaN or Inf: counted on the device, one float read back.
   virtual bool output_finite(const SegmentId& s, int tokens) = 0;

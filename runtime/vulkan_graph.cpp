@@ -110,6 +110,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   std::vector<Mat> delta;
   std::vector<std::unique_ptr<vk::Cmd>> save_h1_now, save_h1_both, save_u_cmd, level1_res, level1_plain;
   std::vector<std::unique_ptr<vk::Cmd>> save_delta_cmd, apply_delta_cmd;
+  std::unique_ptr<vk::Cmd> shift_cmd;
   std::vector<std::unique_ptr<vk::Cmd>> finite_h1, finite_z;  // [n_text]
   std::unique_ptr<vk::Cmd> finite_chunk;
   Buffer finite_out;  // host-visible: the count
@@ -619,6 +620,22 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     ctx.run(by_tokens(residual ? level1_res : level1_plain, tokens));
   }
   void save_delta(int m) override { ctx.run(*save_delta_cmd.at(m)); }
+  // x^M is the scratch: shift_deltas runs before a step, after the last chunk was read out.
+  void prepare_shift(int rows) override {
+    const uint32_t K = uint32_t(c.head.horizon), keep = rows < int(K) ? K - uint32_t(rows) : 0;
+    const Mat& tmp = xs[c.head.steps];
+    shift_cmd = record_op([&](vk::Cmd& cmd) {
+      for (const Mat& d : delta) {
+        if (keep > 0) vk::copy(cmd, d.row_slice(K - keep, keep), tmp.row_slice(0, keep));
+        vk::copy(cmd, d.row_slice(K - 1, 1), tmp.row_slice(keep, K - keep));
+        vk::copy(cmd, tmp, d);
+      }
+    });
+  }
+  void shift_deltas() override {
+    if (!shift_cmd) throw Error("vulkan: shift_deltas before prepare_shift");
+    ctx.run(*shift_cmd);
+  }
   void apply_delta(int m) override { ctx.run(*apply_delta_cmd.at(m)); }
   bool output_finite(const SegmentId& s, int tokens) override {
     if (s.kind == SegmentKind::LlmLayer && s.index == 0) ctx.run(by_tokens(finite_h1, tokens));

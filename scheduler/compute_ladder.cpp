@@ -47,11 +47,14 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
   L_ = c.llm.layers;
   M_ = c.head.steps;
   const int64_t Tm = c.max_tokens(), Dl = c.llm.width, KA = int64_t(c.head.horizon) * c.head.action_dim;
-  arena_.reserve((3 * Tm * Dl + M_ * KA) * sizeof(float) + (3 + M_) * Arena::kAlign);
+  arena_.reserve((3 * Tm * Dl + M_ * KA + c.head.action_dim) * sizeof(float) + (4 + M_) * Arena::kAlign);
   h1_tau_ = arena_.alloc({Tm, Dl}, "ladder h1_tau");
   h1_now_ = arena_.alloc({Tm, Dl}, "ladder h1_t");
   u_ = arena_.alloc({Tm, Dl}, "ladder u");
   for (int m = 0; m < M_; ++m) delta_.push_back(arena_.alloc({c.head.horizon, c.head.action_dim}, "ladder delta"));
+  last_row_ = arena_.alloc({1, c.head.action_dim}, "ladder delta row");
+  if (opt_.head_shift < 0) throw Error("ladder: head_shift must be >= 0, not " + std::to_string(opt_.head_shift));
+  if (dev_ && opt_.head_shift > 0) dev_->prepare_shift(opt_.head_shift);
   probe_cache_bytes_ = size_t(2 * Tm * Tm + cpu::centred_gram_scratch(Tm, Dl)) * sizeof(float);
 }
 
@@ -68,8 +71,23 @@ void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {
   last_rho_ = 1.f;
 }
 
+void ComputeLadder::shift_deltas() {
+  if (dev_) {
+    dev_->shift_deltas();
+    return;
+  }
+  const int64_t K = delta_[0].rows(), A = delta_[0].cols();
+  const int64_t s = opt_.head_shift, keep = std::max<int64_t>(0, K - s);
+  for (Tensor& d : delta_) {
+    std::memcpy(last_row_.data, d.row(K - 1), A * sizeof(float));
+    if (keep > 0) std::memmove(d.data, d.row(K - keep), keep * A * sizeof(float));
+    for (int64_t r = keep; r < K; ++r) std::memcpy(d.row(r), last_row_.data, A * sizeof(float));
+  }
+}
+
 void ComputeLadder::begin_step(std::span<const float> state) {
   ++t_;
+  if (opt_.head_shift > 0 && t_ > 0 && have_deltas_) shift_deltas();
   rec_ = StepRecord{};
   decided_ = false;
   state_ok_ = motion_.update(state, xi_);
@@ -229,6 +247,16 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
     }
     default: break;
   }
+}
+
+int parse_head_reuse(const std::string& form, int executed_actions) {
+  if (form == "fixed") return 0;
+  if (form == "aligned") {
+    if (executed_actions < 1)
+      throw Error("--head-reuse aligned needs the actions executed per call (>= 1), not " + std::to_string(executed_actions));
+    return executed_actions;
+  }
+  throw Error("--head-reuse must be fixed or aligned, not '" + form + "'");
 }
 
 }  // namespace evla::sched

@@ -32,7 +32,17 @@ struct LadderOptions {
   // Safety cap: after this many consecutive steps without a full backbone, lB = 0 is forced
   // (0: no cap).
   int max_reuse_steps = 0;
+  // Aligned head reuse (ours, docs/SCHEDULER.md): the number of chunk actions executed between
+  // two calls. Each call first moves every cached Delta^m up by this many rows (the tail repeats
+  // the last row) and ScheduledPolicy advances x^0 along the episode's noise stream by as many,
+  // so a reused step continues the cached plan instead of replaying its start. 0: the fixed
+  // form of DESIGN.md (deltas applied row for row, one x^0 per episode).
+  int head_shift = 0;
 };
+
+// "fixed" | "aligned": the head-reuse form (--head-reuse); aligned needs the shift (actions
+// executed per call), fixed ignores it.
+int parse_head_reuse(const std::string& form, int executed_actions);
 
 // One step's record (for evaluation, plots and PPO).
 struct StepRecord {
@@ -58,6 +68,8 @@ class ComputeLadder : public ExecutionHooks {
   int step_index() const { return t_; }
   // Counters over the episode.
   int non_finite_count() const { return non_finite_; }
+  // Calls made since begin_episode (0 before the first).
+  int calls() const { return t_ + 1; }
 
   bool before(const SegmentId& seg, SegmentIO& io) override;
   void after(const SegmentId& seg, SegmentIO& io, bool skipped) override;
@@ -75,6 +87,8 @@ class ComputeLadder : public ExecutionHooks {
   bool backbone_ready() const;
   // No NaN / Inf in a segment's output (on the device when the caches are there).
   bool output_finite(const SegmentId& seg, const SegmentIO& io) const;
+  // Aligned head reuse: every Delta^m moves up by opt_.head_shift rows (see LadderOptions).
+  void shift_deltas();
 
   VlaModel& model_;
   SchedulingPolicy& policy_;
@@ -85,6 +99,7 @@ class ComputeLadder : public ExecutionHooks {
   Arena arena_;
   Tensor h1_tau_, h1_now_, u_;
   std::vector<Tensor> delta_;
+  Tensor last_row_;  // one delta row (shift_deltas)
   size_t probe_cache_bytes_ = 0;
 
   int L_ = 0, M_ = 0;

@@ -2,11 +2,14 @@
 // masks, and the exactness properties of level 1 and head reuse (DESIGN.md, "The two ladders").
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <vector>
 
+#include "runtime/error.h"
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
 #include "test_helpers.h"
+#include "tests/head_reuse_check.h"
 #include "tools/evla/model_source.h"
 
 using namespace evla;
@@ -148,6 +151,46 @@ TEST_CASE("scheduler: head reuse with deltas equal to the cached ones reproduces
       CHECK(test::rel_error(f.chunk.data.data(), full.data(), full.size()) < 1e-6);
     }
   }
+}
+
+TEST_CASE("scheduler: aligned head reuse moves the cached deltas and x^0 with the executed actions") {
+  for (const char* model : {"golden_flow", "golden_ddim"}) {
+    INFO(model);
+    Fixture f(model);
+    const int K = f.policy->model().config().head.horizon;
+    for (int shift : {0, 1, K / 2 - 1}) test::check_head_reuse_form(*f.policy, f.obs, shift);
+  }
+}
+
+TEST_CASE("policy: advance_noise follows one noise stream per episode") {
+  Fixture f;
+  const auto& h = f.policy->model().config().head;
+  const int K = h.horizon, A = h.action_dim;
+  REQUIRE(K >= 4);
+  auto noise = [&] { return std::vector<float>(f.policy->noise().begin(), f.policy->noise().end()); };
+  f.policy->reset(3);
+  const auto x0 = noise();
+  f.policy->advance_noise(1);
+  f.policy->advance_noise(2);
+  const auto twice = noise();
+  for (int i = 0; i < (K - 3) * A; ++i) REQUIRE(twice[i] == x0[3 * A + i]);
+  f.policy->reset(3);
+  f.policy->advance_noise(3);
+  CHECK(noise() == twice);  // 1 + 2 rows = 3 rows: the same stream rows
+  f.policy->reset(4);
+  f.policy->advance_noise(3);
+  CHECK(noise() != twice);  // another episode seed, another stream
+  f.policy->reset(3);
+  f.policy->advance_noise(0);
+  CHECK(noise() == x0);
+  f.policy->advance_noise(K + 5);  // past the whole chunk: all rows new, all finite
+  const auto far = noise();
+  for (float v : far) REQUIRE(std::isfinite(v));
+  CHECK(far != x0);
+  CHECK_THROWS_AS(f.policy->advance_noise(-1), Error);
+  CHECK_THROWS_WITH_AS(sched::parse_head_reuse("shifted", 8), doctest::Contains("fixed or aligned"), Error);
+  CHECK(sched::parse_head_reuse("aligned", 8) == 8);
+  CHECK(sched::parse_head_reuse("fixed", 8) == 0);
 }
 
 TEST_CASE("scheduler: random policy never picks a masked action and every window completes") {

@@ -6,6 +6,7 @@
 
 #include "tools/evla/alloc_counter.h"
 #include "runtime/policy.h"
+#include "scheduler/scheduled_policy.h"
 #include "test_helpers.h"
 #include "tools/evla/model_source.h"
 
@@ -68,4 +69,29 @@ TEST_CASE("policy: changing the instruction does not allocate either (episodes c
     p->step(o, chunk);
   }
   CHECK(diag::alloc_count() - before == 0);
+}
+
+TEST_CASE("scheduler: aligned head reuse allocates nothing per step either (deltas and x^0 move in place)") {
+  if (!diag::alloc_counting_available()) return;
+  for (const char* name : {"golden_flow", "golden_ddim"}) {
+    auto p = Policy::load(test::data_path(name), PolicyOptions{});
+    tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
+    sched::StridePolicy stride(2);  // reuse levels every other step
+    sched::LadderOptions opt;
+    opt.head_shift = 3;
+    sched::ScheduledPolicy sp(*p, stride, opt);
+    ActionChunk chunk = p->make_chunk();
+    sp.reset(1, 200);
+    for (int i = 0; i < 4; ++i) sp.step(obs.view(), chunk);
+    const uint64_t before = diag::alloc_count();
+    int reused = 0;
+    for (int i = 0; i < 50; ++i) {
+      obs.state[0] += 0.01f;
+      sp.step(obs.view(), chunk);
+      reused += sp.record().decision.head > 0;
+    }
+    INFO(name);
+    CHECK(reused >= 20);
+    CHECK(diag::alloc_count() - before == 0);
+  }
 }

@@ -7,6 +7,7 @@
 #include "runtime/vulkan_graph.h"
 #include "scheduler/scheduled_policy.h"
 #include "tests/golden_check.h"
+#include "tests/head_reuse_check.h"
 #include "tests/safety_helpers.h"
 #include "tools/evla/alloc_counter.h"
 
@@ -149,6 +150,18 @@ EVLA_VK_TEST("vulkan: the scheduler's ladder on device caches: same skips, same 
   for (const char* model : {"golden_flow", "golden_ddim"})
     for (sched::Level1Form form : {sched::Level1Form::ResidualDelta, sched::Level1Form::PlainReuse})
       check_ladder_parity(model, form);
+}
+
+EVLA_VK_TEST("vulkan: aligned head reuse on the device caches moves the deltas and x^0 like the CPU") {
+  Scope s;
+  for (const char* model : {"golden_flow", "golden_ddim"}) {
+    INFO(model);
+    auto p = Policy::load(test::data_path(model), on_vulkan());
+    tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
+    REQUIRE(p->model().device() != nullptr);
+    REQUIRE(p->model().device()->ladder() != nullptr);
+    for (int shift : {0, 3}) test::check_head_reuse_form(*p, obs, shift);
+  }
 }
 
 EVLA_VK_TEST("vulkan: no heap allocation by the runtime in 25 steps after warm-up, both head types") {

@@ -24,7 +24,7 @@ namespace {
 
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
-  std::string probe = "probe-first", level1 = "residual", latency = "none", profile = "robot-72ms";
+  std::string probe = "probe-first", level1 = "residual", head_reuse = "fixed", latency = "none", profile = "robot-72ms";
   std::string json, markdown, trace, plot;
   BackendArgs backend;
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
@@ -101,10 +101,11 @@ int run_eval() {
   lopt.probe = sched::parse_probe_mode(args.probe);
   lopt.level1 = sched::parse_level1_form(args.level1);
   lopt.max_reuse_steps = args.max_reuse;
+  lopt.head_shift = sched::parse_head_reuse(args.head_reuse, args.execute_actions);
 
   const ModelConfig& c = policy->model().config();
-  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s), %d episodes/task from seed %lld, variant %s, latency %s\n",
-              c.name.c_str(), args.scheduler.c_str(), args.probe.c_str(), args.level1.c_str(), args.episodes,
+  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s\n",
+              c.name.c_str(), args.scheduler.c_str(), args.probe.c_str(), args.level1.c_str(), args.head_reuse.c_str(), args.episodes,
               static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str());
   std::vector<TaskResult> results;
   for (sim::TaskId task : tasks) {
@@ -190,7 +191,7 @@ int run_eval() {
     md += mrow;
   }
   nlohmann::json doc = {{"model", c.name}, {"scheduler", args.scheduler}, {"probe", args.probe},
-                        {"level1", args.level1}, {"variant", args.variant}, {"latency", args.latency},
+                        {"level1", args.level1}, {"head_reuse", args.head_reuse}, {"variant", args.variant}, {"latency", args.latency},
                         {"profile", args.profile}, {"episodes_per_task", args.episodes}, {"seed", args.seed},
                         {"execute_actions", args.execute_actions}, {"tasks", jr}};
   if (!args.json.empty()) {
@@ -224,6 +225,7 @@ Registrar reg{"eval",
                 c->add_option("--scheduler", args.scheduler, "full | random[:p] | stride-K | threshold[:rho1=..,grip=..,trans_fresh=..] | learned:FILE | force-llm-full[:INNER] | force-ah-full[:INNER]");
                 c->add_option("--probe", args.probe, "probe-first | last-probe");
                 c->add_option("--level1", args.level1, "residual | plain (level-1 form)");
+                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned (cached deltas and x^0 follow the executed actions; docs/SCHEDULER.md)");
                 c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)");
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops (robot-72ms, <N>ms)");

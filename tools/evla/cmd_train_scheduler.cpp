@@ -39,6 +39,7 @@ Registrar reg{"train-scheduler",
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops");
                 c->add_option("--obs", args.obs, "scheduler inputs: cka,speed,progress or a subset");
+                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned: the head-reuse form the scheduler is trained under (docs/SCHEDULER.md)");
                 c->add_option("--hidden", args.hidden, "hidden width of the two MLPs");
                 c->add_option("--seed", args.seed, "first training seed (default 1000000, disjoint from evaluation)");
                 c->add_option("--threads", args.threads, "threads (0: all cores)");

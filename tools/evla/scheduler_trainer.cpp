@@ -28,8 +28,8 @@ struct TaskSlot {
 };
 
 void save_checkpoint(const std::string& path, const sched::ActorCritic& net, const sched::MaskablePpo& ppo,
-                     int iteration, int stage) {
-  nlohmann::json info = {{"iteration", iteration}, {"stage", stage}, {"updates", ppo.updates()}};
+                     int iteration, int stage, const std::string& head_reuse) {
+  nlohmann::json info = {{"iteration", iteration}, {"stage", stage}, {"updates", ppo.updates()}, {"head_reuse", head_reuse}};
   net.save(path, info.dump());
 }
 
@@ -59,6 +59,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
   sched::PpoSamplingPolicy sampler(net, ppo, static_cast<uint64_t>(o.seed) + start_iteration);
   sched::ThresholdPolicy teacher(sched::parse_threshold_params(o.teacher, "teacher " + o.teacher));
   sched::LadderOptions lopt;
+  lopt.head_shift = sched::parse_head_reuse(o.head_reuse, o.execute_actions);
 
   std::vector<TaskSlot> slots;
   for (sim::TaskId t : sim::parse_task_list(o.tasks)) {
@@ -158,7 +159,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
                     (double)row["eval_flops_speedup"]);
     }
     if (log) log << row.dump() << "\n" << std::flush;
-    save_checkpoint(o.out, net, ppo, it + 1, o.stage);
+    save_checkpoint(o.out, net, ppo, it + 1, o.stage, o.head_reuse);
   }
   return rep;
 }

@@ -17,6 +17,7 @@ struct TrainerOptions {
   std::string model, out = "scheduler.safetensors", init, resume, log;
   std::string tasks = "all", variant = "visual_matching", latency = "flops", profile = "robot-72ms";
   std::string obs = "cka,speed,progress";
+  std::string head_reuse = "fixed";  // fixed | aligned (LadderOptions::head_shift = execute_actions)
   std::string teacher;  // stage-1 teacher's threshold parameters ("rho1=...,trans_fresh=..."; "" = defaults)
   int stage = 1, iterations = 20, eval_every = 5, eval_episodes = 2, threads = 0, execute_actions = 8, hidden = 64;
   int64_t seed = 1000000;  // training seeds (disjoint from evaluation seeds 0..99999)
