@@ -116,6 +116,20 @@ TEST_CASE("kernels: attention matches a double reference over awkward shapes") {
   MESSAGE("attention self: worst normwise relative error " << g_max_err);
 }
 
+TEST_CASE("kernels: attention with head_dim % 16 == 8 (SigLIP-2's 72: the AVX-512 masked PV tail)") {
+  Rng rng(14);
+  int n = 0;
+  for (int64_t T : {1, 7, 33, 257})
+    for (int hd : {24, 40, 72})
+      for (int causal = 0; causal < 2; ++causal) {
+        const int r = 1 << (n % 3);
+        run_case(Case{T, T, 2 * r, 2, hd, causal == 1, rng.pick(0, 1) == 1, 1 + (n % 3)}, rng);
+        ++n;
+      }
+  run_case(Case{17, 256, 4, 4, 72, false, false, 2}, rng);  // cross-attention shape
+  MESSAGE("attention head_dim 24/40/72: worst normwise relative error " << g_max_err);
+}
+
 TEST_CASE("kernels: attention cross-attention (Tq != Tk), causal offset rule, generic head dims") {
   Rng rng(12);
   struct TT { int64_t q, k; };

@@ -166,13 +166,14 @@ struct Plain {
   static V load(const float* p) { V v; __builtin_memcpy(&v, p, sizeof(V)); return v; }
   static V loadu(const float* p) { return load(p); }
   static void store(float* p, V v) { __builtin_memcpy(p, &v, sizeof(V)); }
+  static void storeu(float* p, V v) { store(p, v); }
   static V bcast(const float* p) { return V{} + *p; }
   static V fma(V a, V b, V c) { return a * b + c; }
 };
 
 #if defined(__AVX2__) && defined(__FMA__)
 // Hand-written x86 micro-kernels, generic over the vector width: W = 8 (AVX2/FMA, ymm) or
-// W = 16 (AVX-512F, zmm); head_dim must be a multiple of W. Query rows go in groups of R (4 for
+// W = 16 (AVX-512F, zmm); head_dim must be a multiple of 8 (AVX-512: a masked tail of 8). Query rows go in groups of R (4 for
 // AVX2's 16 registers, 8 for AVX-512's 32): the scores of R rows x 2W keys live in 2R vector
 // accumulators while head_dim is walked (each pair of K loads feeds 2R FMAs), and P V updates
 // R rows x 2W features of the accumulator per pair of V loads. Rows past the end of the block
@@ -185,6 +186,7 @@ struct Avx2 {
   static V load(const float* p) { return _mm256_load_ps(p); }
   static V loadu(const float* p) { return _mm256_loadu_ps(p); }
   static void store(float* p, V v) { _mm256_store_ps(p, v); }
+  static void storeu(float* p, V v) { _mm256_storeu_ps(p, v); }
   static V bcast(const float* p) { return _mm256_broadcast_ss(p); }
   static V fma(V a, V b, V c) { return _mm256_fmadd_ps(a, b, c); }
 };
@@ -197,8 +199,13 @@ struct Avx512 {
   static V load(const float* p) { return _mm512_load_ps(p); }
   static V loadu(const float* p) { return _mm512_loadu_ps(p); }
   static void store(float* p, V v) { _mm512_store_ps(p, v); }
+  static void storeu(float* p, V v) { _mm512_storeu_ps(p, v); }
   static V bcast(const float* p) { return _mm512_set1_ps(*p); }
   static V fma(V a, V b, V c) { return _mm512_fmadd_ps(a, b, c); }
+  // The first n < W lanes (the PV tail when head_dim % 16 == 8, e.g. SigLIP's 72).
+  static __mmask16 lanes(int n) { return static_cast<__mmask16>((1u << n) - 1u); }
+  static V loadu_n(const float* p, int n) { return _mm512_maskz_loadu_ps(lanes(n), p); }
+  static void storeu_n(float* p, V v, int n) { _mm512_mask_storeu_ps(p, lanes(n), v); }
 };
 #endif
 #define EVLA_ATTENTION_X86 1
@@ -212,7 +219,7 @@ inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t l
   constexpr int R = S::R;
   V c[R][NV];
   for (int r = 0; r < R; ++r)
-    for (int u = 0; u < NV; ++u) c[r][u] = S::load(a[r] + dc + u * S::W);
+    for (int u = 0; u < NV; ++u) c[r][u] = S::loadu(a[r] + dc + u * S::W);  // rows: hd apart
   for (int j = 0; j < nk; ++j) {
     const float* vr = vt + j * ldv + dc;
     V vv[NV];
@@ -223,8 +230,22 @@ inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t l
     }
   }
   for (int r = 0; r < R; ++r)
-    for (int u = 0; u < NV; ++u) S::store(a[r] + dc + u * S::W, c[r][u]);
+    for (int u = 0; u < NV; ++u) S::storeu(a[r] + dc + u * S::W, c[r][u]);
 }
+
+#ifdef __AVX512F__
+// pv_chunk for the last n < 16 columns dc .. dc + n, with masked loads and stores.
+inline void pv_tail(float* const* a, const float* p, const float* vt, int64_t ldv, int nk, int dc, int n) {
+  using S = Avx512;
+  S::V c[S::R];
+  for (int r = 0; r < S::R; ++r) c[r] = S::loadu_n(a[r] + dc, n);
+  for (int j = 0; j < nk; ++j) {
+    const S::V vv = S::loadu_n(vt + j * ldv + dc, n);
+    for (int r = 0; r < S::R; ++r) c[r] = S::fma(S::bcast(p + r * kBK + j), vv, c[r]);
+  }
+  for (int r = 0; r < S::R; ++r) S::storeu_n(a[r] + dc, c[r], n);
+}
+#endif
 
 template <class S, int HD>
 void attend_block_simd(const Views& a, const float* q, const float* k, const float* v, float* o,
@@ -320,7 +341,14 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
       const float* vt = v + kt0 * a.ldv;
       int dc = 0;
       for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, 2>(ar, s, vt, a.ldv, maxlim, dc);
-      if (dc < hd) pv_chunk<S, 1>(ar, s, vt, a.ldv, maxlim, dc);  // hd % 2W == W
+      if (dc + W <= hd) {
+        pv_chunk<S, 1>(ar, s, vt, a.ldv, maxlim, dc);
+        dc += W;
+      }
+#ifdef __AVX512F__
+      if constexpr (W == 16)
+        if (dc < hd) pv_tail(ar, s, vt, a.ldv, maxlim, dc, hd - dc);  // hd % 16 == 8
+#endif
     }
   }
   for (int i = 0; i < nqi; ++i) {
@@ -341,11 +369,13 @@ using BlockFn = void (*)(const Views&, const float*, const float*, const float*,
 BlockFn pick(int hd, bool portable) {
 #ifdef EVLA_ATTENTION_X86
 #ifdef __AVX512F__
-  if (!portable && hd % 16 == 0) {
+  // hd % 16 == 8 (SigLIP-2's 72, 24, 40, ...) too: the PV tail is masked (pv_tail).
+  if (!portable && hd % 8 == 0) {
     switch (hd) {
       case 32: return attend_block_simd<Avx512, 32>;
       case 64: return attend_block_simd<Avx512, 64>;
       case 80: return attend_block_simd<Avx512, 80>;
+      case 72: return attend_block_simd<Avx512, 72>;
       case 128: return attend_block_simd<Avx512, 128>;
       default: return attend_block_simd<Avx512, 0>;
     }
