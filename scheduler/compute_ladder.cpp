@@ -65,6 +65,7 @@ void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {
   t_ = -1;
   max_steps_ = std::max(1, max_steps);
   have_full_ = have_deltas_ = false;
+  head_moves_ = 0;
   window_left_ = window_level_ = 0;
   since_full_ = 0;
   non_finite_ = 0;
@@ -72,6 +73,7 @@ void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {
 }
 
 void ComputeLadder::shift_deltas() {
+  ++head_moves_;
   if (dev_) {
     dev_->shift_deltas();
     return;
@@ -83,6 +85,15 @@ void ComputeLadder::shift_deltas() {
     if (keep > 0) std::memmove(d.data, d.row(K - keep), keep * A * sizeof(float));
     for (int64_t r = keep; r < K; ++r) std::memcpy(d.row(r), last_row_.data, A * sizeof(float));
   }
+}
+
+void ComputeLadder::align_noise_tail(Tensor& x0) const {
+  // The moved deltas' tail repeats the cached last row, computed (at the last full head, moved
+  // since) from the noise now in row K - 1 - moved: give the tail rows that noise too, so x^1
+  // and the deltas agree there. (Past the whole chunk no row of x^0 holds it: left as is.)
+  const int64_t K = x0.rows(), s = int64_t(opt_.head_shift) * head_moves_;
+  if (s <= 0 || s >= K) return;
+  for (int64_t r = K - s; r < K; ++r) std::memcpy(x0.row(r), x0.row(K - 1 - s), x0.cols() * sizeof(float));
 }
 
 void ComputeLadder::begin_step(std::span<const float> state) {
@@ -190,6 +201,7 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
       if (!decided_) decide();  // (only when L == 1 would this be reached undecided)
       return false;
     case SegmentKind::HeadStep: {
+      if (seg.index == 0 && opt_.head_shift > 0 && rec_.decision.head > 0) align_noise_tail(io.input);
       if (!head_step_reused(rec_.decision.head, seg.index, M_)) return false;
       if (dev_) dev_->apply_delta(seg.index);
       else cpu::add(io.input.data, delta_[seg.index].data, io.output.data, io.output.numel());
@@ -242,7 +254,10 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
         const int64_t n = io.output.numel();
         for (int64_t i = 0; i < n; ++i) d[i] = io.output.data[i] - io.input.data[i];
       }
-      if (seg.index == M_ - 1 && rec_.decision.head == 0) have_deltas_ = output_finite(seg, io);
+      if (seg.index == M_ - 1 && rec_.decision.head == 0) {
+        have_deltas_ = output_finite(seg, io);
+        head_moves_ = 0;
+      }
       break;
     }
     default: break;

@@ -89,6 +89,8 @@ class ComputeLadder : public ExecutionHooks {
   bool output_finite(const SegmentId& seg, const SegmentIO& io) const;
   // Aligned head reuse: every Delta^m moves up by opt_.head_shift rows (see LadderOptions).
   void shift_deltas();
+  // At a reuse step: x^0's tail rows <- its row K - 1 - moved (see the .cpp).
+  void align_noise_tail(Tensor& x0) const;
 
   VlaModel& model_;
   SchedulingPolicy& policy_;
@@ -111,6 +113,7 @@ class ComputeLadder : public ExecutionHooks {
   bool have_full_ = false;   // u, h1_tau, anchor valid for full_tokens_
   int full_tokens_ = 0;
   bool have_deltas_ = false;
+  int head_moves_ = 0;  // shift_deltas calls since the last full head (aligned head reuse)
   int window_left_ = 0, window_level_ = 0;
   int since_full_ = 0;
   int non_finite_ = 0;

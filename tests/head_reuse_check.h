@@ -1,6 +1,7 @@
 // The aligned head-reuse check shared by the CPU and the Vulkan ladder tests: after a full step,
 // two steps at head level 2 must equal x^1 (fresh) plus the cached deltas moved up by the
-// executed actions (twice as far on the second), and x^0 must move with them.
+// executed actions (twice as far on the second), and x^0 must move with them (its tail rows
+// holding the noise of the deltas' last row).
 #pragma once
 #include <algorithm>
 #include <string>
@@ -54,6 +55,12 @@ inline void check_head_reuse_form(Policy& p, const tool::OwnedObservation& obs, 
     // x^0: row r holds the old row r + moved (the rest is new noise from the stream).
     for (int r = 0; r + moved < K; ++r)
       for (int j = 0; j < A; ++j) REQUIRE(now[0][r * A + j] == full[0][(r + moved) * A + j]);
+    // The tail (rows the cache never covered) repeats the deltas' last row, and x^0 there the
+    // noise that row was computed from.
+    // (K - 1 - moved: the deltas were computed `call` calls ago, at the full step.)
+    if (shift > 0 && moved < K)
+      for (int r = K - moved; r < K; ++r)
+        for (int j = 0; j < A; ++j) REQUIRE(now[0][r * A + j] == now[0][(K - 1 - moved) * A + j]);
     // x^M = x^1 (fresh) + sum over m >= 1 of the full step's Delta^m, row r + moved (clamped).
     std::vector<float> want(size_t(K) * A);
     for (int r = 0; r < K; ++r) {
