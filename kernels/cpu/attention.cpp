@@ -17,6 +17,8 @@
 #endif
 
 #include "kernels/cpu/activations_inl.h"
+#include <type_traits>
+
 #include "kernels/cpu/attention_internal.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernels.h"
@@ -93,7 +95,13 @@ void attend_block(const Views& a, const float* q, const float* k, const float* v
   if (a.causal) kend = std::min<int64_t>(a.Tk, q0 + nq + a.off);
   for (int64_t kt0 = 0; kt0 < kend; kt0 += kBK) {
     const int bk = static_cast<int>(std::min<int64_t>(kBK, kend - kt0));
-    for (int j = 0; j < bk; ++j) {
+    int j0 = 0;
+#ifdef EVLA_ATTENTION_X86
+    if constexpr (!std::is_same_v<S, Plain>)  // hd % 8 == 0 on these paths
+      for (; j0 + 8 <= bk; j0 += 8)
+        for (int d = 0; d < hd; d += 8) transpose8x8(k + (kt0 + j0) * a.ldk + d, a.ldk, kT + d * kBK + j0, kBK);
+#endif
+    for (int j = j0; j < bk; ++j) {
       const float* kr = k + (kt0 + j) * a.ldk;
       for (int d = 0; d < hd; ++d) kT[d * kBK + j] = kr[d];
     }
@@ -209,6 +217,27 @@ struct Avx512 {
 };
 #endif
 #define EVLA_ATTENTION_X86 1
+
+// dst[i * ldd + r] = src[r * ld + i] for an 8 x 8 block (the K tile's transpose, 24 shuffles
+// instead of 64 scalar strided stores).
+inline void transpose8x8(const float* src, int64_t ld, float* dst, int64_t ldd) {
+  __m256 r[8], t[8];
+  for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(src + i * ld);
+  for (int i = 0; i < 8; i += 2) {
+    t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int h = 0; h < 8; h += 4) {
+    r[h + 0] = _mm256_shuffle_ps(t[h + 0], t[h + 2], _MM_SHUFFLE(1, 0, 1, 0));
+    r[h + 1] = _mm256_shuffle_ps(t[h + 0], t[h + 2], _MM_SHUFFLE(3, 2, 3, 2));
+    r[h + 2] = _mm256_shuffle_ps(t[h + 1], t[h + 3], _MM_SHUFFLE(1, 0, 1, 0));
+    r[h + 3] = _mm256_shuffle_ps(t[h + 1], t[h + 3], _MM_SHUFFLE(3, 2, 3, 2));
+  }
+  for (int i = 0; i < 4; ++i) {
+    _mm256_storeu_ps(dst + i * ldd, _mm256_permute2f128_ps(r[i], r[i + 4], 0x20));
+    _mm256_storeu_ps(dst + (i + 4) * ldd, _mm256_permute2f128_ps(r[i], r[i + 4], 0x31));
+  }
+}
 #endif
 
 // acc rows a[0..R) (+)= sum_{j < nk} p[r][j] v[j][dc .. dc + NV*W), NV in {1, 2}.
