@@ -189,6 +189,7 @@ TEST_CASE("policy: advance_noise follows one noise stream per episode") {
   CHECK(far != x0);
   CHECK_THROWS_AS(f.policy->advance_noise(-1), Error);
   CHECK_THROWS_WITH_AS(sched::parse_head_reuse("shifted", 8), doctest::Contains("fixed or aligned"), Error);
+  CHECK_THROWS_WITH_AS(sched::parse_head_reuse("aligned", 0), doctest::Contains("actions executed per call"), Error);
   CHECK(sched::parse_head_reuse("aligned", 8) == 8);
   CHECK(sched::parse_head_reuse("fixed", 8) == 0);
 }
