@@ -17,8 +17,9 @@
 namespace evla::test {
 
 struct HeadReuseScript : sched::SchedulingPolicy {
-  std::vector<sched::Decision> script{{0, 0}, {0, 2}, {0, 2}};
+  std::vector<sched::Decision> script;
   size_t next = 0;
+  HeadReuseScript() { script = {sched::Decision{0, 0}, sched::Decision{0, 2}, sched::Decision{0, 2}}; }
   sched::Decision decide(const sched::Signals&, const sched::ActionMask&) override { return script.at(next++); }
   std::string name() const override { return "head-reuse script"; }
 };

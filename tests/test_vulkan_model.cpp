@@ -161,6 +161,26 @@ EVLA_VK_TEST("vulkan: aligned head reuse on the device caches moves the deltas a
     REQUIRE(p->model().device() != nullptr);
     REQUIRE(p->model().device()->ladder() != nullptr);
     for (int shift : {0, 3}) test::check_head_reuse_form(*p, obs, shift);
+    // And the same chunks as the CPU ladder over a changing scene (the host-written x^0 tail
+    // reaches the device's head_step(0)).
+    PolicyOptions cpu;
+    cpu.threads = 2;
+    auto c = Policy::load(test::data_path(model), cpu);
+    test::HeadReuseScript sv, sc;
+    sv.script = sc.script = {{0, 0}, {0, 2}, {0, 1}, {2, 2}, {0, 0}, {0, 1}};
+    sched::LadderOptions opt;
+    opt.head_shift = 3;
+    sched::ScheduledPolicy on_dev(*p, sv, opt), on_cpu(*c, sc, opt);
+    ActionChunk a = p->make_chunk(), b = c->make_chunk();
+    on_dev.reset(9, 100);
+    on_cpu.reset(9, 100);
+    for (size_t i = 0; i < sv.script.size(); ++i) {
+      obs.state[0] += 0.02f;
+      on_dev.step(obs.view(), a);
+      on_cpu.step(obs.view(), b);
+      INFO("call " << i);
+      CHECK(test::rel_error(a.data.data(), b.data.data(), a.data.size()) < 1e-5);
+    }
   }
 }
 
