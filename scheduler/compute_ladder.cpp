@@ -264,14 +264,4 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
   }
 }
 
-int parse_head_reuse(const std::string& form, int executed_actions) {
-  if (form == "fixed") return 0;
-  if (form == "aligned") {
-    if (executed_actions < 1)
-      throw Error("--head-reuse aligned needs the actions executed per call (>= 1), not " + std::to_string(executed_actions));
-    return executed_actions;
-  }
-  throw Error("--head-reuse must be fixed or aligned, not '" + form + "'");
-}
-
 }  // namespace evla::sched

@@ -40,9 +40,6 @@ struct LadderOptions {
   int head_shift = 0;
 };
 
-// "fixed" | "aligned": the head-reuse form (--head-reuse); aligned needs the shift (actions
-// executed per call), fixed ignores it.
-int parse_head_reuse(const std::string& form, int executed_actions);
 
 // One step's record (for evaluation, plots and PPO).
 struct StepRecord {

@@ -19,5 +19,8 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
 // --probe probe-first | last-probe and --level1 residual | plain; Error naming the option otherwise.
 ProbeMode parse_probe_mode(const std::string& s);
 Level1Form parse_level1_form(const std::string& s);
+// --head-reuse fixed | aligned: LadderOptions::head_shift (0 for fixed; for aligned the actions
+// executed per call, which must be >= 1).
+int parse_head_reuse(const std::string& form, int executed_actions);
 
 }  // namespace evla::sched

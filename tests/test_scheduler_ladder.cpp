@@ -7,6 +7,7 @@
 
 #include "runtime/error.h"
 #include "runtime/policy.h"
+#include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 #include "test_helpers.h"
 #include "tests/head_reuse_check.h"

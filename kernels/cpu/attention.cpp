@@ -11,14 +11,13 @@
 #include <algorithm>
 #include <cmath>
 #include <string>
+#include <type_traits>
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
 #endif
 
 #include "kernels/cpu/activations_inl.h"
-#include <type_traits>
-
 #include "kernels/cpu/attention_internal.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernels.h"
@@ -181,8 +180,8 @@ struct Plain {
 
 #if defined(__AVX2__) && defined(__FMA__)
 // Hand-written x86 micro-kernels, generic over the vector width: W = 8 (AVX2/FMA, ymm) or
-// W = 16 (AVX-512F, zmm); head_dim must be a multiple of 8 (AVX-512: a masked tail of 8). Query rows go in groups of R (4 for
-// AVX2's 16 registers, 8 for AVX-512's 32): the scores of R rows x 2W keys live in 2R vector
+// W = 16 (AVX-512F, zmm); head_dim must be a multiple of 8 (AVX-512: the last 8 columns of P V
+// masked). Query rows go in groups of R (4 for AVX2's 16 registers, 8 for AVX-512's 32): the scores of R rows x 2W keys live in 2R vector
 // accumulators while head_dim is walked (each pair of K loads feeds 2R FMAs), and P V updates
 // R rows x 2W features of the accumulator per pair of V loads. Rows past the end of the block
 // duplicate the last real row and are discarded.
