@@ -14,6 +14,7 @@
 #include "runtime/error.h"
 
 extern "C" void openblas_set_num_threads(int);
+extern "C" char* openblas_get_corename(void);
 
 namespace evla::cpu {
 
@@ -33,6 +34,25 @@ void epilogue_rows(float* y, int64_t ldy, int64_t rows, int64_t n, const float* 
   }
 }
 
+// Whether OpenBLAS dispatched its AVX-512 kernels (OPENBLAS_CORETYPE unset on an AVX-512 CPU).
+bool blas_has_avx512_kernels() {
+  static const bool yes = [] {
+    const std::string core = openblas_get_corename() ? openblas_get_corename() : "";
+    for (const char* k : {"SkylakeX", "Cooperlake", "SapphireRapids"})
+      if (core.find(k) != std::string::npos) return true;
+    return false;
+  }();
+  return yes;
+}
+
+// One row: sgemm or sgemv? A sweep of M = 1 shapes with OpenBLAS 0.3.21 on the project's Zen 5
+// VM (docs/PERFORMANCE.md, "One-row linear"): with the Haswell kernels sgemm costs 5-7x sgemv
+// on every shape; with the AVX-512 ones sgemm is 10-30% faster while n < 1536 and the weight is
+// at most ~1 MiB, and 4-6x slower past that (a blocking change inside OpenBLAS).
+bool one_row_prefers_sgemm(int64_t n, int64_t K) {
+  return blas_has_avx512_kernels() && n < 1536 && n * K <= 256 * 1024;
+}
+
 // One GEMM block: y[rows, n] (+)= x[rows, K] w[n, K]^T.
 void gemm_block(const float* x, int64_t ldx, const float* w, int64_t K, float* y, int64_t ldy,
                 int64_t rows, int64_t n, bool accumulate) {
@@ -41,9 +61,7 @@ void gemm_block(const float* x, int64_t ldx, const float* w, int64_t K, float* y
       for (int64_t r = 0; r < rows; ++r) std::fill(y + r * ldy, y + r * ldy + n, 0.f);
     return;
   }
-  if (rows == 1) {
-    // One row is a GEMV: OpenBLAS's sgemm has a fixed ~20 us cost for M = 1 with some core
-    // types (measured with OPENBLAS_CORETYPE=Haswell: 25 us vs 4 us for 192 x 512).
+  if (rows == 1 && !one_row_prefers_sgemm(n, K)) {
     cblas_sgemv(CblasRowMajor, CblasNoTrans, static_cast<int>(n), static_cast<int>(K), 1.f, w,
                 static_cast<int>(K), x, 1, accumulate ? 1.f : 0.f, y, 1);
     return;

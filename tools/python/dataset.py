@@ -4,10 +4,13 @@ Recording layout (sim/record.h): DIR/<task>/ep_<seed>/ with episode.json and
   images.npy [T, H, W, 3] u1 (front camera at each agent call), state.npy [T, 8] f4,
   chunks.npy [T, K, 7] f4 (the expert's action chunk returned at that call), actions.npy,
   time.npy, latency.npy.
-One sample = one agent call: (front image, state, instruction) -> the chunk (K x 7).
+  wrist.npy [T, H, W, 3] u1 when recorded with --wrist-camera.
+One sample = one agent call: (camera images, state, instruction) -> the chunk (K x 7); with
+cameras = 2 the images are (front, wrist), the order `evla eval` passes them in.
 
     /usr/bin/python3 tools/python/dataset.py collect --evla build/evla --out /work/data/demos \
         --episodes 400            # both variant sets, training seeds (see SEEDS below)
+    ... collect ... --wrist-camera   # also record the wrist camera (two-camera models)
     /usr/bin/python3 tools/python/dataset.py stats /work/data/demos
 
 Seeds: evaluation uses seeds 0..99999 (`evla eval` counts up from 0); training data uses
@@ -28,15 +31,16 @@ SEEDS = {"visual_matching": 1000000, "variant_aggregation": 2000000}
 EVAL_SEED_LIMIT = 100000  # evaluation seeds are 0..99999
 
 
-def collect_commands(evla, out, episodes, execute_actions=1, image_size=64):
+def collect_commands(evla, out, episodes, execute_actions=1, image_size=64, wrist=False):
     """The exact `evla sim` commands that record the training demonstrations."""
     cmds = []
     for v in VARIANTS:
         cmds.append([evla, "sim", "--task", "all", "--policy", "expert", "--variant", v,
                      "--episodes", str(episodes), "--seed", str(SEEDS[v]),
                      "--execute-actions", str(execute_actions), "--image-size", str(image_size),
-                     "--record", "--frame-episodes", "0", "--quiet",
-                     "--out", os.path.join(out, v), "--json", os.path.join(out, v + ".json")])
+                     "--record", "--frame-episodes", "0", "--quiet"]
+                    + (["--wrist-camera"] if wrist else [])
+                    + ["--out", os.path.join(out, v), "--json", os.path.join(out, v + ".json")])
     return cmds
 
 
@@ -49,11 +53,13 @@ def find_episodes(root):
 class Demos:
     """All samples of the successful episodes under one or more roots, in memory.
 
-    images [N, H, W, 3] u1, state [N, S] f4, chunks [N, K, A] f4, task [N] int (index into
+    images [N, C, H, W, 3] u1 (C = cameras: front, then wrist), state [N, S] f4, chunks [N, K, A] f4, task [N] int (index into
     TASKS), episode [N] int (index into self.episodes), text [N] int (index into
     self.instructions)."""
 
-    def __init__(self, roots, max_episodes_per_task=None, success_only=True, verbose=True):
+    def __init__(self, roots, max_episodes_per_task=None, success_only=True, verbose=True, cameras=1):
+        if cameras not in (1, 2):
+            raise ValueError(f"cameras must be 1 (front) or 2 (front, wrist), not {cameras}")
         if isinstance(roots, str):
             roots = [roots]
         dirs = []
@@ -82,10 +88,24 @@ class Demos:
             if not os.path.exists(os.path.join(d, "images.npy")):
                 continue
             im = np.load(os.path.join(d, "images.npy"))
+            if cameras == 2:
+                wp = os.path.join(d, "wrist.npy")
+                if not os.path.exists(wp):
+                    raise FileNotFoundError(f"{wp}: missing; two-camera training needs recordings "
+                                            f"made with `evla sim --record --wrist-camera`")
+                wr = np.load(wp)
+                if wr.shape != im.shape:
+                    raise ValueError(f"{wp}: shape {wr.shape}, images.npy has {im.shape}")
+                im = np.stack([im, wr], axis=1)
+            else:
+                im = im[:, None]
             st = np.load(os.path.join(d, "state.npy")).astype(np.float32)
             ch = np.load(os.path.join(d, "chunks.npy")).astype(np.float32)
             T = im.shape[0]
             if T == 0 or st.shape[0] != T or ch.shape[0] != T:
+                if verbose:
+                    print(f"demos: {d}: skipped (T {T}, state {st.shape[0]}, chunks {ch.shape[0]})",
+                          flush=True)
                 continue
             per_task[key] = per_task.get(key, 0) + 1
             ins = meta["instruction"]
@@ -176,12 +196,14 @@ def main():
     c.add_argument("--episodes", type=int, default=400, help="per task and variant set")
     c.add_argument("--execute-actions", type=int, default=1,
                    help="expert replans every this many ticks: one sample per call (default 1)")
+    c.add_argument("--wrist-camera", action="store_true", help="also record the wrist camera")
     c.add_argument("--dry-run", action="store_true")
     s = sub.add_parser("stats", help="print episodes, samples and normalization stats")
     s.add_argument("roots", nargs="+")
     a = ap.parse_args()
     if a.cmd == "collect":
-        for cmd in collect_commands(a.evla, a.out, a.episodes, a.execute_actions):
+        for cmd in collect_commands(a.evla, a.out, a.episodes, a.execute_actions,
+                                    wrist=a.wrist_camera):
             print(" ".join(cmd), flush=True)
             if not a.dry_run:
                 subprocess.run(cmd, check=True)

@@ -4,11 +4,12 @@
         --episode /work/data/demos2/visual_matching/pick_place/ep_1000299 --call 6 \
         --out tests/data/agreement_tiny_gr00t
 
-Takes one recorded observation (front image, state, instruction of agent call `--call` of a
+Takes one recorded observation (camera image(s), state, instruction of agent call `--call` of a
 recorded episode), x^0 = the runtime's per-episode noise for --noise-seed (runtime/noise.h,
 reproduced bit-exactly here), and runs one control step of the trained model in float64 with
-exactly the stored F32 weights. Writes OUT/io.safetensors with the layout of
-tests/data/golden_flow/io.safetensors (input.image.0, input.state, input.noise, out.vision,
+exactly the stored F32 weights. A two-camera model (image.cameras 2) takes the front image and
+the episode's wrist.npy (recorded with --wrist-camera). Writes OUT/io.safetensors with the layout of
+tests/data/golden_flow/io.safetensors (input.image.{c}, input.state, input.noise, out.vision,
 out.llm_layer.{i}, out.head_prepare.*, out.head_step.{m}, out.actions; F32) and metadata
 instruction, token_ids, case, generator, model (its folder), model_sha256 (of model.safetensors),
 episode, call, noise_seed. It also runs the float32 model and prints its error against float64
@@ -81,7 +82,15 @@ def main():
     c = a.call
     instruction = meta_ep["instruction"]
     ids = tok.encode(instruction, cfg["llm"]["max_text_tokens"], warn=False)
-    img = torch.from_numpy(images[c].astype(np.float64))
+    cams = [images]
+    if cfg["image"]["cameras"] == 2:
+        wp = os.path.join(a.episode, "wrist.npy")
+        if not os.path.exists(wp):
+            raise SystemExit(f"{wp}: missing; the model has two cameras (record with --wrist-camera)")
+        cams.append(np.load(wp))
+    elif cfg["image"]["cameras"] != 1:
+        raise SystemExit(f"{a.model}: image.cameras {cfg['image']['cameras']} (1 or 2 supported)")
+    imgs = [torch.from_numpy(cam[c].astype(np.float64)) for cam in cams]
     state = f32(torch.from_numpy(states[c].astype(np.float64)))
     h = cfg["head"]
     noise = f32(torch.from_numpy(runtime_noise(a.noise_seed, h["horizon"] * h["action_dim"])
@@ -89,9 +98,9 @@ def main():
 
     trace = {}
     with torch.no_grad():
-        _, actions = model.step([img], ids, state, noise, trace=trace)
-    io = {"input.image.0": img, "input.state": state, "input.noise": noise,
-          "out.vision": trace["out.vision"]}
+        _, actions = model.step(imgs, ids, state, noise, trace=trace)
+    io = {f"input.image.{k}": im for k, im in enumerate(imgs)}
+    io.update({"input.state": state, "input.noise": noise, "out.vision": trace["out.vision"]})
     for i in range(cfg["llm"]["layers"]):
         io[f"out.llm_layer.{i}"] = trace[f"out.llm_layer.{i}"]
     prep = trace["prepared"]
@@ -117,7 +126,7 @@ def main():
     os.makedirs(a.out, exist_ok=True)
     save_file(io, os.path.join(a.out, "io.safetensors"), dtype="F32", metadata=meta)
 
-    errs = check_f32(model, [img], ids, state, noise, io, cfg)
+    errs = check_f32(model, imgs, ids, state, noise, io, cfg)
     worst = max(max(e for e in v if e == e) for v in errs.values())
     print(f"{case}: {a.model} (sha256 {sha[:16]}...), {meta['episode']} call {c}, "
           f"token_ids {ids}, T = {io['out.vision'].shape[0]}")

@@ -6,9 +6,11 @@
     ... --head ddim_dit --name tiny-cogact --out models/tiny-cogact
     ... --smoke --data /work/data/demos --out /tmp/smoke-model      # about a minute
     ... --device cuda --batch 256 ...                                # CUDA PyTorch 2.x
+    ... --wrist-camera --data /work/data/demos3w ...   # two cameras (front, wrist): image.cameras 2
 
-Samples: one per recorded agent call: front image, state, instruction -> the expert's chunk
-(horizon x 7). Heads: `flow_dit` (GR00T N1.5 recipe: Beta-distributed t, velocity target) or
+Samples: one per recorded agent call: camera image(s), state, instruction -> the expert's chunk
+(horizon x 7). With --wrist-camera the recordings must hold wrist.npy (`dataset.py collect
+--wrist-camera`) and the model sees (front, wrist), the order `evla eval` renders them in. Heads: `flow_dit` (GR00T N1.5 recipe: Beta-distributed t, velocity target) or
 `ddim_dit` (CogACT recipe: uniform timestep, epsilon MSE), both from vla_model.py. Image
 augmentation (random shift of a few pixels, brightness / contrast / per-channel gain jitter),
 AdamW with warmup + cosine decay (over iterations, or over wall-clock time with --minutes), EMA
@@ -66,6 +68,8 @@ def make_config(args, norm):
                 p.setdefault(sec, {}).update(vals)
             else:
                 p[sec] = vals
+    if args.wrist_camera:
+        p["image"]["cameras"] = 2
     p["head"]["type"] = args.head
     p["head"]["steps"] = args.steps or DEFAULT_STEPS[args.head]
     if args.head == "ddim_dit":
@@ -91,9 +95,13 @@ def init_weights(model):
 # Augmentation (device-agnostic torch ops)
 
 def augment(images, gen, shift=3, brightness=0.12, contrast=0.15, gain=0.05):
-    """images [B, H, W, 3] uint8 on the device -> float [B, H, W, 3] in 0..255.
-    Random translation by up to `shift` pixels (edge pixels replicated), then
-    x' = (x - mean) * c + mean + 255 b with per-channel gains."""
+    """images [B, C, H, W, 3] uint8 on the device -> float, same shape, in 0..255.
+    Each camera image is jittered on its own: random translation by up to `shift` pixels (edge
+    pixels replicated), then x' = (x - mean) * c + mean + 255 b with per-channel gains."""
+    if images.dim() == 5:
+        B5, C5 = images.shape[:2]
+        return augment(images.reshape(B5 * C5, *images.shape[2:]), gen, shift, brightness,
+                       contrast, gain).reshape(images.shape)
     B, H, W, _ = images.shape
     dev = images.device
     x = images.float()
@@ -184,7 +192,7 @@ def validate(model, batcher, rows, bs, seed=1234):
     for j in range(0, len(rows), bs):
         r = rows[j:j + bs]
         images, ids, mask, state_n, act_n = batcher.get(r)
-        z, tm = model.backbone(images[:, None], ids, mask)
+        z, tm = model.backbone(images, ids, mask)
         prep = model.prepare_batch(z, state_n, tm)
         loss = head_loss(model, prep, act_n, 1, gen_seed=seed + j)
         g = torch.Generator(device="cpu").manual_seed(seed + 7 + j)
@@ -240,6 +248,8 @@ def main():
     ap.add_argument("--out", required=True, help="model folder to export to")
     ap.add_argument("--preset", default="tiny", choices=[k for k in PRESETS if k != "smoke"])
     ap.add_argument("--config", help="JSON with sections overriding the preset (image/vision/llm/head)")
+    ap.add_argument("--wrist-camera", action="store_true",
+                    help="two cameras (front, wrist): image.cameras = 2, needs wrist.npy recordings")
     ap.add_argument("--steps", type=int, default=0, help="denoising steps M (default flow 4, ddim 10)")
     ap.add_argument("--iters", type=int, default=100000, help="iteration limit")
     ap.add_argument("--minutes", type=float, default=0,
@@ -286,7 +296,8 @@ def main():
     dev = torch.device(args.device)
     t_start = time.time()
 
-    demos = ds.Demos(args.data, max_episodes_per_task=args.max_episodes_per_task)
+    demos = ds.Demos(args.data, max_episodes_per_task=args.max_episodes_per_task,
+                     cameras=2 if args.wrist_camera else 1)
     tr_idx, va_idx = demos.split(args.val_fraction, args.seed)
     norm = demos.norm_stats(tr_idx, args.std_floor)
     words = ds.build_vocab(demos.instructions)
@@ -392,7 +403,7 @@ def main():
         images, ids, mask, state_n, act_n = batcher.sample(args.batch)
         if not args.no_augment:
             images = augment(images, aug_gen, shift=args.shift)
-        z, tm = model.backbone(images[:, None], ids, mask)
+        z, tm = model.backbone(images, ids, mask)
         prep = model.prepare_batch(z, state_n, tm)
         loss = head_loss(model, prep, act_n, args.head_repeats)
         opt.zero_grad(set_to_none=True)
