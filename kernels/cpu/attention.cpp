@@ -94,13 +94,7 @@ void attend_block(const Views& a, const float* q, const float* k, const float* v
   if (a.causal) kend = std::min<int64_t>(a.Tk, q0 + nq + a.off);
   for (int64_t kt0 = 0; kt0 < kend; kt0 += kBK) {
     const int bk = static_cast<int>(std::min<int64_t>(kBK, kend - kt0));
-    int j0 = 0;
-#ifdef EVLA_ATTENTION_X86
-    if constexpr (!std::is_same_v<S, Plain>)  // hd % 8 == 0 on these paths
-      for (; j0 + 8 <= bk; j0 += 8)
-        for (int d = 0; d < hd; d += 8) transpose8x8(k + (kt0 + j0) * a.ldk + d, a.ldk, kT + d * kBK + j0, kBK);
-#endif
-    for (int j = j0; j < bk; ++j) {
+    for (int j = 0; j < bk; ++j) {
       const float* kr = k + (kt0 + j) * a.ldk;
       for (int d = 0; d < hd; ++d) kT[d * kBK + j] = kr[d];
     }
@@ -181,10 +175,10 @@ struct Plain {
 #if defined(__AVX2__) && defined(__FMA__)
 // Hand-written x86 micro-kernels, generic over the vector width: W = 8 (AVX2/FMA, ymm) or
 // W = 16 (AVX-512F, zmm); head_dim must be a multiple of 8 (AVX-512: the last 8 columns of P V
-// masked). Query rows go in groups of R (4 for AVX2's 16 registers, 8 for AVX-512's 32): the scores of R rows x 2W keys live in 2R vector
-// accumulators while head_dim is walked (each pair of K loads feeds 2R FMAs), and P V updates
-// R rows x 2W features of the accumulator per pair of V loads. Rows past the end of the block
-// duplicate the last real row and are discarded.
+// masked). Query rows go in groups of R (4 for AVX2's 16 registers, 8 for AVX-512's 32): the
+// scores of R rows x 2W keys live in 2R vector accumulators while head_dim is walked (each pair
+// of K loads feeds 2R FMAs), and P V updates R rows x 2W features of the accumulator per pair of
+// V loads. The rows left over go in groups of R/2, R/4, ..., 1 (row_tail).
 struct Avx2 {
   static constexpr int W = 8;
   static constexpr int R = 4;  // query rows per micro-tile: 8 ymm accumulators of 16
@@ -240,11 +234,10 @@ inline void transpose8x8(const float* src, int64_t ld, float* dst, int64_t ldd) 
 #endif
 
 // acc rows a[0..R) (+)= sum_{j < nk} p[r][j] v[j][dc .. dc + NV*W), NV in {1, 2}.
-template <class S, int NV>
+template <class S, int R, int NV>
 inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t ldv, int nk,
                      int dc) {
   using V = typename S::V;
-  constexpr int R = S::R;
   V c[R][NV];
   for (int r = 0; r < R; ++r)
     for (int u = 0; u < NV; ++u) c[r][u] = S::loadu(a[r] + dc + u * S::W);  // rows: hd apart
@@ -263,121 +256,169 @@ inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t l
 
 #ifdef __AVX512F__
 // pv_chunk for the last n < 16 columns dc .. dc + n, with masked loads and stores.
+template <int R>
 inline void pv_tail(float* const* a, const float* p, const float* vt, int64_t ldv, int nk, int dc, int n) {
   using S = Avx512;
-  S::V c[S::R];
-  for (int r = 0; r < S::R; ++r) c[r] = S::loadu_n(a[r] + dc, n);
+  S::V c[R];
+  for (int r = 0; r < R; ++r) c[r] = S::loadu_n(a[r] + dc, n);
   for (int j = 0; j < nk; ++j) {
     const S::V vv = S::loadu_n(vt + j * ldv + dc, n);
-    for (int r = 0; r < S::R; ++r) c[r] = S::fma(S::bcast(p + r * kBK + j), vv, c[r]);
+    for (int r = 0; r < R; ++r) c[r] = S::fma(S::bcast(p + r * kBK + j), vv, c[r]);
   }
-  for (int r = 0; r < S::R; ++r) S::storeu_n(a[r] + dc, c[r], n);
+  for (int r = 0; r < R; ++r) S::storeu_n(a[r] + dc, c[r], n);
 }
 #endif
+
+// The tile state one work item carries through its key tiles.
+struct BlockState {
+  const float* kT;  // [hd, kBK] this tile's keys, transposed
+  const float* vP;  // [kBK, hd] this tile's values
+  const float* qs;  // [nq, hd] the scaled queries
+  float* acc;       // [nq, hd] unnormalised output rows
+  float* m;         // running max per row
+  float* l;         // running sum per row
+  float* s;         // [S::R, kBK] scores of one row group
+};
+
+// Rows r0 .. r0 + R of the block against one key tile: scores (R rows x 2W keys in registers
+// while head_dim is walked), the online softmax update, and P V into the accumulator rows.
+template <class S, int R>
+void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, int64_t kt0,
+               int bk) {
+  using V = typename S::V;
+  constexpr int W = S::W, KC = 2 * W;  // KC keys per score micro-tile
+  static_assert(kBK % KC == 0);
+  int lim[R], maxlim = 0;
+  for (int rr = 0; rr < R; ++rr) {
+    lim[rr] = a.causal
+                  ? static_cast<int>(std::clamp<int64_t>(q0 + r0 + rr + a.off + 1 - kt0, 0, bk))
+                  : bk;
+    maxlim = std::max(maxlim, lim[rr]);
+  }
+  if (maxlim <= 0) return;
+  const int nkc = (maxlim + KC - 1) / KC;
+  float* s = t.s;
+  const float* qr[R];
+  for (int r = 0; r < R; ++r) qr[r] = t.qs + (r0 + r) * hd;
+  for (int c = 0; c < nkc; ++c) {
+    V acc_s[R][2];
+    for (int r = 0; r < R; ++r) acc_s[r][0] = acc_s[r][1] = S::zero();
+    const float* kc = t.kT + c * KC;
+    for (int d = 0; d < hd; ++d) {
+      const V k0 = S::load(kc + d * kBK), k1 = S::load(kc + d * kBK + W);
+      for (int r = 0; r < R; ++r) {
+        const V b = S::bcast(qr[r] + d);
+        acc_s[r][0] = S::fma(b, k0, acc_s[r][0]);
+        acc_s[r][1] = S::fma(b, k1, acc_s[r][1]);
+      }
+    }
+    for (int r = 0; r < R; ++r) {
+      S::store(s + r * kBK + c * KC, acc_s[r][0]);
+      S::store(s + r * kBK + c * KC + W, acc_s[r][1]);
+    }
+  }
+  // Online softmax per row over the keys this group touches (n = nkc * KC).
+  const int n = nkc * KC;
+  for (int rr = 0; rr < R; ++rr) {
+    float* sr = s + rr * kBK;
+    const int L = lim[rr];
+    float& m = t.m[r0 + rr];
+    float& l = t.l[r0 + rr];
+    if (L <= 0) {
+      for (int j = 0; j < n; ++j) sr[j] = 0.f;
+      continue;
+    }
+    for (int j = L; j < n; ++j) sr[j] = -INFINITY;
+    const float mt = lane_max(sr, n);
+    const float mnew = std::max(m, mt);
+    const float corr = exp_approx(m - mnew);
+    for (int j = 0; j < n; ++j) {
+      const float p = exp_approx(sr[j] - mnew);
+      sr[j] = j < L ? p : 0.f;
+    }
+    l = l * corr + lane_sum(sr, n);
+    m = mnew;
+    if (corr != 1.f) {
+      float* ai = t.acc + (r0 + rr) * hd;
+      for (int d = 0; d < hd; ++d) ai[d] *= corr;
+    }
+  }
+  float* ar[R];
+  for (int r = 0; r < R; ++r) ar[r] = t.acc + (r0 + r) * hd;
+  int dc = 0;
+  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc);
+  if (dc + W <= hd) {
+    pv_chunk<S, R, 1>(ar, s, t.vP, hd, maxlim, dc);
+    dc += W;
+  }
+#ifdef __AVX512F__
+  if constexpr (W == 16)
+    if (dc < hd) pv_tail<R>(ar, s, t.vP, hd, maxlim, dc, hd - dc);  // hd % 16 == 8
+#endif
+}
+
+// Rows r0 .. r0 + n (n < 2R) in groups of R, R/2, ..., 1: a block of 17 query rows (the DiT's
+// cross-attention) costs 16 + 1 rows, not the 24 of three padded groups of 8.
+template <class S, int R>
+void row_tail(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, int n, int64_t kt0,
+              int bk) {
+  if constexpr (R >= 1) {
+    if (n >= R) {
+      row_group<S, R>(a, t, hd, q0, r0, kt0, bk);
+      r0 += R;
+      n -= R;
+    }
+    if constexpr (R > 1) row_tail<S, R / 2>(a, t, hd, q0, r0, n, kt0, bk);
+  }
+}
 
 template <class S, int HD>
 void attend_block_simd(const Views& a, const float* q, const float* k, const float* v, float* o,
                        int64_t q0, int64_t nq) {
-  using V = typename S::V;
-  constexpr int W = S::W, KC = 2 * W, R = S::R;  // KC keys per score micro-tile
+  constexpr int R = S::R;
   static_assert(kBQ % R == 0);
-  static_assert(kBK % KC == 0);
   const int hd = HD ? HD : a.hd;
   alignas(64) float kT[kMaxHeadDim * kBK];
+  alignas(64) float vP[kBK * kMaxHeadDim];  // the V tile, rows hd apart
   alignas(64) float acc[kBQ * kMaxHeadDim];
   alignas(64) float qs[kBQ * kMaxHeadDim];
   alignas(64) float s[R * kBK];
   float m[kBQ], l[kBQ];
   const int nqi = static_cast<int>(nq);
-  const int nq4 = (nqi + R - 1) / R * R;
-  for (int r = 0; r < nq4; ++r) {
-    const float* src = q + (q0 + std::min(r, nqi - 1)) * a.ldq;
+  for (int r = 0; r < nqi; ++r) {
+    const float* src = q + (q0 + r) * a.ldq;
     float* dst = qs + r * hd;
     for (int d = 0; d < hd; ++d) dst[d] = src[d] * a.scale;
     std::fill(acc + r * hd, acc + (r + 1) * hd, 0.f);
     m[r] = -INFINITY;
     l[r] = 0.f;
   }
+  const BlockState t{kT, vP, qs, acc, m, l, s};
   int64_t kend = a.Tk;
   if (a.causal) kend = std::min<int64_t>(a.Tk, q0 + nq + a.off);
   for (int64_t kt0 = 0; kt0 < kend; kt0 += kBK) {
     const int bk = static_cast<int>(std::min<int64_t>(kBK, kend - kt0));
-    for (int j = 0; j < bk; ++j) {
+    int j0 = 0;
+#ifdef EVLA_ATTENTION_X86
+    if constexpr (!std::is_same_v<S, Plain>)  // hd % 8 == 0 on these paths
+      for (; j0 + 8 <= bk; j0 += 8)
+        for (int d = 0; d < hd; d += 8)
+          transpose8x8(k + (kt0 + j0) * a.ldk + d, a.ldk, kT + d * kBK + j0, kBK);
+#endif
+    for (int j = j0; j < bk; ++j) {
       const float* kr = k + (kt0 + j) * a.ldk;
       for (int d = 0; d < hd; ++d) kT[d * kBK + j] = kr[d];
     }
     if (bk < kBK)
       for (int d = 0; d < hd; ++d)
         for (int j = bk; j < kBK; ++j) kT[d * kBK + j] = 0.f;
+    // The V tile is read once per group of R rows: packed, its rows no longer sit a whole
+    // qkv row apart (several KiB, a stride that maps them onto a few cache sets).
+    for (int j = 0; j < bk; ++j) std::copy_n(v + (kt0 + j) * a.ldv, hd, vP + j * hd);
     prefetch_tile(a, k, v, kt0 + kBK, kend, hd);
-    for (int r0 = 0; r0 < nq4; r0 += R) {
-      int lim[R], maxlim = 0;
-      for (int rr = 0; rr < R; ++rr) {
-        const int64_t row = std::min(r0 + rr, nqi - 1);
-        lim[rr] = a.causal
-                      ? static_cast<int>(std::clamp<int64_t>(q0 + row + a.off + 1 - kt0, 0, bk))
-                      : bk;
-        maxlim = std::max(maxlim, lim[rr]);
-      }
-      if (maxlim <= 0) continue;
-      const int nkc = (maxlim + KC - 1) / KC;
-      const float* qr[R];
-      for (int r = 0; r < R; ++r) qr[r] = qs + (r0 + r) * hd;
-      for (int c = 0; c < nkc; ++c) {
-        V acc_s[R][2];
-        for (int r = 0; r < R; ++r) acc_s[r][0] = acc_s[r][1] = S::zero();
-        const float* kc = kT + c * KC;
-        for (int d = 0; d < hd; ++d) {
-          const V k0 = S::load(kc + d * kBK), k1 = S::load(kc + d * kBK + W);
-          for (int r = 0; r < R; ++r) {
-            const V b = S::bcast(qr[r] + d);
-            acc_s[r][0] = S::fma(b, k0, acc_s[r][0]);
-            acc_s[r][1] = S::fma(b, k1, acc_s[r][1]);
-          }
-        }
-        for (int r = 0; r < R; ++r) {
-          S::store(s + r * kBK + c * KC, acc_s[r][0]);
-          S::store(s + r * kBK + c * KC + W, acc_s[r][1]);
-        }
-      }
-      // Online softmax per row over the keys this group touches (n = nkc * KC).
-      const int n = nkc * KC;
-      for (int rr = 0; rr < R; ++rr) {
-        float* sr = s + rr * kBK;
-        const int L = lim[rr];
-        if (L <= 0) {
-          for (int j = 0; j < n; ++j) sr[j] = 0.f;
-          continue;
-        }
-        for (int j = L; j < n; ++j) sr[j] = -INFINITY;
-        const float mt = lane_max(sr, n);
-        const float mnew = std::max(m[r0 + rr], mt);
-        const float corr = exp_approx(m[r0 + rr] - mnew);
-        for (int j = 0; j < n; ++j) {
-          const float p = exp_approx(sr[j] - mnew);
-          sr[j] = j < L ? p : 0.f;
-        }
-        l[r0 + rr] = l[r0 + rr] * corr + lane_sum(sr, n);
-        m[r0 + rr] = mnew;
-        if (corr != 1.f) {
-          float* ai = acc + (r0 + rr) * hd;
-          for (int d = 0; d < hd; ++d) ai[d] *= corr;
-        }
-      }
-      float* ar[R];
-      for (int r = 0; r < R; ++r) ar[r] = acc + (r0 + r) * hd;
-      const float* vt = v + kt0 * a.ldv;
-      int dc = 0;
-      for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, 2>(ar, s, vt, a.ldv, maxlim, dc);
-      if (dc + W <= hd) {
-        pv_chunk<S, 1>(ar, s, vt, a.ldv, maxlim, dc);
-        dc += W;
-      }
-#ifdef __AVX512F__
-      if constexpr (W == 16)
-        if (dc < hd) pv_tail(ar, s, vt, a.ldv, maxlim, dc, hd - dc);  // hd % 16 == 8
-#endif
-    }
+    int r0 = 0;
+    for (; r0 + R <= nqi; r0 += R) row_group<S, R>(a, t, hd, q0, r0, kt0, bk);
+    if (r0 < nqi) row_tail<S, R / 2>(a, t, hd, q0, r0, nqi - r0, kt0, bk);
   }
   for (int i = 0; i < nqi; ++i) {
     float* oi = o + (q0 + i) * a.ldo;
