@@ -3,6 +3,7 @@
 #include "sim/world.h"
 
 #include <mutex>
+#include <string>
 
 namespace evla::sim {
 
@@ -400,6 +401,13 @@ V3 World::drawer_handle() const {
 }
 
 void World::set_action(const float* a) {
+  // A non-finite action would pass std::clamp and reach ODE as NaN joint targets, which aborts the
+  // process inside dWorldQuickStep (found with a noisy expert); refuse it here instead.
+  static const char* const kNames[kActionDim] = {"dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"};
+  for (int i = 0; i < kActionDim; ++i)
+    if (!std::isfinite(a[i]))
+      throw SimError("action[" + std::to_string(i) + "] (" + kNames[i] + ") is " + std::to_string(a[i]) +
+                     ": actions must be finite");
   for (int i = 0; i < 3; ++i) {
     dpos_[i] = std::clamp(double(a[i]), -kMaxTranslation, kMaxTranslation) / kStepsPerTick;
     drot_[i] = std::clamp(double(a[3 + i]), -kMaxRotation, kMaxRotation) / kStepsPerTick;

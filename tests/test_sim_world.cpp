@@ -1,6 +1,7 @@
 // Gripper, grasp assist, conveyor belt, determinism.
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <cstring>
 
 #include "sim/expert.h"
@@ -19,6 +20,21 @@ void ticks(World& w, float dx, float dy, float dz, float g, int n) {
   }
 }
 }  // namespace
+
+TEST_CASE("sim: a non-finite action is refused with its field named, and the world stays usable") {
+  World w;
+  w.begin(Pose{{0.5, 0.0, 0.12}, tcp_down_rotation()});
+  const V3 p0 = w.tcp_pose().p;
+  float a[7] = {0, 0, 0, 0, 0, 0, 1};
+  a[4] = std::nanf("");
+  CHECK_THROWS_WITH_AS(w.set_action(a), doctest::Contains("action[4] (dpitch)"), SimError);
+  a[4] = 0;
+  a[0] = INFINITY;
+  CHECK_THROWS_WITH_AS(w.set_action(a), doctest::Contains("action[0] (dx)"), SimError);
+  ticks(w, 0, 0, 0.01, 1, 3);  // still steps normally
+  CHECK(std::isfinite(w.tcp_pose().p.z));
+  CHECK(w.tcp_pose().p.z > p0.z);
+}
 
 TEST_CASE("sim: gripper holds a cube for 5 simulated seconds while the arm sweeps") {
   World w;

@@ -263,6 +263,11 @@ def main():
     ap.add_argument("--wd", type=float, default=0.01)
     ap.add_argument("--grad-clip", type=float, default=1.0)
     ap.add_argument("--ema", type=float, default=0.998, help="EMA decay (0: off; exported weights)")
+    ap.add_argument("--state-dropout", type=float, default=0.0,
+                    help="probability that a training sample's whole state input is replaced by the "
+                         "training mean (0 after normalisation): forces the image pathway to "
+                         "localise instead of extrapolating the arm's own displacement (the copycat "
+                         "shortcut; models/tiny-gr00t/README.md)")
     ap.add_argument("--shift", type=int, default=3, help="augmentation: max shift in pixels")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--val-fraction", type=float, default=0.04)
@@ -403,6 +408,9 @@ def main():
         images, ids, mask, state_n, act_n = batcher.sample(args.batch)
         if not args.no_augment:
             images = augment(images, aug_gen, shift=args.shift)
+        if args.state_dropout > 0:
+            keep = torch.rand(state_n.shape[0], 1, generator=aug_gen) >= args.state_dropout
+            state_n = state_n * keep.to(state_n.device, state_n.dtype)
         z, tm = model.backbone(images, ids, mask)
         prep = model.prepare_batch(z, state_n, tm)
         loss = head_loss(model, prep, act_n, args.head_repeats)
