@@ -94,6 +94,7 @@ BatchSummary run_batch(const BatchOptions& o, std::FILE* progress, std::FILE* re
     std::unique_ptr<Agent> agent = o.make_agent ? o.make_agent(env) : make_expert(env);
     RunnerOptions ro;
     ro.execute_actions = o.execute_actions;
+    ro.action_noise_m = o.action_noise_m;
     ro.latency = parse_latency_mode(o.latency);
     ro.profile = device_profile(o.profile, o.full_step_flops > 0 ? o.full_step_flops : 1.0);
     ro.max_ticks = o.max_ticks;
@@ -103,6 +104,7 @@ BatchSummary run_batch(const BatchOptions& o, std::FILE* progress, std::FILE* re
     info.image_size = o.image_size;
     info.horizon = agent->horizon();
     info.execute_actions = o.execute_actions;
+    info.action_noise_m = o.action_noise_m;
     info.latency = o.latency;
     info.profile = o.profile;
     const std::string tdir = (fs::path(o.out) / task_name(t)).string();
@@ -194,6 +196,7 @@ BatchSummary run_batch(const BatchOptions& o, std::FILE* progress, std::FILE* re
     j["seed"] = o.seed;
     j["episodes_per_task"] = o.episodes;
     j["execute_actions"] = o.execute_actions;
+    if (o.action_noise_m > 0) j["action_noise_m"] = o.action_noise_m;
     j["latency_mode"] = o.latency;
     if (o.latency == "fixed") j["latency_ms"] = o.latency_ms;
     j["device_profile"] = o.profile;

@@ -26,6 +26,7 @@ struct BatchOptions {
   bool wrist_camera = false;
   int image_size = 64;
   int execute_actions = 8;
+  double action_noise_m = 0;         // RunnerOptions::action_noise_m (DART demonstrations)
   std::string latency = "none";       // none | measured | flops | fixed
   double latency_ms = 72;             // for --latency fixed
   std::string profile = "robot-72ms";

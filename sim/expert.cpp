@@ -72,7 +72,9 @@ class Expert final : public Agent {
       double fr = i0 < horizon_ ? f - i0 : 0.0;
       V3 shift = vp - plan_pos_[last_pick_];  // clamps and wind-up since the plan
       vp = (i0 < horizon_ ? plan_pos_[i0] * (1 - fr) + plan_pos_[i0 + 1] * fr : plan_pos_[horizon_]) + shift;
-      vr = plan_rot_[fr > 0.5 ? i0 + 1 : i0] * transpose(plan_rot_[last_pick_]) * vr;
+      // Re-orthonormalised: the plan inherits vr's scale error, and this product squares it
+      // every call (1e-16 -> overflow after ~60 calls, e.g. a long episode replanned every tick).
+      vr = orthonormalized(plan_rot_[fr > 0.5 ? i0 + 1 : i0] * transpose(plan_rot_[last_pick_]) * vr);
     }
     Ph vph = phase_;
     int dwell_done = int(std::lround((obs.time_s - phase_start_) / kControlDt));

@@ -77,6 +77,21 @@ inline M3 rot_exp(V3 w) {
   r.m[2][0] = k.z * k.x * v - k.y * s; r.m[2][1] = k.z * k.y * v + k.x * s; r.m[2][2] = k.z * k.z * v + c;
   return r;
 }
+// The rotation nearest to r by Gram-Schmidt on its columns (x, then y, z = x cross y): products
+// of many rotations drift off SO(3), and a drift that feeds back into itself grows without bound.
+inline M3 orthonormalized(const M3& r) {
+  V3 x = normalized(r.col(0));
+  V3 y = r.col(1);
+  y = normalized(y - x * dot(x, y));
+  V3 z = cross(x, y);
+  M3 o;
+  for (int i = 0; i < 3; ++i) {
+    o.m[i][0] = x[i];
+    o.m[i][1] = y[i];
+    o.m[i][2] = z[i];
+  }
+  return o;
+}
 // Rotation vector of a rotation matrix (inverse of rot_exp), angle in [0, pi].
 inline V3 rot_log(const M3& r) {
   double tr = r.m[0][0] + r.m[1][1] + r.m[2][2];

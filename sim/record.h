@@ -21,6 +21,7 @@ struct RecordInfo {
   int image_size = 64;
   int horizon = 16;
   int execute_actions = 8;
+  double action_noise_m = 0;  // DART noise of the recording (episode.json key only when > 0)
   std::string latency;
   std::string profile;
 };

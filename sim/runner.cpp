@@ -74,6 +74,15 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
   std::vector<float> cur(size_t(H) * kActionDim, 0.f), next(size_t(H) * kActionDim, 0.f);
   int cursor = H;  // no chunk yet: hold
   float hold[kActionDim] = {0, 0, 0, 0, 0, 0, 1};
+  if (!(opt.action_noise_m >= 0) || opt.action_noise_m > 0.05)
+    throw SimError("action noise must be in [0, 0.05] m per tick");
+  Rng noise_rng(seed ^ 0xA5A5D1CEull);
+  float noisy[kActionDim];
+  // One Gaussian draw (Box-Muller) per translation component.
+  auto gauss = [&noise_rng]() {
+    const double u1 = noise_rng.uniform(1e-12, 1.0), u2 = noise_rng.uniform(0.0, 1.0);
+    return std::sqrt(-2.0 * std::log(u1)) * std::cos(6.283185307179586 * u2);
+  };
   int sub = kStepsPerTick;  // physics steps done in the current action
   std::vector<double> lat, wall;
   World& w = env.world();
@@ -83,7 +92,13 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
   auto physics = [&]() {
     if (sub >= kStepsPerTick) {
       if (cursor < H) {
-        env.set_action(&cur[size_t(cursor) * kActionDim]);
+        const float* a = &cur[size_t(cursor) * kActionDim];
+        if (opt.action_noise_m > 0) {
+          std::copy(a, a + kActionDim, noisy);
+          for (int d = 0; d < 3; ++d) noisy[d] += float(opt.action_noise_m * gauss());
+          a = noisy;
+        }
+        env.set_action(a);
         hold[6] = cur[size_t(cursor) * kActionDim + 6];
         ++cursor;
       } else {

@@ -41,6 +41,11 @@ struct RunnerOptions {
   bool record_steps = false;   // keep per-call records (observation images, state, chunk)
   bool record_images = false;  // copy images into the records (for recording)
   int max_ticks = 0;           // 0: the task's step limit
+  // Demonstrations with noise injection (DART, Laskey et al. 2017): Gaussian noise of this
+  // standard deviation (metres per tick) is added to the translation of every *executed* action;
+  // the recorded chunks stay the agent's clean output, so the data holds corrections from states
+  // off the agent's own path. Deterministic per episode seed. 0: off.
+  double action_noise_m = 0;
 };
 
 struct StepRecord {

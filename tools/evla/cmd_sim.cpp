@@ -27,6 +27,10 @@ CLI::App* add_sim(CLI::App& app) {
   c->add_option("--image-size", sim_args.image_size, "camera image size in pixels (16..224)")->capture_default_str();
   c->add_option("--execute-actions", sim_args.execute_actions, "actions of each chunk executed before the next call")
       ->capture_default_str();
+  c->add_option("--action-noise", sim_args.action_noise_m,
+                 "DART demonstrations: Gaussian noise (m per tick) on each executed action's "
+                 "translation; the recorded chunks stay clean")
+      ->capture_default_str();
   c->add_option("--latency", sim_args.latency, "none | measured | flops | fixed")->capture_default_str();
   c->add_option("--latency-ms", sim_args.latency_ms, "simulated latency per call for --latency fixed")
       ->capture_default_str();
