@@ -22,6 +22,7 @@ struct RecordInfo {
   int horizon = 16;
   int execute_actions = 8;
   double action_noise_m = 0;  // DART noise of the recording (episode.json key only when > 0)
+  std::string labels;         // "" (the chunks are the executed ones) or who labelled them ("expert")
   std::string latency;
   std::string profile;
 };

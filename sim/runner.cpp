@@ -130,7 +130,8 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
       s.wall_s = sr.wall_seconds;
       s.flops = sr.flops;
       s.state = obs.state;
-      s.chunk = next;
+      if (sr.label) s.chunk.assign(sr.label, sr.label + next.size());
+      else s.chunk = next;
       s.action.assign(next.begin(), next.begin() + kActionDim);
       if (opt.record_images) {
         s.image = obs.images[0];

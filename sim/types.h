@@ -33,6 +33,10 @@ struct SimObservation {
 struct StepResult {
   double wall_seconds = 0;  // measured compute time of the call
   double flops = 0;         // executed FLOPs of the call (0 for the expert)
+  // When set (horizon x kActionDim floats, valid until the next call), recordings store this
+  // chunk as the call's label instead of the executed one: DAgger, the learner acts and an
+  // expert labels the states it visits (tools/evla/labeling_agent.h).
+  const float* label = nullptr;
 };
 
 }  // namespace evla::sim

@@ -16,6 +16,7 @@
 #include "tools/evla/backend_args.h"
 #include "tools/evla/command.h"
 #include "tools/evla/eval_trace.h"
+#include "tools/evla/labeling_agent.h"
 #include "tools/evla/policy_agent.h"
 #include "tools/evla/schedule_plot.h"
 
@@ -25,7 +26,7 @@ namespace {
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
   std::string probe = "probe-first", level1 = "residual", head_reuse = "fixed", latency = "none", profile = "robot-72ms";
-  std::string json, markdown, trace, plot;
+  std::string json, markdown, trace, plot, record_expert;
   BackendArgs backend;
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
@@ -84,6 +85,14 @@ int run_eval() {
   if (args.episodes < 1) throw Error("--episodes must be >= 1");
   if (args.plot_episodes < 0) throw Error("--plot-episodes must be >= 0");
   if (!args.plot.empty()) sim::ensure_writable_dir(args.plot);
+  if (!args.record_expert.empty()) {
+    // The recordings are training data: keep them off the evaluation seeds (dataset.py refuses
+    // seeds below 100000 for the same reason).
+    if (args.seed < 1000000)
+      throw Error("--record-expert writes training data: use training seeds (--seed >= 1000000), not " +
+                  std::to_string(args.seed));
+    sim::ensure_writable_dir(args.record_expert);
+  }
   std::unique_ptr<CallTraceFile> trace;
   if (!args.trace.empty()) trace = std::make_unique<CallTraceFile>(args.trace);
   int64_t trace_lines = 0;
@@ -132,12 +141,28 @@ int run_eval() {
                                      agent.last_wall_s()));
         trace_lines++;
       };
+    std::unique_ptr<LabelingAgent> labeler;
+    sim::RecordInfo rinfo;
+    if (!args.record_expert.empty()) {
+      labeler = std::make_unique<LabelingAgent>(agent, env);
+      rinfo.instruction = sim::task_instruction(task);
+      rinfo.image_size = ec.image_size;
+      rinfo.horizon = agent.horizon();
+      rinfo.execute_actions = args.execute_actions;
+      rinfo.latency = args.latency;
+      rinfo.profile = args.profile;
+      rinfo.labels = "expert";
+    }
     for (int e = 0; e < args.episodes; ++e) {
       episode_seed = static_cast<uint64_t>(args.seed + e);
       const bool plot = !args.plot.empty() && e < args.plot_episodes;
-      ro.record_steps = ro.record_images = plot;  // frames only for the plotted episodes
-      sim::EpisodeResult er = sim::run_episode(env, agent, episode_seed, ro);
+      ro.record_steps = ro.record_images = plot || labeler;  // frames: plotted or recorded episodes
+      sim::EpisodeResult er = labeler ? sim::run_episode(env, *labeler, episode_seed, ro)
+                                      : sim::run_episode(env, agent, episode_seed, ro);
       if (plot) write_episode_plots(r.task, er, agent, full, ec.image_size, plots);
+      if (labeler)
+        sim::write_episode((std::filesystem::path(args.record_expert) / r.task / ("ep_" + std::to_string(episode_seed))).string(), er,
+                           rinfo, true);
       r.episodes++;
       r.successes += er.success;
       std::fprintf(stderr, "\r  %-14s episode %d/%d, %d successes", r.task.c_str(), e + 1, args.episodes, r.successes);
@@ -239,6 +264,9 @@ Registrar reg{"eval",
                 c->add_option("--trace", args.trace, "write one JSON line per policy call (levels, signals, FLOPs, wall ms)");
                 c->add_option("--plot", args.plot, "write <task>_ep<seed>_schedule.png and _rollout.png into this folder");
                 c->add_option("--plot-episodes", args.plot_episodes, "episodes per task plotted with --plot (the first N)");
+                c->add_option("--record-expert", args.record_expert,
+                              "DAgger: record every episode into this folder (evla sim --record layout) with the "
+                              "scripted expert's chunk as the label of each state the policy visits (training seeds only)");
                 return c;
               },
               run_eval};

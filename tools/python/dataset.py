@@ -5,6 +5,9 @@ Recording layout (sim/record.h): DIR/<task>/ep_<seed>/ with episode.json and
   chunks.npy [T, K, 7] f4 (the expert's action chunk returned at that call), actions.npy,
   time.npy, latency.npy.
   wrist.npy [T, H, W, 3] u1 when recorded with --wrist-camera.
+DAgger recordings (`evla eval --model M --seed 1000000.. --record-expert DIR`) have the same layout:
+the learner acted, chunks.npy holds the scripted expert's chunk for each visited state, and
+episode.json says "labels": "expert"; they are used whether or not the learner succeeded.
 One sample = one agent call: (camera images, state, instruction) -> the chunk (K x 7); with
 cameras = 2 the images are (front, wrist), the order `evla eval` passes them in.
 
@@ -75,7 +78,9 @@ class Demos:
         for d in dirs:
             with open(os.path.join(d, "episode.json")) as f:
                 meta = json.load(f)
-            if success_only and not meta.get("success", False):
+            # DAgger recordings (`evla eval --record-expert`, labels "expert") are kept whether the
+            # learner succeeded or not: every visited state has the expert's label.
+            if success_only and not meta.get("success", False) and meta.get("labels") != "expert":
                 self.skipped_failed += 1
                 continue
             if int(meta.get("seed", EVAL_SEED_LIMIT)) < EVAL_SEED_LIMIT:
