@@ -79,18 +79,19 @@ inline M3 rot_exp(V3 w) {
 }
 // The rotation nearest to r by Gram-Schmidt on its columns (x, then y, z = x cross y): products
 // of many rotations drift off SO(3), and a drift that feeds back into itself grows without bound.
-inline M3 orthonormalized(const M3& r) {
-  V3 x = normalized(r.col(0));
-  V3 y = r.col(1);
-  y = normalized(y - x * dot(x, y));
-  V3 z = cross(x, y);
-  M3 o;
+inline M3 from_columns(V3 x, V3 y, V3 z) {
+  M3 r;
   for (int i = 0; i < 3; ++i) {
-    o.m[i][0] = x[i];
-    o.m[i][1] = y[i];
-    o.m[i][2] = z[i];
+    r.m[i][0] = x[i];
+    r.m[i][1] = y[i];
+    r.m[i][2] = z[i];
   }
-  return o;
+  return r;
+}
+inline M3 orthonormalized(const M3& r) {
+  const V3 x = normalized(r.col(0));
+  const V3 y = normalized(r.col(1) - x * dot(x, r.col(1)));
+  return from_columns(x, y, cross(x, y));
 }
 // Rotation vector of a rotation matrix (inverse of rot_exp), angle in [0, pi].
 inline V3 rot_log(const M3& r) {

@@ -47,14 +47,7 @@ M3 frame_z(V3 dir) {
   V3 z = normalized(dir);
   V3 t = std::fabs(z.x) < 0.9 ? V3{1, 0, 0} : V3{0, 1, 0};
   V3 x = normalized(cross(t, z));
-  V3 y = cross(z, x);
-  M3 r;
-  for (int i = 0; i < 3; ++i) {
-    r.m[i][0] = x[i];
-    r.m[i][1] = y[i];
-    r.m[i][2] = z[i];
-  }
-  return r;
+  return from_columns(x, cross(z, x), z);
 }
 }  // namespace
 
