@@ -21,6 +21,12 @@ TEST_CASE("model: the trained tiny-gr00t agrees with PyTorch float64 on a record
                test::data_path("agreement_tiny_gr00t/io.safetensors"));
 }
 
+TEST_CASE("model: the trained two-camera tiny-gr00t-wrist agrees with PyTorch float64 on a recorded observation") {
+  // tests/data/agreement_tiny_gr00t_wrist/README.md: front + wrist images, valid for the committed weights only.
+  check_golden("agreement_tiny_gr00t_wrist", test::source_dir() + "/models/tiny-gr00t-wrist",
+               test::data_path("agreement_tiny_gr00t_wrist/io.safetensors"));
+}
+
 TEST_CASE("model: results do not depend on the thread count") {
   const std::string dir = test::data_path("golden_flow");
   tool::OwnedObservation obs = tool::load_observation(dir + "/io.safetensors");
