@@ -205,3 +205,26 @@ TEST_CASE("kernels: attention explicit scale") {
   cpu::attention(pool, qt, kt, vt, ot, s);
   CHECK(rel_err(out.dense(), attention_ref(qt, kt, vt, s)) < kTol);
 }
+
+TEST_CASE("kernels: attention repacks K and V on every call (same buffers, new contents)") {
+  // Long sequences and GQA pack each kv head once per thread and call (HeadCache); a second call
+  // on the same buffers with new keys and values (the next layer, the next step) must see them.
+  Rng rng(15);
+  for (int threads : {1, 2}) {
+    ThreadPool pool(threads);
+    Mat q(200, 128), k(200, 64), v(200, 64), out(200, 128);
+    cpu::AttentionShape s;
+    s.heads = 4;
+    s.kv_heads = 2;
+    s.head_dim = 32;
+    for (int call = 0; call < 2; ++call) {
+      q.randn(rng);
+      k.randn(rng);
+      v.randn(rng);
+      Tensor qt = q.t(), kt = k.t(), vt = v.t(), ot = out.t();
+      cpu::attention(pool, qt, kt, vt, ot, s);
+      INFO("threads " << threads << " call " << call);
+      CHECK(rel_err(out.dense(), attention_ref(qt, kt, vt, s)) < kTol);
+    }
+  }
+}

@@ -5,13 +5,17 @@
 // (head_dim x kBK) so the scores of one query row against the tile are a plain axpy loop over
 // contiguous keys (vectorises without reassociating a reduction), the tile's softmax is folded
 // into a running max / running sum per row (online softmax), and P V is accumulated as axpys over
-// contiguous head_dim. Nothing larger than one kBQ x head_dim accumulator and one tile lives at a
-// time; there is no heap allocation. GQA: query head h reads kv head h / (heads / kv_heads).
+// contiguous head_dim. When a thread runs several query blocks of one kv head (long sequences,
+// GQA) it packs that head's tiles once into a per-thread buffer (HeadCache, grow-only: no heap
+// allocation once a shape has run) instead of once per block. GQA: query head h reads kv head
+// h / (heads / kv_heads).
 // Causal: query i sees keys 0 .. i + (Tk - Tq); a row that sees no key gets zeros.
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <string>
 #include <type_traits>
+#include <vector>
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
@@ -39,6 +43,18 @@ struct Views {
   bool causal;
   float scale;
   int hd;
+};
+
+// One kv head's keys and values packed for the whole sequence, as the per-tile packing would lay
+// them out (K transposed per tile of kBK keys: [tiles][hd][kBK], zero-padded; V [Tk][hd]). A
+// thread that runs several query blocks of the same kv head (long sequences, GQA) packs once per
+// head instead of once per block and tile: at 1024 tokens the per-block packing, strided reads
+// of the qkv buffer, cost ~10% of self-attention. Lives for one attention call (a new call may
+// reuse the same k pointer for other data).
+struct HeadCache {
+  float* kT = nullptr;       // [tiles * hd * kBK]
+  float* vP = nullptr;       // [Tk * hd]
+  const float* k = nullptr;  // the kv head now packed (nullptr: none)
 };
 
 // Software prefetch of the next key tile's K and V rows. Rows of a fused qkv buffer are far apart
@@ -77,7 +93,7 @@ static_assert(kBK % kLanes == 0);
 // One (head, query block). q/k/v/o point at the head's first column.
 template <int HD>
 void attend_block(const Views& a, const float* q, const float* k, const float* v, float* o,
-                  int64_t q0, int64_t nq) {
+                  int64_t q0, int64_t nq, HeadCache*) {
   const int hd = HD ? HD : a.hd;
   alignas(64) float kT[kMaxHeadDim * kBK];
   alignas(64) float acc[kBQ * kMaxHeadDim];
@@ -372,9 +388,32 @@ void row_tail(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, i
   }
 }
 
+// Keys kt0 .. kt0 + bk into one tile: K transposed into kT [hd][kBK] (zero-padded past bk), V
+// rows into vP [bk][hd]. The V tile is read once per group of R rows: packed, its rows no longer
+// sit a whole qkv row apart (several KiB, a stride that maps them onto a few cache sets).
+template <class S>
+void pack_tile(const Views& a, const float* k, const float* v, int64_t kt0, int bk, int hd,
+               float* kT, float* vP) {
+  int j0 = 0;
+#ifdef EVLA_ATTENTION_X86
+  if constexpr (!std::is_same_v<S, Plain>)  // hd % 8 == 0 on these paths
+    for (; j0 + 8 <= bk; j0 += 8)
+      for (int d = 0; d < hd; d += 8)
+        transpose8x8(k + (kt0 + j0) * a.ldk + d, a.ldk, kT + d * kBK + j0, kBK);
+#endif
+  for (int j = j0; j < bk; ++j) {
+    const float* kr = k + (kt0 + j) * a.ldk;
+    for (int d = 0; d < hd; ++d) kT[d * kBK + j] = kr[d];
+  }
+  if (bk < kBK)
+    for (int d = 0; d < hd; ++d)
+      for (int j = bk; j < kBK; ++j) kT[d * kBK + j] = 0.f;
+  for (int j = 0; j < bk; ++j) std::copy_n(v + (kt0 + j) * a.ldv, hd, vP + j * hd);
+}
+
 template <class S, int HD>
 void attend_block_simd(const Views& a, const float* q, const float* k, const float* v, float* o,
-                       int64_t q0, int64_t nq) {
+                       int64_t q0, int64_t nq, HeadCache* cache) {
   constexpr int R = S::R;
   static_assert(kBQ % R == 0);
   const int hd = HD ? HD : a.hd;
@@ -393,29 +432,25 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
     m[r] = -INFINITY;
     l[r] = 0.f;
   }
-  const BlockState t{kT, vP, qs, acc, m, l, s};
+  const BlockState t0{kT, vP, qs, acc, m, l, s};
   int64_t kend = a.Tk;
   if (a.causal) kend = std::min<int64_t>(a.Tk, q0 + nq + a.off);
+  if (cache && cache->k != k) {  // this thread's first block of this kv head: pack all of it
+    for (int64_t p0 = 0; p0 < a.Tk; p0 += kBK)
+      pack_tile<S>(a, k, v, p0, static_cast<int>(std::min<int64_t>(kBK, a.Tk - p0)), hd,
+                   cache->kT + (p0 / kBK) * hd * kBK, cache->vP + p0 * hd);
+    cache->k = k;
+  }
   for (int64_t kt0 = 0; kt0 < kend; kt0 += kBK) {
     const int bk = static_cast<int>(std::min<int64_t>(kBK, kend - kt0));
-    int j0 = 0;
-#ifdef EVLA_ATTENTION_X86
-    if constexpr (!std::is_same_v<S, Plain>)  // hd % 8 == 0 on these paths
-      for (; j0 + 8 <= bk; j0 += 8)
-        for (int d = 0; d < hd; d += 8)
-          transpose8x8(k + (kt0 + j0) * a.ldk + d, a.ldk, kT + d * kBK + j0, kBK);
-#endif
-    for (int j = j0; j < bk; ++j) {
-      const float* kr = k + (kt0 + j) * a.ldk;
-      for (int d = 0; d < hd; ++d) kT[d * kBK + j] = kr[d];
+    BlockState t = t0;
+    if (cache) {
+      t.kT = cache->kT + (kt0 / kBK) * hd * kBK;
+      t.vP = cache->vP + kt0 * hd;
+    } else {
+      pack_tile<S>(a, k, v, kt0, bk, hd, kT, vP);
+      prefetch_tile(a, k, v, kt0 + kBK, kend, hd);
     }
-    if (bk < kBK)
-      for (int d = 0; d < hd; ++d)
-        for (int j = bk; j < kBK; ++j) kT[d * kBK + j] = 0.f;
-    // The V tile is read once per group of R rows: packed, its rows no longer sit a whole
-    // qkv row apart (several KiB, a stride that maps them onto a few cache sets).
-    for (int j = 0; j < bk; ++j) std::copy_n(v + (kt0 + j) * a.ldv, hd, vP + j * hd);
-    prefetch_tile(a, k, v, kt0 + kBK, kend, hd);
     int r0 = 0;
     for (; r0 + R <= nqi; r0 += R) row_group<S, R>(a, t, hd, q0, r0, kt0, bk);
     if (r0 < nqi) row_tail<S, R / 2>(a, t, hd, q0, r0, nqi - r0, kt0, bk);
@@ -433,7 +468,7 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
 }
 
 using BlockFn = void (*)(const Views&, const float*, const float*, const float*, float*, int64_t,
-                         int64_t);
+                         int64_t, HeadCache*);
 
 BlockFn pick(int hd, bool portable) {
 #ifdef EVLA_ATTENTION_X86
@@ -524,7 +559,20 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
   const int64_t items = int64_t{s.heads} * nqb;
   const double work = 4.0 * Tq * Tk * s.heads * s.head_dim;
   const int64_t min_chunk = work < kMinParallelFlops ? items : 1;
+  // Several query blocks per kv head (a long sequence, or GQA): pack each kv head once per thread
+  // (HeadCache). The buffer is per thread and grow-only: no allocation once a shape has run.
+  const bool per_head = nqb * group >= 2;
+  const int64_t tiles = (Tk + kBK - 1) / kBK;
+  const size_t cache_floats = static_cast<size_t>((tiles * kBK + Tk) * s.head_dim + 16);
   pool.parallel_for(items, [&](int64_t b, int64_t e) {
+    HeadCache cache;
+    if (per_head) {
+      thread_local std::vector<float> head_buf;
+      if (head_buf.size() < cache_floats) head_buf.resize(cache_floats);
+      const auto addr = reinterpret_cast<uintptr_t>(head_buf.data());
+      cache.kT = head_buf.data() + ((64 - addr % 64) % 64) / sizeof(float);
+      cache.vP = cache.kT + tiles * kBK * s.head_dim;
+    }
     for (int64_t it = b; it < e; ++it) {
       const int h = static_cast<int>(it / nqb);
       const int64_t j = it % nqb;
@@ -532,7 +580,8 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
       const int g = h / group;
       const int64_t q0 = qb * kBQ, nq = std::min<int64_t>(kBQ, Tq - q0);
       fn(a, a.q + int64_t{h} * s.head_dim, a.k + int64_t{g} * s.head_dim,
-         a.v + int64_t{g} * s.head_dim, a.o + int64_t{h} * s.head_dim, q0, nq);
+         a.v + int64_t{g} * s.head_dim, a.o + int64_t{h} * s.head_dim, q0, nq,
+         per_head ? &cache : nullptr);
     }
   }, min_chunk);
 }

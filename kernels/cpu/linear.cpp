@@ -10,6 +10,7 @@
 
 #include "kernels/cpu/activations_inl.h"
 #include "kernels/cpu/parallel_inl.h"
+#include "kernels/cpu/skinny_gemm.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
@@ -53,9 +54,10 @@ bool one_row_prefers_sgemm(int64_t n, int64_t K) {
   return blas_has_avx512_kernels() && n < 1536 && n * K <= 256 * 1024;
 }
 
-// One GEMM block: y[rows, n] (+)= x[rows, K] w[n, K]^T.
+// One GEMM block: y[rows, n] (+)= x[rows, K] w[n, K]^T. `skinny`: a few rows against a weight
+// that streams from memory (decided on the whole weight, skinny_gemm.h).
 void gemm_block(const float* x, int64_t ldx, const float* w, int64_t K, float* y, int64_t ldy,
-                int64_t rows, int64_t n, bool accumulate) {
+                int64_t rows, int64_t n, bool accumulate, bool skinny) {
   if (K == 0) {
     if (!accumulate)
       for (int64_t r = 0; r < rows; ++r) std::fill(y + r * ldy, y + r * ldy + n, 0.f);
@@ -66,6 +68,7 @@ void gemm_block(const float* x, int64_t ldx, const float* w, int64_t K, float* y
                 static_cast<int>(K), x, 1, accumulate ? 1.f : 0.f, y, 1);
     return;
   }
+  if (skinny && skinny_gemm(x, ldx, w, K, y, ldy, rows, n, accumulate)) return;
   cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(rows),
               static_cast<int>(n), static_cast<int>(K), 1.f, x, static_cast<int>(ldx), w,
               static_cast<int>(K), accumulate ? 1.f : 0.f, y, static_cast<int>(ldy));
@@ -87,6 +90,7 @@ void linear(ThreadPool& pool, const Tensor& x, const Tensor& w, const float* bia
     throw Error("linear: accumulate with an activation epilogue is not supported");
   if (M == 0 || N == 0) return;
   const int64_t ldx = x.row_stride(), ldy = y.row_stride();
+  const bool skinny = skinny_gemm_applies(M, N, K);
   // Tiles of 64 output features keep each sgemm call big enough to be efficient; a thread's
   // contiguous range of tiles is one sgemm call.
   constexpr int64_t tile = 64;
@@ -95,20 +99,20 @@ void linear(ThreadPool& pool, const Tensor& x, const Tensor& w, const float* bia
   // Small problems stay on one thread (see parallel_inl.h).
   const bool tiny = 2.0 * M * N * K < kMinParallelFlops;
   if (tiny || threads == 1) {
-    gemm_block(x.data, ldx, w.data, K, y.data, ldy, M, N, accumulate);
+    gemm_block(x.data, ldx, w.data, K, y.data, ldy, M, N, accumulate, skinny);
     epilogue_rows(y.data, ldy, M, N, bias, ep);
     return;
   }
   if (tiles >= threads || M < 16 * threads) {
     pool.parallel_for(tiles, [&](int64_t t0, int64_t t1) {
       const int64_t n0 = t0 * tile, n1 = std::min(N, t1 * tile), nn = n1 - n0;
-      gemm_block(x.data, ldx, w.data + n0 * K, K, y.data + n0, ldy, M, nn, accumulate);
+      gemm_block(x.data, ldx, w.data + n0 * K, K, y.data + n0, ldy, M, nn, accumulate, skinny);
       epilogue_rows(y.data + n0, ldy, M, nn, bias ? bias + n0 : nullptr, ep);
     }, 1);
   } else {
     pool.parallel_for(M, [&](int64_t r0, int64_t r1) {
       gemm_block(x.data + r0 * ldx, ldx, w.data, K, y.data + r0 * ldy, ldy, r1 - r0, N,
-                 accumulate);
+                 accumulate, skinny);
       epilogue_rows(y.data + r0 * ldy, ldy, r1 - r0, N, bias, ep);
     }, 16);
   }

@@ -1,6 +1,5 @@
 #include "tools/evla/labeling_agent.h"
 
-#include "runtime/error.h"
 #include "sim/expert.h"
 
 namespace evla::tool {

@@ -1,0 +1,152 @@
+// Skinny GEMM (few rows, large weight): y[rows, n] (+)= x[rows, K] w[n, K]^T as dot products.
+//
+// Micro-tile = MR rows of x against NB rows of w: MR x NB zmm accumulators hold 16-lane partial
+// dot products while K is walked, so each weight load feeds MR FMAs and each x load NB FMAs
+// (3 x 8: 24 accumulators, 11 loads per 24 FMAs; 8 weight rows per tile stream the weight
+// ~1.4x faster than 4 rows x 6, measured on the project VM). K is cut into blocks of kKC so that
+// the weight block (NB x kKC) stays in L1 while every row group of x passes over it; the partial
+// sums wait in a small stack buffer between K blocks and are reduced across lanes once at the
+// end. Every weight element is read from memory once.
+#include "kernels/cpu/skinny_gemm.h"
+
+#include <algorithm>
+#include <vector>
+
+#ifdef __AVX512F__
+#include <immintrin.h>
+#endif
+
+namespace evla::cpu {
+
+#ifdef __AVX512F__
+namespace {
+
+constexpr int kNB = 8;           // weight rows per micro-tile
+constexpr int kMR = 3;           // x rows per micro-tile
+constexpr int kMaxRows = 32;     // rows the partial-sum buffer holds
+constexpr int64_t kKC = 256;     // K block: 32 rows x 1 KiB of x + 4 KiB of w in L1
+
+// acc[M][N] over k0 .. k0 + kc (the last < 16 columns masked), starting from part or zero.
+template <int M, int N>
+void micro(const float* x, int64_t ldx, const float* w, int64_t K, int64_t k0, int64_t kc,
+           __m512* part, bool first) {
+  __m512 acc[M][N];
+  for (int i = 0; i < M; ++i)
+    for (int j = 0; j < N; ++j) acc[i][j] = first ? _mm512_setzero_ps() : part[i * kNB + j];
+  const int64_t end = k0 + kc;
+  int64_t k = k0;
+  for (; k + 16 <= end; k += 16) {
+    __m512 wv[N];
+    for (int j = 0; j < N; ++j) wv[j] = _mm512_loadu_ps(w + j * K + k);
+    for (int i = 0; i < M; ++i) {
+      const __m512 xv = _mm512_loadu_ps(x + i * ldx + k);
+      for (int j = 0; j < N; ++j) acc[i][j] = _mm512_fmadd_ps(xv, wv[j], acc[i][j]);
+    }
+  }
+  if (k < end) {
+    const __mmask16 m = static_cast<__mmask16>((1u << (end - k)) - 1u);
+    __m512 wv[N];
+    for (int j = 0; j < N; ++j) wv[j] = _mm512_maskz_loadu_ps(m, w + j * K + k);
+    for (int i = 0; i < M; ++i) {
+      const __m512 xv = _mm512_maskz_loadu_ps(m, x + i * ldx + k);
+      for (int j = 0; j < N; ++j) acc[i][j] = _mm512_fmadd_ps(xv, wv[j], acc[i][j]);
+    }
+  }
+  for (int i = 0; i < M; ++i)
+    for (int j = 0; j < N; ++j) part[i * kNB + j] = acc[i][j];
+}
+
+// Sum of the 16 lanes, folded in halves through the vector extension (GCC 12's reduce and
+// extract intrinsics trip -Wmaybe-uninitialized inside its own header).
+inline float lane_sum(__m512 v) {
+  typedef float V16 __attribute__((vector_size(64)));
+  typedef float V8 __attribute__((vector_size(32)));
+  typedef float V4 __attribute__((vector_size(16)));
+  const V16 x = reinterpret_cast<V16>(v);
+  const V8 a = __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7) +
+               __builtin_shufflevector(x, x, 8, 9, 10, 11, 12, 13, 14, 15);
+  const V4 b = __builtin_shufflevector(a, a, 0, 1, 2, 3) + __builtin_shufflevector(a, a, 4, 5, 6, 7);
+  return (b[0] + b[2]) + (b[1] + b[3]);
+}
+
+using MicroFn = void (*)(const float*, int64_t, const float*, int64_t, int64_t, int64_t, __m512*,
+                         bool);
+
+template <int M, int N = 1>
+MicroFn micro_for_n(int n) {
+  if constexpr (N < kNB) {
+    if (n == N) return micro<M, N>;
+    return micro_for_n<M, N + 1>(n);
+  } else {
+    (void)n;
+    return micro<M, kNB>;
+  }
+}
+
+MicroFn micro_for(int m, int n) {
+  switch (m) {
+    case 1: return micro_for_n<1>(n);
+    case 2: return micro_for_n<2>(n);
+    case 3: return micro_for_n<3>(n);
+    case 4: return micro_for_n<4>(n);
+    case 5: return micro_for_n<5>(n);
+    default: return micro_for_n<6>(n);
+  }
+}
+
+}  // namespace
+#endif
+
+bool skinny_gemm_applies(int64_t rows, int64_t n, int64_t K) {
+#ifdef __AVX512F__
+  // Weights of >= 2 MiB do not stay in this VM's caches between steps (they are what the sgemm
+  // path streams slowly); below that sgemm's packed panels are reused and win.
+  return rows >= 2 && rows <= kMaxRows && K >= 64 && n * K >= (int64_t{1} << 19);
+#else
+  (void)rows, (void)n, (void)K;
+  return false;
+#endif
+}
+
+bool skinny_gemm(const float* x, int64_t ldx, const float* w, int64_t K, float* y, int64_t ldy,
+                 int64_t rows, int64_t n, bool accumulate) {
+#ifdef __AVX512F__
+  alignas(64) __m512 part[kMaxRows * kNB];
+  // x is copied once per call to rows kx = K + 16 floats apart: rows K = 1536 floats apart sit
+  // 6 KiB apart, i.e. on the same two of L1's 64 sets, and the 17 x rows plus 4 weight rows of a
+  // micro-tile then evict each other. Grow-only per thread: no allocation after the first call.
+  const int64_t kx = K + 16;
+  thread_local std::vector<float> xpack;
+  if (static_cast<int64_t>(xpack.size()) < std::min<int64_t>(rows, kMaxRows) * kx)
+    xpack.resize(std::min<int64_t>(rows, kMaxRows) * kx);
+  for (int64_t r0 = 0; r0 < rows; r0 += kMaxRows) {  // more rows than the buffer: slabs
+    const int64_t nr = std::min<int64_t>(kMaxRows, rows - r0);
+    for (int64_t i = 0; i < nr; ++i) std::copy_n(x + (r0 + i) * ldx, K, xpack.data() + i * kx);
+    const float* xs = xpack.data();
+    for (int64_t n0 = 0; n0 < n; n0 += kNB) {
+      const int nb = static_cast<int>(std::min<int64_t>(kNB, n - n0));
+      const float* wb = w + n0 * K;
+      for (int64_t k0 = 0; k0 < K; k0 += kKC) {
+        const int64_t kc = std::min(kKC, K - k0);
+        for (int64_t m0 = 0; m0 < nr; m0 += kMR) {
+          const int mr = static_cast<int>(std::min<int64_t>(kMR, nr - m0));
+          micro_for(mr, nb)(xs + m0 * kx, kx, wb, K, k0, kc, part + m0 * kNB, k0 == 0);
+        }
+      }
+      for (int64_t i = 0; i < nr; ++i) {
+        float* yr = y + (r0 + i) * ldy + n0;
+        for (int j = 0; j < nb; ++j) {
+          const float s = lane_sum(part[i * kNB + j]);
+          yr[j] = accumulate ? yr[j] + s : s;
+        }
+      }
+    }
+  }
+  return true;
+#else
+  (void)x, (void)ldx, (void)w, (void)K, (void)y, (void)ldy, (void)rows, (void)n, (void)accumulate;
+  return false;
+#endif
+}
+
+}  // namespace evla::cpu
