@@ -109,7 +109,7 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
       t.steps = reps;
       t.segments.resize(plan.size());
       for (size_t i = 0; i < plan.size(); ++i) t.segments[i].name = segment_label(plan[i]);
-      std::vector<double> totals;
+      std::vector<double> totals, hooks;
       for (int r = 0; r < reps; ++r) {
         full_step();
         script.target = {lb, lh};
@@ -138,8 +138,11 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
             case SegmentKind::HeadStep: t.head_steps_ms += s / reps; break;
           }
         }
-        t.hooks_ms += (ms - seg_ms) / reps;
+        hooks.push_back(ms - seg_ms);
       }
+      // The hooks' cost is a difference of two timers over a few steps: one preempted step
+      // (tens of us on this shared VM) would dominate a mean, so the median is reported.
+      t.hooks_ms = median(hooks);
       double sum = 0;
       for (double v : totals) sum += v;
       t.mean_ms = sum / std::max<size_t>(1, totals.size());

@@ -30,7 +30,7 @@ struct LevelTiming {
   double mean_ms = 0, median_ms = 0, min_ms = 0, hz = 0;
   double flops = 0;            // executed, the scheduler's own included (StepRecord::flops)
   double scheduler_flops = 0;  // CKA probe + policy
-  double hooks_ms = 0;         // step wall time minus the segments' time: hooks, CKA, copies
+  double hooks_ms = 0;         // step wall time minus the segments' time (median over the steps): hooks, CKA, copies
   // Sums over the segments of each module (ms).
   double vision_ms = 0, llm_ms = 0, prepare_ms = 0, head_steps_ms = 0;
   int steps = 0;
