@@ -24,7 +24,7 @@ namespace {
 constexpr int kNB = 8;           // weight rows per micro-tile
 constexpr int kMR = 3;           // x rows per micro-tile
 constexpr int kMaxRows = 32;     // rows the partial-sum buffer holds
-constexpr int64_t kKC = 256;     // K block: 32 rows x 1 KiB of x + 4 KiB of w in L1
+constexpr int64_t kKC = 256;     // K block: 8 KiB of w in L1 while the row groups pass over it
 
 // acc[M][N] over k0 .. k0 + kc (the last < 16 columns masked), starting from part or zero.
 template <int M, int N>
@@ -83,14 +83,15 @@ MicroFn micro_for_n(int n) {
   }
 }
 
+// The micro-tile for m <= kMR rows of x and n <= kNB rows of w.
+template <int M = 1>
 MicroFn micro_for(int m, int n) {
-  switch (m) {
-    case 1: return micro_for_n<1>(n);
-    case 2: return micro_for_n<2>(n);
-    case 3: return micro_for_n<3>(n);
-    case 4: return micro_for_n<4>(n);
-    case 5: return micro_for_n<5>(n);
-    default: return micro_for_n<6>(n);
+  if constexpr (M < kMR) {
+    if (m == M) return micro_for_n<M>(n);
+    return micro_for<M + 1>(m, n);
+  } else {
+    (void)m;
+    return micro_for_n<kMR>(n);
   }
 }
 
@@ -113,7 +114,7 @@ bool skinny_gemm(const float* x, int64_t ldx, const float* w, int64_t K, float* 
 #ifdef __AVX512F__
   alignas(64) __m512 part[kMaxRows * kNB];
   // x is copied once per call to rows kx = K + 16 floats apart: rows K = 1536 floats apart sit
-  // 6 KiB apart, i.e. on the same two of L1's 64 sets, and the 17 x rows plus 4 weight rows of a
+  // 6 KiB apart, i.e. on the same two of L1's 64 sets, and the x rows and weight rows of a
   // micro-tile then evict each other. Grow-only per thread: no allocation after the first call.
   const int64_t kx = K + 16;
   thread_local std::vector<float> xpack;
