@@ -69,3 +69,36 @@ TEST_CASE("kernels: linear on a GR00T-head shape (17 rows, 2.25 M-float weight) 
     CHECK(rel_err(y.dense(), ref) < kTol);
   }
 }
+
+TEST_CASE("kernels: skinny_gemm on weights at every 4-byte offset from a cache line (alignment peel)") {
+  // safetensors files put tensors at any 4-byte offset; when K is a multiple of 16 the kernel
+  // peels the first (16 - misalignment) columns so that its main loop's loads are aligned. The
+  // weight starts at each of the 16 float offsets of a 64-byte line (and K % 16 != 0: no peel).
+  Mat probe_x(2, 64), probe_w(8, 64), probe_y(2, 8);
+  if (!cpu::skinny_gemm(probe_x.buf.data(), 64, probe_w.buf.data(), 64, probe_y.buf.data(), 8, 2, 8,
+                        false)) {
+    MESSAGE("skinny_gemm: not built for this target (no AVX-512)");
+    return;
+  }
+  Rng rng(13);
+  int cases = 0;
+  for (int64_t K : {16, 48, 528, 1040, 100})
+    for (int64_t M : {2, 17})
+      for (int64_t offset = 0; offset < 16; ++offset) {
+        const int64_t N = 9;
+        Mat x(M, K, 5), y(M, N);
+        x.randn(rng);
+        // 64-byte aligned storage with `offset` floats in front of the weight.
+        std::vector<float> store(static_cast<size_t>(N * K + 32));
+        const uintptr_t base = (reinterpret_cast<uintptr_t>(store.data()) + 63) & ~uintptr_t{63};
+        float* w = reinterpret_cast<float*>(base) + offset;
+        std::vector<float> wd = rng.normals(static_cast<size_t>(N * K));
+        std::copy(wd.begin(), wd.end(), w);
+        const auto ref = matmul_ref(x.dense(), std::vector<double>(wd.begin(), wd.end()), nullptr, M, K, N);
+        REQUIRE(cpu::skinny_gemm(x.buf.data(), x.ld, w, K, y.buf.data(), y.ld, M, N, false));
+        INFO("M " << M << " K " << K << " weight offset " << offset << " floats");
+        CHECK(rel_err(y.dense(), ref) < kTol);
+        ++cases;
+      }
+  CHECK(cases == 160);
+}
