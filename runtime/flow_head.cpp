@@ -38,18 +38,37 @@ void VlaModel::run_flow_prepare() {
   }
 }
 
+static float flow_tau(int m, int steps) {
+  return 1000.f * static_cast<float>(m) / static_cast<float>(steps);
+}
+
+void VlaModel::precompute_flow_modulation() {
+  const auto& h = w_.head;
+  const HeadConfig& c = cfg_.head;
+  const int64_t Dh = c.width, L = c.layers;
+  for (int m = 0; m < c.steps; ++m) {
+    // Timestep conditioning c and silu(c), shared by every block's adaLN.
+    cpu::timestep_embedding(flow_tau(m, c.steps), static_cast<int>(Dh), temb_.data);
+    cpu::linear(pool_, temb_, h.time_fc1.w, h.time_fc1.b, csilu_, cpu::Epilogue::Silu);
+    cpu::linear(pool_, csilu_, h.time_fc2.w, h.time_fc2.b, c_);
+    std::memcpy(csilu_.data, c_.data, Dh * sizeof(float));
+    cpu::silu(csilu_.data, Dh);
+    float* row = flow_mod_.row(m);
+    for (int64_t bi = 0; bi < L; ++bi) {
+      Tensor mod(row + bi * 6 * Dh, {1, 6 * Dh});
+      cpu::linear(pool_, csilu_, h.blocks[bi].ada.w, h.blocks[bi].ada.b, mod);
+    }
+    Tensor final_mod(row + L * 6 * Dh, {1, 2 * Dh});
+    cpu::linear(pool_, csilu_, h.final_ada.w, h.final_ada.b, final_mod);
+  }
+}
+
 void VlaModel::run_flow_step(int m, const Tensor& x, Tensor& out) {
   const auto& h = w_.head;
   const HeadConfig& c = cfg_.head;
   const int64_t Dh = c.width, K = c.horizon, Nh = 1 + K, T = tokens();
-  const float tau = 1000.f * static_cast<float>(m) / static_cast<float>(c.steps);
-
-  // Timestep conditioning c and silu(c), shared by every block's adaLN.
-  cpu::timestep_embedding(tau, static_cast<int>(Dh), temb_.data);
-  cpu::linear(pool_, temb_, h.time_fc1.w, h.time_fc1.b, csilu_, cpu::Epilogue::Silu);
-  cpu::linear(pool_, csilu_, h.time_fc2.w, h.time_fc2.b, c_);
-  std::memcpy(csilu_.data, c_.data, Dh * sizeof(float));
-  cpu::silu(csilu_.data, Dh);
+  const float* mod_row = flow_mod_.row(m);  // this step's adaLN modulations (computed at load)
+  cpu::timestep_embedding(flow_tau(m, c.steps), static_cast<int>(Dh), temb_.data);
 
   // Action tokens: w3(silu(w2([w1(x) ; temb]))), written into rows 1..K of X.
   Tensor left = ain_.col_slice(0, Dh);
@@ -66,8 +85,7 @@ void VlaModel::run_flow_step(int m, const Tensor& x, Tensor& out) {
   as.head_dim = static_cast<int>(Dh / c.heads);
   for (size_t bi = 0; bi < h.blocks.size(); ++bi) {
     const DitBlockWeights& b = h.blocks[bi];
-    cpu::linear(pool_, csilu_, b.ada.w, b.ada.b, mod_);
-    const float *sh1 = mod_.data, *sc1 = sh1 + Dh, *g1 = sc1 + Dh, *sh2 = g1 + Dh, *sc2 = sh2 + Dh,
+    const float *sh1 = mod_row + bi * 6 * Dh, *sc1 = sh1 + Dh, *g1 = sc1 + Dh, *sh2 = g1 + Dh, *sc2 = sh2 + Dh,
                 *g2 = sc2 + Dh;
     cpu::adaln_modulate(pool_, X_, sh1, sc1, c.eps, Xn_);
     if (b.cross) {
@@ -85,10 +103,9 @@ void VlaModel::run_flow_step(int m, const Tensor& x, Tensor& out) {
   }
 
   // Final adaLN and the action decoder on the K action tokens.
-  Tensor final_mod = mod_.col_slice(0, 2 * Dh);
-  cpu::linear(pool_, csilu_, h.final_ada.w, h.final_ada.b, final_mod);
+  const float* final_mod = mod_row + c.layers * 6 * Dh;
   Tensor xa = X_.row_slice(1, K), xna = Xn_.row_slice(1, K);
-  cpu::adaln_modulate(pool_, xa, mod_.data, mod_.data + Dh, c.eps, xna);
+  cpu::adaln_modulate(pool_, xa, final_mod, final_mod + Dh, c.eps, xna);
   cpu::linear(pool_, xna, h.dec_fc1.w, h.dec_fc1.b, atmp_, cpu::Epilogue::Silu);
   cpu::linear(pool_, atmp_, h.dec_fc2.w, h.dec_fc2.b, vel_);
   std::memcpy(out.data, x.data, x.numel() * sizeof(float));

@@ -48,6 +48,7 @@ VlaModel::VlaModel(ModelConfig config, SafeTensors weights, ThreadPool& pool)
     for (int m = 0; m < M; ++m) ddim_timesteps_.push_back((M - 1 - m) * (N / M));
   }
   alloc_buffers();
+  if (cfg_.head.type == HeadType::FlowDit) precompute_flow_modulation();
 }
 
 void VlaModel::alloc_buffers() {
@@ -57,13 +58,15 @@ void VlaModel::alloc_buffers() {
   const int64_t Hhd = int64_t(c.llm.heads) * c.llm.head_dim, KVhd = int64_t(c.llm.kv_heads) * c.llm.head_dim;
   const int64_t K = c.head.horizon, A = c.head.action_dim, Nh = 1 + K, M = c.head.steps;
   const int64_t ncross = c.head.type == HeadType::FlowDit ? c.head.layers / 2 : 0;
+  const int64_t flow_mod_floats =
+      c.head.type == HeadType::FlowDit ? M * (c.head.layers * 6 * Dh + 2 * Dh) : 0;
   // Size the arena exactly: every buffer below, each rounded up to the arena alignment.
   auto r = [](int64_t n) { return (n * 4 + 63) / 64 * 64; };
   size_t bytes = r(Np * P * P * 3) + 4 * r(Np * Dv) + r(Np * 3 * Dv) + r(Np * c.vision.mlp) +
                  4 * r(Tm * Dl) + 2 * r(Tm * Hhd) + 2 * r(Tm * KVhd) + r(2 * Tm * c.llm.mlp) +
                  r(c.head.state_dim) + 2 * ncross * r(Tm * Dh) + 6 * r(Dh) + r(6 * Dh) +
                  7 * r(Nh * Dh) + r(Nh * c.head.mlp) + r(K * 2 * Dh) + r(K * Dh) + 3 * r(K * A) +
-                 (M + 1) * r(K * A) + r(Dl);
+                 (M + 1) * r(K * A) + r(Dl) + flow_mod_floats * 4 + 64;
   arena_.reserve(bytes);
   Arena& a = arena_;
   patches_ = a.alloc({Np, P * P * 3}, "vision patches");
@@ -112,6 +115,8 @@ void VlaModel::alloc_buffers() {
   io_.xs.resize(M + 1);
   for (int m = 0; m <= M; ++m) io_.xs[m] = a.alloc({K, A}, "head x");
   pooled_ = a.alloc({1, Dl}, "head pooled z");
+  if (flow_mod_floats > 0)
+    flow_mod_ = a.alloc({M, c.head.layers * 6 * Dh + 2 * Dh}, "head adaLN modulation per step");
 }
 
 void VlaModel::set_images(std::span<const ImageView> images) {
@@ -247,16 +252,18 @@ double VlaModel::segment_flops(const SegmentId& s, bool with_kv) const {
       return f;
     }
     case SegmentKind::HeadStep: {
-      double f = 2 * lin(1, Dh, Dh);  // time mlp
       if (c.head.type == HeadType::FlowDit) {
-        f += lin(K, A, Dh) + lin(K, 2 * Dh, Dh) + lin(K, Dh, Dh);
+        // The time MLP and every adaLN modulation depend on the step only: computed at load
+        // (precompute_flow_modulation), not counted here.
+        double f = lin(K, A, Dh) + lin(K, 2 * Dh, Dh) + lin(K, Dh, Dh);
         for (const auto& b : w_.head.blocks) {
-          f += lin(1, Dh, 6 * Dh) + 2 * lin(Nh, Dh, Dh) + lin(Nh, Dh, c.head.mlp) * 2;
+          f += 2 * lin(Nh, Dh, Dh) + lin(Nh, Dh, c.head.mlp) * 2;
           f += b.cross ? 4 * Nh * T * Dh : 2 * lin(Nh, Dh, Dh) + 4 * Nh * Nh * Dh;
         }
-        f += lin(1, Dh, 2 * Dh) + lin(K, Dh, Dh) + lin(K, Dh, A);
+        f += lin(K, Dh, Dh) + lin(K, Dh, A);
         return f;
       }
+      const double f = 2 * lin(1, Dh, Dh);  // time mlp
       double g = lin(K, A, Dh);
       for (size_t i = 0; i < w_.head.blocks.size(); ++i)
         g += 4 * lin(Nh, Dh, Dh) + 4 * Nh * Nh * Dh + 2 * lin(Nh, Dh, c.head.mlp);

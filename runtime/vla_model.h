@@ -81,6 +81,9 @@ class VlaModel {
   SegmentDevice* device() const { return device_.get(); }
   // What a device needs to build its graph: the bound weights, the inputs, the ddim schedule.
   const ModelWeights& weights() const { return w_; }
+  // flow_dit: row m = every block's adaLN modulation (layers x 6 width) then the final one
+  // (2 width) at head step m, computed at load (an empty tensor for ddim_dit).
+  const Tensor& flow_modulation() const { return flow_mod_; }
   std::span<const ImageView> images() const { return images_; }
   std::span<const int> text_ids() const { return {text_ids_.data(), static_cast<size_t>(n_text_)}; }
   int vision_tokens() const { return vis_tokens_; }
@@ -97,6 +100,7 @@ class VlaModel {
   void run_llm_layer(int i, const Tensor& in, Tensor& out);
   void run_flow_prepare();
   void run_flow_step(int m, const Tensor& x, Tensor& out);
+  void precompute_flow_modulation();
   void run_ddim_prepare();
   void run_ddim_step(int m, const Tensor& x, Tensor& out);
   void ddim_eps(const float* cond, const Tensor& x, int m, Tensor& eps);
@@ -126,6 +130,10 @@ class VlaModel {
   Tensor s_tok_, temb_, c_, csilu_, mod_, X_, Xn_, hq_, hk_, hv_, hattn_, hbranch_, hmlp_;
   Tensor ain_, atmp_, vel_, eps_c_, eps_n_, cbase_, cond_, pooled_;
   std::vector<Tensor> cross_k_, cross_v_;  // per block (empty tensors for self blocks)
+  // flow_dit: the adaLN modulation of every block and the final one, per head step m (row m:
+  // layers x 6 Dh, then 2 Dh). The condition is a function of the step's timestep alone, so it is
+  // computed once at load instead of streaming the ada weights (GR00T: 0.9 GB) at every step.
+  Tensor flow_mod_;
   // Cross-attention K/V depend on z only: head_prepare recomputes them only when the last LLM
   // layer ran since the previous prepare (a scheduler reusing z_bar keeps them).
   uint64_t z_version_ = 0, kv_version_ = ~uint64_t{0};

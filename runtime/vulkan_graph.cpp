@@ -47,7 +47,6 @@ struct DLinear {
 struct DVit { Buffer ln1_w, ln1_b, ln2_w, ln2_b; DLinear qkv, out, fc1, fc2; };
 struct DLlm { Buffer attn_norm, mlp_norm; DLinear q, k, v, o; Mat gate, up, down; };
 struct DDit {
-  DLinear ada;
   Buffer ln1_w, ln1_b, ln2_w, ln2_b;
   bool cross = false;
   DLinear q, k, v, o, fc1, fc2;
@@ -83,7 +82,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   Buffer ln_post_w, ln_post_b;
   std::vector<DLlm> llm;
   Buffer final_norm;
-  DLinear state_fc1, state_fc2, time_fc1, time_fc2, act_w1, act_w2, act_w3, final_ada, dec_fc1,
+  DLinear state_fc1, state_fc2, time_fc1, time_fc2, act_w1, act_w2, act_w3, dec_fc1,
       dec_fc2, cond_proj, action_enc, out;
   Mat hpos;
   std::vector<DDit> dit;
@@ -94,6 +93,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   Mat ntmp, q, k, v, attn;
   Buffer llm_mlp;
   std::vector<Mat> cross_k, cross_v;
+  Mat fmod;  // flow_dit: [steps, layers x 6 Dh + 2 Dh] adaLN modulations (VlaModel::flow_modulation)
   Mat s_tok, temb, cvec, csilu, cbase, mod, X, Xn, hq, hk, hv, hattn, hbranch, hmlp, ain, atmp,
       vel, eps_c, eps_n, diff, pooled;
   // Shared with the host (ModelIo and the camera images).
@@ -188,11 +188,13 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     time_fc1 = lin(p, h.time_fc1);
     time_fc2 = lin(p, h.time_fc2);
     hpos = mat(p, h.pos_embed);
+    // flow_dit: the per-step adaLN modulations the CPU model computed at load replace the ada
+    // weights (they depend on the step's timestep only).
+    if (flow()) fmod = mat(p, model.flow_modulation());
     dit.clear();
     for (const auto& b : h.blocks) {
       DDit d;
       d.cross = b.cross;
-      if (flow()) d.ada = lin(p, b.ada);
       d.ln1_w = opt_vec(p, b.ln1_w, Dh);
       d.ln1_b = opt_vec(p, b.ln1_b, Dh);
       d.ln2_w = opt_vec(p, b.ln2_w, Dh);
@@ -209,7 +211,6 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
       act_w1 = lin(p, h.act_w1);
       act_w2 = lin(p, h.act_w2);
       act_w3 = lin(p, h.act_w3);
-      final_ada = lin(p, h.final_ada);
       dec_fc1 = lin(p, h.dec_fc1);
       dec_fc2 = lin(p, h.dec_fc2);
     } else {
@@ -403,8 +404,8 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     const HeadConfig& hc = c.head;
     const uint32_t Dh = hc.width, K = hc.horizon;
     const float tau = 1000.f * static_cast<float>(m) / static_cast<float>(hc.steps);
-    rec_time_condition(cmd, tau);
-    vk::silu(cmd, cvec, csilu);
+    vk::timestep_embedding(cmd, tau, Dh, temb.buf);
+    const uint64_t row = uint64_t(m) * fmod.cols;
     vk::linear(cmd, xs[m], act_w1.w, act_w1.b, ain.col_slice(0, Dh));
     vk::copy(cmd, temb, ain.col_slice(Dh, Dh));  // broadcast to all K rows
     vk::linear(cmd, ain, act_w2.w, act_w2.b, atmp, cpu::Epilogue::Silu);
@@ -414,10 +415,10 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     const cpu::AttentionShape as = self_shape(hc.heads, Dh);
     for (size_t bi = 0; bi < dit.size(); ++bi) {
       const DDit& b = dit[bi];
-      vk::linear(cmd, csilu, b.ada.w, b.ada.b, mod);
-      const Buffer sh1 = mod.buf.sub_floats(0, Dh), sc1 = mod.buf.sub_floats(Dh, Dh),
-                   g1 = mod.buf.sub_floats(2 * Dh, Dh), sh2 = mod.buf.sub_floats(3 * Dh, Dh),
-                   sc2 = mod.buf.sub_floats(4 * Dh, Dh), g2 = mod.buf.sub_floats(5 * Dh, Dh);
+      const uint64_t o = row + bi * 6 * Dh;
+      const Buffer sh1 = fmod.buf.sub_floats(o, Dh), sc1 = fmod.buf.sub_floats(o + Dh, Dh),
+                   g1 = fmod.buf.sub_floats(o + 2 * Dh, Dh), sh2 = fmod.buf.sub_floats(o + 3 * Dh, Dh),
+                   sc2 = fmod.buf.sub_floats(o + 4 * Dh, Dh), g2 = fmod.buf.sub_floats(o + 5 * Dh, Dh);
       vk::adaln_modulate(cmd, X, sh1, sc1, hc.eps, Xn);
       if (b.cross) {
         vk::linear(cmd, Xn, b.q.w, b.q.b, hq);
@@ -431,8 +432,8 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
       vk::gelu_mlp(cmd, Xn, b.fc1.w, b.fc1.b, b.fc2.w, b.fc2.b, hbranch, hmlp.buf);
       vk::gated_residual(cmd, X, hbranch, g2);
     }
-    vk::linear(cmd, csilu, final_ada.w, final_ada.b, mod.col_slice(0, 2 * Dh));
-    vk::adaln_modulate(cmd, X.row_slice(1, K), mod.buf.sub_floats(0, Dh), mod.buf.sub_floats(Dh, Dh),
+    const uint64_t fo = row + uint64_t(dit.size()) * 6 * Dh;
+    vk::adaln_modulate(cmd, X.row_slice(1, K), fmod.buf.sub_floats(fo, Dh), fmod.buf.sub_floats(fo + Dh, Dh),
                        hc.eps, Xn.row_slice(1, K));
     vk::linear(cmd, Xn.row_slice(1, K), dec_fc1.w, dec_fc1.b, atmp, cpu::Epilogue::Silu);
     vk::linear(cmd, atmp, dec_fc2.w, dec_fc2.b, vel);
