@@ -53,6 +53,22 @@ def find_episodes(root):
                   glob.glob(os.path.join(root, "**", "episode.json"), recursive=True))
 
 
+
+def _concat_releasing(parts):
+    """np.concatenate(parts) that frees each part once it is copied (the list is emptied), so the
+    peak memory is about one copy of the data instead of two: the images of a large DAgger
+    dataset are ~8 GB, and two trainings at once had hit the 24 GB machine's OOM killer."""
+    n = sum(p.shape[0] for p in parts)
+    out = np.empty((n,) + parts[0].shape[1:], parts[0].dtype)
+    row = 0
+    parts.reverse()
+    while parts:
+        p = parts.pop()
+        out[row:row + p.shape[0]] = p
+        row += p.shape[0]
+        del p
+    return out
+
 class Demos:
     """All samples of the successful episodes under one or more roots, in memory.
 
@@ -126,7 +142,7 @@ class Demos:
             tk.append(np.full(T, TASKS.index(task) if task in TASKS else len(TASKS), np.int64))
             ep.append(np.full(T, idx, np.int64))
             tx.append(np.full(T, self.instructions.index(ins), np.int64))
-        self.images = np.concatenate(imgs)
+        self.images = _concat_releasing(imgs)
         self.state = np.concatenate(sts)
         self.chunks = np.concatenate(chs)
         self.task = np.concatenate(tk)
