@@ -54,20 +54,76 @@ def find_episodes(root):
 
 
 
-def _concat_releasing(parts):
-    """np.concatenate(parts) that frees each part once it is copied (the list is emptied), so the
-    peak memory is about one copy of the data instead of two: the images of a large DAgger
-    dataset are ~8 GB, and two trainings at once had hit the 24 GB machine's OOM killer."""
-    n = sum(p.shape[0] for p in parts)
-    out = np.empty((n,) + parts[0].shape[1:], parts[0].dtype)
-    row = 0
-    parts.reverse()
-    while parts:
-        p = parts.pop()
-        out[row:row + p.shape[0]] = p
-        row += p.shape[0]
-        del p
-    return out
+def npy_frames(path):
+    """(shape, dtype, byte offset of the data) of an .npy file, from its header only."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        else:
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        if fortran:
+            raise ValueError(f"{path}: Fortran-ordered array, expected C order")
+        return shape, dtype, f.tell()
+
+
+class EpisodeImages:
+    """The camera images of every sample, read from the recordings' .npy files when a batch asks
+    for them instead of being held in memory: a DAgger dataset's images are 10+ GB (failed
+    episodes run to the time limit), and two trainings on the same recordings then share one copy
+    in the page cache. images[rows] -> uint8 [len(rows), cameras, H, W, 3]."""
+
+    def __init__(self):
+        self.files = []    # per episode: one (path, data offset) per camera
+        self.first = []    # per episode: its first sample index
+        self.n = 0
+        self.frame_shape = None
+
+    def add(self, paths):
+        """Append an episode (one .npy per camera, [T, H, W, 3] uint8 each); returns T."""
+        entry, T = [], None
+        for p in paths:
+            shape, dtype, off = npy_frames(p)
+            if dtype != np.uint8 or len(shape) != 4:
+                raise ValueError(f"{p}: {dtype} {shape}, expected uint8 [T, H, W, 3]")
+            if T is not None and shape[0] != T:
+                raise ValueError(f"{p}: {shape[0]} frames, {paths[0]} has {T}")
+            if self.frame_shape is None:
+                self.frame_shape = tuple(shape[1:])
+            elif tuple(shape[1:]) != self.frame_shape:
+                raise ValueError(f"{p}: frames {shape[1:]}, earlier episodes have {self.frame_shape}")
+            T = shape[0]
+            entry.append((p, off))
+        self.files.append(entry)
+        self.first.append(self.n)
+        self.n += T
+        return T
+
+    @property
+    def shape(self):
+        return (self.n, len(self.files[0]) if self.files else 0) + (self.frame_shape or ())
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, rows):
+        rows = np.atleast_1d(np.asarray(rows))
+        cams = len(self.files[0])
+        fb = int(np.prod(self.frame_shape))
+        out = np.empty((len(rows), cams) + self.frame_shape, np.uint8)
+        eps = np.searchsorted(self.first, rows, side="right") - 1
+        for i, (r, e) in enumerate(zip(rows, eps)):
+            t = int(r) - self.first[e]
+            for c, (p, off) in enumerate(self.files[e]):
+                fd = os.open(p, os.O_RDONLY)
+                try:
+                    buf = os.pread(fd, fb, off + t * fb)
+                finally:
+                    os.close(fd)
+                if len(buf) != fb:
+                    raise ValueError(f"{p}: truncated at frame {t}")
+                out[i, c] = np.frombuffer(buf, np.uint8).reshape(self.frame_shape)
+        return out
 
 class Demos:
     """All samples of the successful episodes under one or more roots, in memory.
@@ -88,7 +144,8 @@ class Demos:
             raise FileNotFoundError(f"no episode.json under {roots}")
         per_task = {}
         self.episodes = []
-        imgs, sts, chs, tk, ep, tx = [], [], [], [], [], []
+        images = EpisodeImages()
+        sts, chs, tk, ep, tx = [], [], [], [], []
         self.instructions = []
         self.skipped_failed = 0
         for d in dirs:
@@ -108,21 +165,17 @@ class Demos:
                 continue
             if not os.path.exists(os.path.join(d, "images.npy")):
                 continue
-            im = np.load(os.path.join(d, "images.npy"))
+            paths = [os.path.join(d, "images.npy")]
             if cameras == 2:
                 wp = os.path.join(d, "wrist.npy")
                 if not os.path.exists(wp):
                     raise FileNotFoundError(f"{wp}: missing; two-camera training needs recordings "
                                             f"made with `evla sim --record --wrist-camera`")
-                wr = np.load(wp)
-                if wr.shape != im.shape:
-                    raise ValueError(f"{wp}: shape {wr.shape}, images.npy has {im.shape}")
-                im = np.stack([im, wr], axis=1)
-            else:
-                im = im[:, None]
+                paths.append(wp)
+            T_img = npy_frames(paths[0])[0][0]
             st = np.load(os.path.join(d, "state.npy")).astype(np.float32)
             ch = np.load(os.path.join(d, "chunks.npy")).astype(np.float32)
-            T = im.shape[0]
+            T = T_img
             if T == 0 or st.shape[0] != T or ch.shape[0] != T:
                 if verbose:
                     print(f"demos: {d}: skipped (T {T}, state {st.shape[0]}, chunks {ch.shape[0]})",
@@ -136,13 +189,13 @@ class Demos:
             self.episodes.append({"dir": d, "task": task, "variant": meta.get("variant", ""),
                                   "seed": int(meta["seed"]), "records": T,
                                   "instruction": ins})
-            imgs.append(im)
+            images.add(paths)
             sts.append(st)
             chs.append(ch)
             tk.append(np.full(T, TASKS.index(task) if task in TASKS else len(TASKS), np.int64))
             ep.append(np.full(T, idx, np.int64))
             tx.append(np.full(T, self.instructions.index(ins), np.int64))
-        self.images = _concat_releasing(imgs)
+        self.images = images
         self.state = np.concatenate(sts)
         self.chunks = np.concatenate(chs)
         self.task = np.concatenate(tk)
@@ -154,7 +207,7 @@ class Demos:
                   f"{self.skipped_failed} failed episodes skipped", flush=True)
 
     def __len__(self):
-        return self.images.shape[0]
+        return len(self.images)
 
     def split(self, val_fraction=0.05, seed=0):
         """Held-out episodes: per (task, variant), the last val_fraction of the episodes in seed
