@@ -127,14 +127,15 @@ def augment(images, gen, shift=3, brightness=0.12, contrast=0.15, gain=0.05):
 class Batcher:
     """Task-balanced random batches from a Demos subset, tensors on the device."""
 
-    def __init__(self, demos, idx, model, tok, device, seed):
+    def __init__(self, demos, idx, model, tok, device, seed, task_weights=None):
         self.d, self.idx, self.model, self.device = demos, np.asarray(idx), model, device
         self.rng = np.random.default_rng(seed)
         tasks = demos.task[self.idx]
         w = np.zeros(len(self.idx))
         for t in np.unique(tasks):
             m = tasks == t
-            w[m] = 1.0 / m.sum()
+            name = ds.TASKS[t] if t < len(ds.TASKS) else ""
+            w[m] = (task_weights or {}).get(name, 1.0) / m.sum()
         self.p = w / w.sum()
         n_max = model.cfg["llm"]["max_text_tokens"]
         enc = [tok.encode(s, n_max) for s in demos.instructions]
@@ -268,6 +269,9 @@ def main():
                          "training mean (0 after normalisation): forces the image pathway to "
                          "localise instead of extrapolating the arm's own displacement (the copycat "
                          "shortcut; models/tiny-gr00t/README.md)")
+    ap.add_argument("--task-weight", action="append", default=[], metavar="TASK=W",
+                    help="sample TASK's batches W times as often as a task of weight 1 (default: "
+                         "every task equally often); repeatable, e.g. --task-weight stack=2")
     ap.add_argument("--shift", type=int, default=3, help="augmentation: max shift in pixels")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--val-fraction", type=float, default=0.04)
@@ -294,6 +298,17 @@ def main():
         args.val_every, args.val_samples, args.warmup = 20, 64, 5
         args.batch, args.export_minutes = min(args.batch, 16), 1e9
         args.val_fraction = 0.5
+    task_weights = {}
+    for tw in args.task_weight:
+        name, _, val = tw.partition("=")
+        if name not in ds.TASKS:
+            raise SystemExit(f"--task-weight {tw}: unknown task '{name}' (tasks: {', '.join(ds.TASKS)})")
+        try:
+            task_weights[name] = float(val)
+        except ValueError:
+            raise SystemExit(f"--task-weight {tw}: weight '{val}' is not a number")
+        if not task_weights[name] > 0:
+            raise SystemExit(f"--task-weight {tw}: the weight must be > 0")
     args.name = args.name or os.path.basename(os.path.normpath(args.out))
     ckpt_path = args.ckpt or f"/tmp/evla-train-{args.name}.pt"
     torch.set_num_threads(args.threads)
@@ -359,7 +374,7 @@ def main():
              "episodes": len(demos.episodes), "args": vars(args), "device": str(dev),
              "torch": torch.__version__, "threads": args.threads})
 
-    batcher = Batcher(demos, tr_idx, model, tok, dev, args.seed + it)
+    batcher = Batcher(demos, tr_idx, model, tok, dev, args.seed + it, task_weights)
     vrng = np.random.default_rng(12345)
     val_rows = va_idx if len(va_idx) <= args.val_samples else np.sort(
         vrng.choice(va_idx, args.val_samples, replace=False))
