@@ -234,7 +234,7 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
     const json& o = *p.find(j, "", "head", true);
     p.check_object(o, "head", {"type", "width", "layers", "heads", "mlp", "eps", "steps", "horizon",
                                "action_dim", "state_dim", "train_timesteps", "beta_start",
-                               "beta_end", "cfg_scale", "clip_sample"});
+                               "beta_end", "cfg_scale", "clip_sample", "noise_scale"});
     const std::string type = p.get_string(o, "head", "type");
     if (type == "flow_dit")
       c.head.type = HeadType::FlowDit;
@@ -257,6 +257,7 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
     c.head.beta_end = p.get_float(o, "head", "beta_end", d.beta_end, false);
     c.head.cfg_scale = p.get_float(o, "head", "cfg_scale", d.cfg_scale, false);
     c.head.clip_sample = p.get_float(o, "head", "clip_sample", d.clip_sample, false);
+    c.head.noise_scale = p.get_float(o, "head", "noise_scale", d.noise_scale, false);
   }
   // normalization (optional, each vector optional)
   {
@@ -314,6 +315,11 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
     std::ostringstream s;
     s << c.head.clip_sample << " must be >= 0 (0 disables clipping)";
     p.fail("head.clip_sample", s.str());
+  }
+  if (!(c.head.noise_scale >= 0.f && std::isfinite(c.head.noise_scale))) {
+    std::ostringstream s;
+    s << c.head.noise_scale << " must be finite and >= 0 (1: the trained noise, 0: a deterministic chunk)";
+    p.fail("head.noise_scale", s.str());
   }
   if (c.head.type == HeadType::DdimDit) {
     if (c.head.train_timesteps < 2)
@@ -380,7 +386,8 @@ std::string config_to_json(const ModelConfig& c) {
                {"beta_start", pretty(c.head.beta_start)},
                {"beta_end", pretty(c.head.beta_end)},
                {"cfg_scale", pretty(c.head.cfg_scale)},
-               {"clip_sample", pretty(c.head.clip_sample)}};
+               {"clip_sample", pretty(c.head.clip_sample)},
+               {"noise_scale", pretty(c.head.noise_scale)}};
   // All four normalization vectors are always written; an empty one (a config built in code)
   // is written as its default (mean 0, std 1), which is what parsing it would give.
   auto vec = [](const std::vector<float>& v, int n, float def) {

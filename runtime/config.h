@@ -22,6 +22,9 @@ struct HeadConfig {
   int train_timesteps = 1000;
   float beta_start = 1e-4f, beta_end = 0.02f;
   float cfg_scale = 1.f, clip_sample = 0.f;
+  // x^0 = noise_scale * N(0, I) (docs/MODEL.md, "Initial noise"): 1 samples the trained
+  // distribution; below 1 moves the start towards its centre (0: one deterministic chunk).
+  float noise_scale = 1.f;
 };
 struct Normalization {
   std::vector<float> state_mean, state_std, action_mean, action_std;

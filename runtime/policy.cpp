@@ -39,6 +39,9 @@ std::unique_ptr<Policy> Policy::load(const std::string& dir, const PolicyOptions
   if (options.backend != "cpu") p->open_vulkan(options);
   if (!p->backend_log_.empty()) std::fprintf(stderr, "%s\n", p->backend_log_.c_str());
   const auto& h = p->model_->config().head;
+  if (options.noise_scale >= 0.f && !std::isfinite(options.noise_scale))
+    throw Error("noise scale: " + std::to_string(options.noise_scale) + " is not finite");
+  p->noise_scale_ = options.noise_scale >= 0.f ? options.noise_scale : h.noise_scale;
   p->noise_.resize(static_cast<size_t>(h.horizon) * h.action_dim);
   p->ids_.reserve(p->model_->config().llm.max_text_tokens + 1);
   p->last_instruction_.reserve(kInstructionReserve);
@@ -89,6 +92,7 @@ void Policy::open_vulkan(const PolicyOptions& options) {
 
 void Policy::reset(uint64_t seed) {
   fill_normal(seed, noise_.data(), static_cast<int64_t>(noise_.size()));
+  scale_noise_rows(0);
   noise_seed_ = seed;
   noise_next_row_ = model_->config().head.horizon;
 }
@@ -101,6 +105,13 @@ void Policy::advance_noise(int rows) {
   // Rows the stream skipped over (rows > K) are never used; the tail continues the stream.
   noise_next_row_ += std::max(0, rows - K);
   for (int r = keep; r < K; ++r) fill_normal_row(noise_seed_, noise_next_row_++, noise_.data() + size_t(r) * A, A);
+  scale_noise_rows(keep);
+}
+
+void Policy::scale_noise_rows(int first_row) {
+  if (noise_scale_ == 1.f) return;
+  const size_t A = static_cast<size_t>(model_->config().head.action_dim);
+  for (size_t i = size_t(first_row) * A; i < noise_.size(); ++i) noise_[i] *= noise_scale_;
 }
 
 void Policy::set_noise(std::span<const float> x0) {

@@ -26,6 +26,8 @@ struct PolicyOptions {
   bool vulkan_validation = false;  // the Khronos validation layer (must be installed)
   bool vulkan_f16 = false;         // linear weights as F16 on the device (16-bit storage)
   std::string vulkan_cpu_segments;  // groups kept on the CPU: vision,llm,head (debugging)
+  // >= 0: replaces the config's head.noise_scale (x^0 = scale * N(0, I)); < 0: the config's.
+  float noise_scale = -1.f;
   // A Vulkan context to use instead of creating one (borrowed; must outlive the policy). Tests
   // share one context under the validation layer this way. A context has one queue and one
   // fence: policies that share it must step from one thread (one policy per thread otherwise).
@@ -37,15 +39,17 @@ class Policy {
   // Loads <dir>/config.json, model.safetensors, vocab.txt; every error names the file.
   static std::unique_ptr<Policy> load(const std::string& dir, const PolicyOptions& options = {});
 
-  // Starts an episode: fills the initial-noise buffer x^0 from the seed (runtime/noise.h).
+  // Starts an episode: fills the initial-noise buffer x^0 from the seed (runtime/noise.h),
+  // times noise_scale().
   void reset(uint64_t seed);
-  // Sets x^0 explicitly (golden tests, replay). n must be horizon * action_dim.
+  // Sets x^0 explicitly (golden tests, replay), used as given (not scaled). n = horizon * action_dim.
   void set_noise(std::span<const float> x0);
   // Aligned head reuse (docs/SCHEDULER.md): moves x^0 up by `rows` rows (row r <- row r + rows)
   // and fills the freed tail from the episode's noise stream, so that row r of x^0 always belongs
   // to the same action of the episode however many chunks were taken. No allocation.
   void advance_noise(int rows);
   std::span<const float> noise() const { return noise_; }  // x^0 of the next step
+  float noise_scale() const { return noise_scale_; }  // head.noise_scale or the load option
 
   // One control step. Validates the observation (sizes, finite state, non-empty instruction),
   // runs the plan, writes the un-normalised chunk. Throws evla::Error naming the bad field.
@@ -69,6 +73,7 @@ class Policy {
   Policy() = default;
   void validate(const Observation& obs) const;
   void open_vulkan(const PolicyOptions& options);
+  void scale_noise_rows(int first_row);  // rows first_row.. of x^0 times noise_scale_
   std::string dir_, backend_, backend_log_;
   std::unique_ptr<vk::Context> own_context_;  // declared before model_: destroyed after it
   std::unique_ptr<ThreadPool> pool_;
@@ -80,6 +85,7 @@ class Policy {
   std::vector<int> ids_;
   std::vector<float> noise_;
   uint64_t noise_seed_ = 0;
+  float noise_scale_ = 1.f;
   int64_t noise_next_row_ = 0;  // the stream row that advance_noise appends next
 };
 

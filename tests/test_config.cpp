@@ -29,7 +29,7 @@ const char* kValid = R"({
   "head":   {"type": "flow_dit", "width": 128, "layers": 4, "heads": 4, "mlp": 384, "eps": 1e-6,
              "steps": 4, "horizon": 16, "action_dim": 3, "state_dim": 2,
              "train_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.02,
-             "cfg_scale": 1.5, "clip_sample": 0.0},
+             "cfg_scale": 1.5, "clip_sample": 0.0, "noise_scale": 0.25},
   "normalization": {"state_mean": [0.5, -1], "state_std": [2, 0.25],
                     "action_mean": [0, 0.1, 0.2], "action_std": [1, 1, 3]}
 })";
@@ -114,7 +114,7 @@ TEST_CASE("io: config valid file parses with every field") {
 
 TEST_CASE("io: config defaults for the ddim keys and the normalization") {
   json j = json::parse(kValid);
-  for (const char* k : {"train_timesteps", "beta_start", "beta_end", "cfg_scale", "clip_sample"})
+  for (const char* k : {"train_timesteps", "beta_start", "beta_end", "cfg_scale", "clip_sample", "noise_scale"})
     j["head"].erase(k);
   j.erase("normalization");
   j["head"]["type"] = "ddim_dit";
@@ -126,6 +126,7 @@ TEST_CASE("io: config defaults for the ddim keys and the normalization") {
   CHECK(c.head.beta_end == 0.02f);
   CHECK(c.head.cfg_scale == 1.f);
   CHECK(c.head.clip_sample == 0.f);
+  CHECK(c.head.noise_scale == 1.f);
   CHECK(c.norm.state_mean == std::vector<float>(2, 0.f));
   CHECK(c.norm.state_std == std::vector<float>(2, 1.f));
   CHECK(c.norm.action_mean == std::vector<float>(3, 0.f));
@@ -160,6 +161,7 @@ TEST_CASE("io: config_to_json round-trips through parse_config") {
   CHECK(b.head.type == HeadType::DdimDit);
   CHECK(b.head.steps == 10);
   CHECK(b.head.clip_sample == 1.5f);
+  CHECK(b.head.noise_scale == 0.25f);
   CHECK(b.head.beta_start == a.head.beta_start);
   CHECK(b.norm.action_mean == a.norm.action_mean);
   CHECK(b.norm.state_std == a.norm.state_std);

@@ -3,6 +3,7 @@
 #include <doctest/doctest.h>
 
 #include <cmath>
+#include <limits>
 #include <vector>
 
 #include "runtime/error.h"
@@ -193,6 +194,48 @@ TEST_CASE("policy: advance_noise follows one noise stream per episode") {
   CHECK_THROWS_WITH_AS(sched::parse_head_reuse("aligned", 0), doctest::Contains("actions executed per call"), Error);
   CHECK(sched::parse_head_reuse("aligned", 8) == 8);
   CHECK(sched::parse_head_reuse("fixed", 8) == 0);
+}
+
+TEST_CASE("policy: noise_scale scales x^0 and its stream; 0 gives the same chunk for every seed") {
+  Fixture unit;  // golden_flow: head.noise_scale is not set, i.e. 1
+  REQUIRE(unit.policy->noise_scale() == 1.f);
+  PolicyOptions half_opt, zero_opt;
+  half_opt.threads = zero_opt.threads = 2;
+  half_opt.noise_scale = 0.5f;
+  zero_opt.noise_scale = 0.f;
+  auto half = Policy::load(test::data_path("golden_flow"), half_opt);
+  auto zero = Policy::load(test::data_path("golden_flow"), zero_opt);
+  CHECK(half->noise_scale() == 0.5f);
+  auto same_half = [&] {
+    const auto a = unit.policy->noise(), b = half->noise();
+    REQUIRE(a.size() == b.size());
+    for (size_t i = 0; i < a.size(); ++i)
+      if (b[i] != 0.5f * a[i]) return false;
+    return true;
+  };
+  unit.policy->reset(9);
+  half->reset(9);
+  CHECK(same_half());
+  unit.policy->advance_noise(3);  // the stream's new rows are scaled too, the kept ones not twice
+  half->advance_noise(3);
+  CHECK(same_half());
+  // Scale 0: x^0 is all zeros, and two episode seeds give bit-identical chunks.
+  ActionChunk c1 = zero->make_chunk(), c2 = zero->make_chunk();
+  zero->reset(1);
+  for (float v : zero->noise()) REQUIRE(v == 0.f);
+  zero->step(unit.obs.view(), c1);
+  zero->reset(2);
+  zero->step(unit.obs.view(), c2);
+  CHECK(c1.data == c2.data);
+  // ... while at scale 1 they differ.
+  unit.policy->reset(1);
+  unit.policy->step(unit.obs.view(), c1);
+  unit.policy->reset(2);
+  unit.policy->step(unit.obs.view(), c2);
+  CHECK(c1.data != c2.data);
+  PolicyOptions bad;
+  bad.noise_scale = std::numeric_limits<float>::infinity();
+  CHECK_THROWS_WITH_AS(Policy::load(test::data_path("golden_flow"), bad), doctest::Contains("noise scale"), Error);
 }
 
 TEST_CASE("scheduler: random policy never picks a masked action and every window completes") {

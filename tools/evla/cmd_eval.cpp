@@ -30,6 +30,7 @@ struct EvalArgs {
   BackendArgs backend;
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
+  float noise_scale = -1.f;  // < 0: the model's head.noise_scale
   bool deviation = false, wrist = false;
 } args;
 
@@ -100,6 +101,7 @@ int run_eval() {
   const std::vector<sim::TaskId> tasks = sim::parse_task_list(args.tasks);
   PolicyOptions popt;
   popt.threads = args.threads;
+  popt.noise_scale = args.noise_scale;
   args.backend.apply(popt);
   auto policy = Policy::load(args.model, popt);
   std::unique_ptr<Policy> shadow;
@@ -113,9 +115,9 @@ int run_eval() {
   lopt.head_shift = sched::parse_head_reuse(args.head_reuse, args.execute_actions);
 
   const ModelConfig& c = policy->model().config();
-  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s\n",
+  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g\n",
               c.name.c_str(), args.scheduler.c_str(), args.probe.c_str(), args.level1.c_str(), args.head_reuse.c_str(), args.episodes,
-              static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str());
+              static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str(), policy->noise_scale());
   std::vector<TaskResult> results;
   for (sim::TaskId task : tasks) {
     const sim::EnvConfig ec = env_config_for(c, task, args.variant, args.wrist);
@@ -218,7 +220,7 @@ int run_eval() {
   nlohmann::json doc = {{"model", c.name}, {"scheduler", args.scheduler}, {"probe", args.probe},
                         {"level1", args.level1}, {"head_reuse", args.head_reuse}, {"variant", args.variant}, {"latency", args.latency},
                         {"profile", args.profile}, {"episodes_per_task", args.episodes}, {"seed", args.seed},
-                        {"execute_actions", args.execute_actions}, {"tasks", jr}};
+                        {"execute_actions", args.execute_actions}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
   if (!args.json.empty()) {
     std::ofstream f(args.json);
     f << doc.dump(2) << "\n";
@@ -233,7 +235,7 @@ int run_eval() {
     std::ofstream f(args.markdown);
     f << "Model `" << c.name << "`, scheduler `" << args.scheduler << "`, " << args.episodes
       << " episodes per task from seed " << args.seed << ", variant " << args.variant << ", latency "
-      << args.latency << ".\n\n" << md;
+      << args.latency << ", noise scale " << policy->noise_scale() << ".\n\n" << md;
     if (!f) throw Error(args.markdown + ": cannot write");
   }
   return 0;
@@ -256,6 +258,8 @@ Registrar reg{"eval",
                 c->add_option("--profile", args.profile, "device profile for --latency flops (robot-72ms, <N>ms)");
                 c->add_option("--execute-actions", args.execute_actions, "actions of each chunk executed per call");
                 c->add_option("--threads", args.threads, "threads (0: all cores)");
+                c->add_option("--noise-scale", args.noise_scale, "x^0 = S * N(0, I), replacing the model's head.noise_scale (1: the trained noise, 0: deterministic)")
+                    ->check(CLI::NonNegativeNumber);
                 args.backend.add_options(c);
                 c->add_flag("--deviation", args.deviation, "also run full compute on the same observations and report the chunk deviation");
                 c->add_flag("--wrist-camera", args.wrist, "render the wrist camera too");

@@ -44,12 +44,12 @@ _SCHEMA = {
     "head": {"type": str, "width": int, "layers": int, "heads": int, "mlp": int, "eps": float,
              "steps": int, "horizon": int, "action_dim": int, "state_dim": int,
              "train_timesteps": int, "beta_start": float, "beta_end": float,
-             "cfg_scale": float, "clip_sample": float},
+             "cfg_scale": float, "clip_sample": float, "noise_scale": float},
     "normalization": {"state_mean": list, "state_std": list, "action_mean": list,
                       "action_std": list},
 }
 HEAD_DEFAULTS = {"train_timesteps": 1000, "beta_start": 1e-4, "beta_end": 0.02,
-                 "cfg_scale": 1.0, "clip_sample": 0.0}
+                 "cfg_scale": 1.0, "clip_sample": 0.0, "noise_scale": 1.0}
 HEAD_TYPES = ("flow_dit", "ddim_dit")
 
 
@@ -128,6 +128,8 @@ def validate_config(cfg, source="config.json"):
         err("head.width", f"must be even, got {hd['width']}")
     if ll["layers"] < 2:
         err("llm.layers", f"must be >= 2, got {ll['layers']}")
+    if not (math.isfinite(hd["noise_scale"]) and hd["noise_scale"] >= 0):
+        err("head.noise_scale", f"must be finite and >= 0, got {hd['noise_scale']}")
     if hd["type"] == "ddim_dit":
         if hd["train_timesteps"] < 2:
             err("head.train_timesteps", "must be >= 2")
