@@ -38,10 +38,6 @@ void VlaModel::run_flow_prepare() {
   }
 }
 
-static float flow_tau(int m, int steps) {
-  return 1000.f * static_cast<float>(m) / static_cast<float>(steps);
-}
-
 void VlaModel::precompute_flow_modulation() {
   const auto& h = w_.head;
   const HeadConfig& c = cfg_.head;
@@ -60,6 +56,7 @@ void VlaModel::precompute_flow_modulation() {
     }
     Tensor final_mod(row + L * 6 * Dh, {1, 2 * Dh});
     cpu::linear(pool_, csilu_, h.final_ada.w, h.final_ada.b, final_mod);
+    std::memcpy(row + flow_modulation_temb_col(c), temb_.data, Dh * sizeof(float));  // action encoder's
   }
 }
 
@@ -67,13 +64,13 @@ void VlaModel::run_flow_step(int m, const Tensor& x, Tensor& out) {
   const auto& h = w_.head;
   const HeadConfig& c = cfg_.head;
   const int64_t Dh = c.width, K = c.horizon, Nh = 1 + K, T = tokens();
-  const float* mod_row = flow_mod_.row(m);  // this step's adaLN modulations (computed at load)
-  cpu::timestep_embedding(flow_tau(m, c.steps), static_cast<int>(Dh), temb_.data);
+  const float* mod_row = flow_mod_.row(m);  // this step's adaLN modulations and temb (computed at load)
+  const float* temb = mod_row + flow_modulation_temb_col(c);
 
   // Action tokens: w3(silu(w2([w1(x) ; temb]))), written into rows 1..K of X.
   Tensor left = ain_.col_slice(0, Dh);
   cpu::linear(pool_, x, h.act_w1.w, h.act_w1.b, left);
-  for (int64_t r = 0; r < K; ++r) std::memcpy(ain_.row(r) + Dh, temb_.data, Dh * sizeof(float));
+  for (int64_t r = 0; r < K; ++r) std::memcpy(ain_.row(r) + Dh, temb, Dh * sizeof(float));
   cpu::linear(pool_, ain_, h.act_w2.w, h.act_w2.b, atmp_, cpu::Epilogue::Silu);
   Tensor act_rows = X_.row_slice(1, K);
   cpu::linear(pool_, atmp_, h.act_w3.w, h.act_w3.b, act_rows);

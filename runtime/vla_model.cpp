@@ -58,8 +58,7 @@ void VlaModel::alloc_buffers() {
   const int64_t Hhd = int64_t(c.llm.heads) * c.llm.head_dim, KVhd = int64_t(c.llm.kv_heads) * c.llm.head_dim;
   const int64_t K = c.head.horizon, A = c.head.action_dim, Nh = 1 + K, M = c.head.steps;
   const int64_t ncross = c.head.type == HeadType::FlowDit ? c.head.layers / 2 : 0;
-  const int64_t flow_mod_floats =
-      c.head.type == HeadType::FlowDit ? M * (c.head.layers * 6 * Dh + 2 * Dh) : 0;
+  const int64_t flow_mod_floats = c.head.type == HeadType::FlowDit ? M * flow_modulation_cols(c.head) : 0;
   // Size the arena exactly: every buffer below, each rounded up to the arena alignment.
   auto r = [](int64_t n) { return (n * 4 + 63) / 64 * 64; };
   size_t bytes = r(Np * P * P * 3) + 4 * r(Np * Dv) + r(Np * 3 * Dv) + r(Np * c.vision.mlp) +
@@ -116,7 +115,7 @@ void VlaModel::alloc_buffers() {
   for (int m = 0; m <= M; ++m) io_.xs[m] = a.alloc({K, A}, "head x");
   pooled_ = a.alloc({1, Dl}, "head pooled z");
   if (flow_mod_floats > 0)
-    flow_mod_ = a.alloc({M, c.head.layers * 6 * Dh + 2 * Dh}, "head adaLN modulation per step");
+    flow_mod_ = a.alloc({M, flow_modulation_cols(c.head)}, "head adaLN modulation per step");
 }
 
 void VlaModel::set_images(std::span<const ImageView> images) {

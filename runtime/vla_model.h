@@ -17,6 +17,12 @@
 
 namespace evla {
 
+// flow_dit timestep of head step m (docs/MODEL.md): tau_m = 1000 m / M.
+inline float flow_tau(int m, int steps) { return 1000.f * static_cast<float>(m) / static_cast<float>(steps); }
+// Layout of a VlaModel::flow_modulation() row: [layers x 6 Dh | final 2 Dh | temb Dh].
+inline int64_t flow_modulation_temb_col(const HeadConfig& h) { return int64_t(h.layers) * 6 * h.width + 2 * h.width; }
+inline int64_t flow_modulation_cols(const HeadConfig& h) { return flow_modulation_temb_col(h) + h.width; }
+
 // The buffers segments read and write across the plan (SegmentIO views point into them): the
 // LLM hidden ping-pong, z, the normalised state and x^0..x^M. In the arena on the CPU; in
 // host-visible device memory when a SegmentDevice is attached.
@@ -81,8 +87,9 @@ class VlaModel {
   SegmentDevice* device() const { return device_.get(); }
   // What a device needs to build its graph: the bound weights, the inputs, the ddim schedule.
   const ModelWeights& weights() const { return w_; }
-  // flow_dit: row m = every block's adaLN modulation (layers x 6 width) then the final one
-  // (2 width) at head step m, computed at load (an empty tensor for ddim_dit).
+  // flow_dit: row m = every block's adaLN modulation (layers x 6 width), the final one
+  // (2 width), then the action encoder's timestep embedding temb(tau_m) (width) at head step m,
+  // computed at load (an empty tensor for ddim_dit). Column offsets: flow_modulation_cols.
   const Tensor& flow_modulation() const { return flow_mod_; }
   std::span<const ImageView> images() const { return images_; }
   std::span<const int> text_ids() const { return {text_ids_.data(), static_cast<size_t>(n_text_)}; }

@@ -403,11 +403,11 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   void rec_flow_step(vk::Cmd& cmd, int m, uint32_t T) {
     const HeadConfig& hc = c.head;
     const uint32_t Dh = hc.width, K = hc.horizon;
-    const float tau = 1000.f * static_cast<float>(m) / static_cast<float>(hc.steps);
-    vk::timestep_embedding(cmd, tau, Dh, temb.buf);
     const uint64_t row = uint64_t(m) * fmod.cols;
     vk::linear(cmd, xs[m], act_w1.w, act_w1.b, ain.col_slice(0, Dh));
-    vk::copy(cmd, temb, ain.col_slice(Dh, Dh));  // broadcast to all K rows
+    // temb(tau_m) from the load-time table, broadcast to all K rows.
+    vk::copy(cmd, fmod.row_slice(m, 1).col_slice(static_cast<uint32_t>(flow_modulation_temb_col(hc)), Dh),
+             ain.col_slice(Dh, Dh));
     vk::linear(cmd, ain, act_w2.w, act_w2.b, atmp, cpu::Epilogue::Silu);
     vk::linear(cmd, atmp, act_w3.w, act_w3.b, X.row_slice(1, K));
     vk::copy(cmd, s_tok, X.row_slice(0, 1));

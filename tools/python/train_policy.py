@@ -226,6 +226,30 @@ class EMA:
             ps.mul_(d).add_(pm.detach(), alpha=1 - d)
 
 
+BACKBONE_PREFIXES = ("vision.", "llm.")
+
+
+def init_backbone(model, words, src):
+    """--init-backbone: copies the vision and llm tensors of the model folder `src` into `model`
+    (a transfer of a trained backbone to another head); refuses a different vocabulary or shape."""
+    from safetensors_io import load_file
+    with open(os.path.join(src, "vocab.txt")) as f:
+        src_words = [w.rstrip("\n") for w in f]
+    if src_words != list(words):
+        raise SystemExit(f"--init-backbone {src}: vocab.txt differs from this data's vocabulary "
+                         f"({len(src_words)} vs {len(words)} words)")
+    tensors, _ = load_file(os.path.join(src, "model.safetensors"))
+    sd = model.state_dict()
+    names = [k for k in sd if k.startswith(BACKBONE_PREFIXES)]
+    bad = [k for k in names if k not in tensors or tuple(tensors[k].shape) != tuple(sd[k].shape)]
+    if bad:
+        raise SystemExit(f"--init-backbone {src}: backbone differs ({bad[:5]})")
+    with torch.no_grad():
+        for k in names:
+            sd[k].copy_(torch.from_numpy(tensors[k]))
+    print(f"backbone ({len(names)} tensors) initialised from {src}; the head starts fresh", flush=True)
+
+
 def atomic_export(model, tok, out, log_path, meta):
     """Writes the model dir into out/.tmp-export then renames file by file."""
     tmp = os.path.join(out, ".tmp-export")
@@ -287,6 +311,12 @@ def main():
     ap.add_argument("--init", default=None,
                     help="start from the weights of an exported model folder (same architecture); "
                          "normalisation, schedule and optimiser start fresh")
+    ap.add_argument("--init-backbone", default=None,
+                    help="copy only the vision and llm tensors from an exported model folder (same "
+                         "backbone shapes and vocabulary, any head); the head starts fresh")
+    ap.add_argument("--backbone-lr-scale", type=float, default=1.0,
+                    help="learning rate of the vision and llm tensors relative to --lr (e.g. 0.25 to "
+                         "keep a transferred backbone)")
     ap.add_argument("--ckpt", default=None, help="checkpoint file (default /tmp/evla-train-<name>.pt)")
     ap.add_argument("--smoke", action="store_true",
                     help="tiny model, 2 episodes per task and variant, 40 iterations: about a minute")
@@ -336,17 +366,21 @@ def main():
             for k, v in sd.items():
                 v.copy_(torch.from_numpy(tensors[k]))
         print(f"initialised from {args.init}", flush=True)
+    if args.init_backbone:
+        init_backbone(model, words, args.init_backbone)
     model.to(dev).train()
     pc = vm.param_counts(model)
     print(f"model {args.name}: {args.head}, params {pc}, train {len(tr_idx)} samples, "
           f"val {len(va_idx)} samples ({len(set(demos.episode[va_idx].tolist()))} episodes)",
           flush=True)
 
-    decay, no_decay = [], []
+    groups = {}  # (backbone?, decay?) -> parameters
     for n, p in model.named_parameters():
-        (decay if p.dim() >= 2 and "embed" not in n else no_decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.wd},
-                             {"params": no_decay, "weight_decay": 0.0}],
+        key = (n.startswith(BACKBONE_PREFIXES), p.dim() >= 2 and "embed" not in n)
+        groups.setdefault(key, []).append(p)
+    opt = torch.optim.AdamW([{"params": ps, "weight_decay": args.wd if dec else 0.0,
+                              "lr_scale": args.backbone_lr_scale if bb else 1.0}
+                             for (bb, dec), ps in sorted(groups.items())],
                             lr=args.lr, betas=(0.9, 0.95))
     ema = EMA(model, args.ema) if args.ema > 0 else None
     it, elapsed_before = 0, 0.0
@@ -419,7 +453,7 @@ def main():
             break
         lr = lr_at(p)
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g["lr_scale"]
         images, ids, mask, state_n, act_n = batcher.sample(args.batch)
         if not args.no_augment:
             images = augment(images, aug_gen, shift=args.shift)
