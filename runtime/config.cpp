@@ -149,6 +149,8 @@ nlohmann::ordered_json pretty_vec(const std::vector<float>& v) {
 
 }  // namespace
 
+const char* head_pool_name(HeadPool p) { return p == HeadPool::Last ? "last" : "mean"; }
+
 const char* head_type_name(HeadType t) {
   switch (t) {
     case HeadType::FlowDit: return "flow_dit";
@@ -234,7 +236,7 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
     const json& o = *p.find(j, "", "head", true);
     p.check_object(o, "head", {"type", "width", "layers", "heads", "mlp", "eps", "steps", "horizon",
                                "action_dim", "state_dim", "train_timesteps", "beta_start",
-                               "beta_end", "cfg_scale", "clip_sample", "noise_scale"});
+                               "beta_end", "cfg_scale", "clip_sample", "noise_scale", "pool"});
     const std::string type = p.get_string(o, "head", "type");
     if (type == "flow_dit")
       c.head.type = HeadType::FlowDit;
@@ -258,6 +260,15 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
     c.head.cfg_scale = p.get_float(o, "head", "cfg_scale", d.cfg_scale, false);
     c.head.clip_sample = p.get_float(o, "head", "clip_sample", d.clip_sample, false);
     c.head.noise_scale = p.get_float(o, "head", "noise_scale", d.noise_scale, false);
+    if (o.contains("pool")) {
+      const std::string pool = p.get_string(o, "head", "pool");
+      if (pool == "mean")
+        c.head.pool = HeadPool::Mean;
+      else if (pool == "last")
+        c.head.pool = HeadPool::Last;
+      else
+        p.fail("head.pool", "'" + pool + "' is not a pooling (expected 'mean' or 'last')");
+    }
   }
   // normalization (optional, each vector optional)
   {
@@ -387,7 +398,8 @@ std::string config_to_json(const ModelConfig& c) {
                {"beta_end", pretty(c.head.beta_end)},
                {"cfg_scale", pretty(c.head.cfg_scale)},
                {"clip_sample", pretty(c.head.clip_sample)},
-               {"noise_scale", pretty(c.head.noise_scale)}};
+               {"noise_scale", pretty(c.head.noise_scale)},
+               {"pool", head_pool_name(c.head.pool)}};
   // All four normalization vectors are always written; an empty one (a config built in code)
   // is written as its default (mean 0, std 1), which is what parsing it would give.
   auto vec = [](const std::vector<float>& v, int n, float def) {

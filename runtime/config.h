@@ -6,6 +6,9 @@
 namespace evla {
 
 enum class HeadType { FlowDit, DdimDit };
+// ddim_dit condition from z: the mean over the tokens, or the last token's z (CogACT's cognition
+// feature: in the causal LLM the last token attends to every token).
+enum class HeadPool { Mean, Last };
 
 struct ImageConfig { int height = 64, width = 64, cameras = 1; };
 struct VisionConfig { int patch = 8, width = 128, layers = 4, heads = 4, mlp = 512; float eps = 1e-6f; };
@@ -25,6 +28,7 @@ struct HeadConfig {
   // x^0 = noise_scale * N(0, I) (docs/MODEL.md, "Initial noise"): 1 samples the trained
   // distribution; below 1 moves the start towards its centre (0: one deterministic chunk).
   float noise_scale = 1.f;
+  HeadPool pool = HeadPool::Mean;  // ddim_dit only
 };
 struct Normalization {
   std::vector<float> state_mean, state_std, action_mean, action_std;
@@ -50,5 +54,6 @@ ModelConfig load_config(const std::string& path);
 // Serialises back to JSON (used by tools and tests; round-trips through parse_config).
 std::string config_to_json(const ModelConfig& c);
 const char* head_type_name(HeadType t);
+const char* head_pool_name(HeadPool p);
 
 }  // namespace evla

@@ -12,10 +12,14 @@ namespace evla {
 void VlaModel::run_ddim_prepare() {
   const auto& h = w_.head;
   const int64_t T = tokens(), Dl = cfg_.llm.width;
-  std::memset(pooled_.data, 0, Dl * sizeof(float));
-  for (int64_t r = 0; r < T; ++r) cpu::add(pooled_.data, io_.z.row(r), pooled_.data, Dl);
-  const float inv = 1.f / static_cast<float>(T);
-  for (int64_t j = 0; j < Dl; ++j) pooled_.data[j] *= inv;
+  if (cfg_.head.pool == HeadPool::Last) {
+    std::memcpy(pooled_.data, io_.z.row(T - 1), Dl * sizeof(float));
+  } else {
+    std::memset(pooled_.data, 0, Dl * sizeof(float));
+    for (int64_t r = 0; r < T; ++r) cpu::add(pooled_.data, io_.z.row(r), pooled_.data, Dl);
+    const float inv = 1.f / static_cast<float>(T);
+    for (int64_t j = 0; j < Dl; ++j) pooled_.data[j] *= inv;
+  }
   cpu::linear(pool_, pooled_, h.cond_proj.w, h.cond_proj.b, cbase_);
   Tensor s(io_.state.data, {1, cfg_.head.state_dim});
   cpu::linear(pool_, s, h.state_fc1.w, h.state_fc1.b, temb_, cpu::Epilogue::Silu);

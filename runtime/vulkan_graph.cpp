@@ -442,7 +442,10 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   }
 
   void rec_ddim_prepare(vk::Cmd& cmd, uint32_t T) {
-    vk::mean_rows(cmd, z.row_slice(0, T), pooled.buf);
+    if (c.head.pool == HeadPool::Last)
+      vk::copy(cmd, z.row_slice(T - 1, 1), pooled);
+    else
+      vk::mean_rows(cmd, z.row_slice(0, T), pooled.buf);
     vk::linear(cmd, pooled, cond_proj.w, cond_proj.b, cbase);
     rec_state_token(cmd, cbase, true);
   }

@@ -101,6 +101,7 @@ TEST_CASE("io: config valid file parses with every field") {
   CHECK(c.head.beta_end == 0.02f);
   CHECK(c.head.cfg_scale == 1.5f);
   CHECK(c.head.clip_sample == 0.f);
+  CHECK(c.head.noise_scale == 0.25f);
   CHECK(c.norm.state_mean == std::vector<float>{0.5f, -1.f});
   CHECK(c.norm.state_std == std::vector<float>{2.f, 0.25f});
   CHECK(c.norm.action_mean == std::vector<float>{0.f, 0.1f, 0.2f});
@@ -127,6 +128,7 @@ TEST_CASE("io: config defaults for the ddim keys and the normalization") {
   CHECK(c.head.cfg_scale == 1.f);
   CHECK(c.head.clip_sample == 0.f);
   CHECK(c.head.noise_scale == 1.f);
+  CHECK(c.head.pool == HeadPool::Mean);
   CHECK(c.norm.state_mean == std::vector<float>(2, 0.f));
   CHECK(c.norm.state_std == std::vector<float>(2, 1.f));
   CHECK(c.norm.action_mean == std::vector<float>(3, 0.f));
@@ -147,6 +149,7 @@ TEST_CASE("io: config_to_json round-trips through parse_config") {
   a.head.type = HeadType::DdimDit;
   a.head.steps = 10;
   a.head.clip_sample = 1.5f;
+  a.head.pool = HeadPool::Last;
   a.llm.eps = 1e-6f;
   const std::string text = config_to_json(a);
   CHECK(contains(text, "\"format\": \"evla-vla-1\""));
@@ -162,6 +165,8 @@ TEST_CASE("io: config_to_json round-trips through parse_config") {
   CHECK(b.head.steps == 10);
   CHECK(b.head.clip_sample == 1.5f);
   CHECK(b.head.noise_scale == 0.25f);
+  CHECK(b.head.pool == HeadPool::Last);
+  CHECK(contains(text, "\"pool\": \"last\""));
   CHECK(b.head.beta_start == a.head.beta_start);
   CHECK(b.norm.action_mean == a.norm.action_mean);
   CHECK(b.norm.state_std == a.norm.state_std);
@@ -274,6 +279,9 @@ TEST_CASE("io: config bad input: every load-time constraint names the field") {
   check_error(error_for("/llm/eps", 0), "llm.eps", "must be > 0");
   check_error(error_for("/llm/rope_theta", -1), "llm.rope_theta", "must be > 0");
   check_error(error_for("/head/clip_sample", -1), "head.clip_sample", "must be >= 0");
+  check_error(error_for("/head/noise_scale", -0.5), "head.noise_scale", "must be finite and >= 0");
+  check_error(error_for("/head/pool", "max"), "head.pool", "'max' is not a pooling");
+  check_error(error_for("/head/pool", 1), "head.pool", "expected a string");
   check_error(error_for("/image/height", 1 << 20), "image", "exceed the limit");
   // ddim_dit-only constraints.
   auto ddim_error = [](const char* key, const json& value) -> std::string {

@@ -15,6 +15,10 @@ TEST_CASE("model: golden ddim_dit (CogACT-like, guidance on) matches the PyTorch
   check_golden("golden_ddim");
 }
 
+TEST_CASE("model: golden ddim_dit with the last-token condition (head.pool last) matches the PyTorch float64 reference") {
+  check_golden("golden_ddim_last");
+}
+
 TEST_CASE("model: the trained tiny-gr00t agrees with PyTorch float64 on a recorded observation") {
   // tests/data/agreement_tiny_gr00t/README.md: valid for the committed weights only.
   check_golden("agreement_tiny_gr00t", test::source_dir() + "/models/tiny-gr00t",

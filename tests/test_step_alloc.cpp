@@ -17,7 +17,7 @@ TEST_CASE("policy: zero heap allocations in 100 steps after warm-up, both head t
     MESSAGE("SKIPPED policy: zero heap allocations: malloc counting is unavailable under sanitizers");
     return;
   }
-  for (const char* name : {"golden_flow", "golden_ddim"}) {
+  for (const char* name : {"golden_flow", "golden_ddim", "golden_ddim_last"}) {
     PolicyOptions opt;
     opt.threads = 2;
     auto p = Policy::load(test::data_path(name), opt);
@@ -73,7 +73,7 @@ TEST_CASE("policy: changing the instruction does not allocate either (episodes c
 
 TEST_CASE("scheduler: aligned head reuse allocates nothing per step either (deltas and x^0 move in place)") {
   if (!diag::alloc_counting_available()) return;
-  for (const char* name : {"golden_flow", "golden_ddim"}) {
+  for (const char* name : {"golden_flow", "golden_ddim", "golden_ddim_last"}) {
     auto p = Policy::load(test::data_path(name), PolicyOptions{});
     tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
     sched::StridePolicy stride(2);  // reuse levels every other step

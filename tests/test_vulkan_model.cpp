@@ -52,7 +52,8 @@ EVLA_VK_TEST("vulkan: whole model, golden flow_dit and ddim_dit match the PyTorc
   // The same 1e-5 relative error per segment as the CPU (tests/test_model_golden.cpp).
   const double flow = test::check_golden("golden_flow", "", "", on_vulkan());
   const double ddim = test::check_golden("golden_ddim", "", "", on_vulkan());
-  MESSAGE("vulkan golden: worst relative error flow_dit " << flow << ", ddim_dit " << ddim);
+  const double last = test::check_golden("golden_ddim_last", "", "", on_vulkan());  // head.pool last
+  MESSAGE("vulkan golden: worst relative error flow_dit " << flow << ", ddim_dit " << ddim << ", last-token " << last);
 }
 
 EVLA_VK_TEST("vulkan: the trained tiny-gr00t agrees with PyTorch float64 on the device too") {
@@ -63,7 +64,7 @@ EVLA_VK_TEST("vulkan: the trained tiny-gr00t agrees with PyTorch float64 on the 
 
 EVLA_VK_TEST("vulkan: segment groups kept on the CPU give the all-device chunk (per-segment fallback)") {
   Scope s;
-  for (const char* model : {"golden_flow", "golden_ddim"}) {
+  for (const char* model : {"golden_flow", "golden_ddim", "golden_ddim_last"}) {
     const std::vector<float> device = golden_chunk(model, on_vulkan());
     PolicyOptions cpu;
     cpu.threads = 2;

@@ -6,7 +6,7 @@
 
 Takes one recorded observation (camera image(s), state, instruction of agent call `--call` of a
 recorded episode), x^0 = the runtime's per-episode noise for --noise-seed (runtime/noise.h,
-reproduced bit-exactly here), and runs one control step of the trained model in float64 with
+reproduced bit-exactly here) times the config's head.noise_scale, as Policy::reset does, and runs one control step of the trained model in float64 with
 exactly the stored F32 weights. A two-camera model (image.cameras 2) takes the front image and
 the episode's wrist.npy (recorded with --wrist-camera). Writes OUT/io.safetensors with the layout of
 tests/data/golden_flow/io.safetensors (input.image.{c}, input.state, input.noise, out.vision,
@@ -93,7 +93,9 @@ def main():
     imgs = [torch.from_numpy(cam[c].astype(np.float64)) for cam in cams]
     state = f32(torch.from_numpy(states[c].astype(np.float64)))
     h = cfg["head"]
-    noise = f32(torch.from_numpy(runtime_noise(a.noise_seed, h["horizon"] * h["action_dim"])
+    # x^0 exactly as Policy::reset(seed): the stream times the config's head.noise_scale.
+    scale = np.float32(h.get("noise_scale", 1.0))
+    noise = f32(torch.from_numpy((scale * runtime_noise(a.noise_seed, h["horizon"] * h["action_dim"]))
                                  .reshape(h["horizon"], h["action_dim"])))
 
     trace = {}

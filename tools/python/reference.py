@@ -69,10 +69,15 @@ def case_configs():
             "state_mean": _q(g.normal(0, 0.5, 8)), "state_std": _q(g.uniform(0.2, 2.0, 8)),
             "action_mean": _q(g.normal(0, 0.1, 7)), "action_std": _q(g.uniform(0.05, 0.5, 7))},
     }
+    # The CogACT cognition-feature condition (head.pool "last"), no guidance.
+    ddim_last = copy.deepcopy(ddim)
+    ddim_last["name"] = "golden-ddim-last"
+    ddim_last["head"].update({"pool": "last", "cfg_scale": 1.0, "clip_sample": 4.0})
     return [
         ("golden_flow", flow, "Put the RED block into the top drawer!", 1001),
         # "zebra" is not in the vocabulary -> <unk>.
         ("golden_ddim", ddim, "pick up the zebra cup,  then stop", 2002),
+        ("golden_ddim_last", ddim_last, "open the drawer", 3003),
     ]
 
 

@@ -44,13 +44,14 @@ _SCHEMA = {
     "head": {"type": str, "width": int, "layers": int, "heads": int, "mlp": int, "eps": float,
              "steps": int, "horizon": int, "action_dim": int, "state_dim": int,
              "train_timesteps": int, "beta_start": float, "beta_end": float,
-             "cfg_scale": float, "clip_sample": float, "noise_scale": float},
+             "cfg_scale": float, "clip_sample": float, "noise_scale": float, "pool": str},
     "normalization": {"state_mean": list, "state_std": list, "action_mean": list,
                       "action_std": list},
 }
 HEAD_DEFAULTS = {"train_timesteps": 1000, "beta_start": 1e-4, "beta_end": 0.02,
-                 "cfg_scale": 1.0, "clip_sample": 0.0, "noise_scale": 1.0}
+                 "cfg_scale": 1.0, "clip_sample": 0.0, "noise_scale": 1.0, "pool": "mean"}
 HEAD_TYPES = ("flow_dit", "ddim_dit")
+HEAD_POOLS = ("mean", "last")  # ddim_dit condition: mean of z over the tokens, or the last token's z
 
 
 class ConfigError(ValueError):
@@ -128,6 +129,8 @@ def validate_config(cfg, source="config.json"):
         err("head.width", f"must be even, got {hd['width']}")
     if ll["layers"] < 2:
         err("llm.layers", f"must be >= 2, got {ll['layers']}")
+    if hd["pool"] not in HEAD_POOLS:
+        err("head.pool", f"'{hd['pool']}' is not a pooling (expected one of {', '.join(HEAD_POOLS)})")
     if not (math.isfinite(hd["noise_scale"]) and hd["noise_scale"] >= 0):
         err("head.noise_scale", f"must be finite and >= 0, got {hd['noise_scale']}")
     if hd["type"] == "ddim_dit":
@@ -558,7 +561,15 @@ class DdimHead(nn.Module):
         self.out = nn.Linear(D, A)
 
     def prepare(self, z, state_n, key_mask=None):
-        if key_mask is None:
+        if self.c["pool"] == "last":
+            # The last (valid) token's z: in the causal LLM it attends to every token (CogACT's
+            # cognition feature). Padding follows the valid tokens.
+            if key_mask is None:
+                pooled = z[:, -1]
+            else:
+                last = key_mask.long().sum(1) - 1
+                pooled = z[torch.arange(z.shape[0], device=z.device), last]
+        elif key_mask is None:
             pooled = z.mean(dim=1)
         else:
             w = key_mask.to(z.dtype)[:, :, None]
