@@ -60,6 +60,9 @@ DEFAULT_STEPS = {"flow_dit": 4, "ddim_dit": 10}
 
 def make_config(args, norm):
     p = copy.deepcopy(PRESETS["smoke" if args.smoke else args.preset])
+    if args.head == "ddim_dit":  # the CogACT schedule; --config may override any of it
+        p["head"].update({"train_timesteps": 1000, "beta_start": 1e-4, "beta_end": 0.02,
+                          "cfg_scale": 1.0, "clip_sample": 4.0})
     if args.config:
         with open(args.config) as f:
             over = json.load(f)
@@ -72,9 +75,6 @@ def make_config(args, norm):
         p["image"]["cameras"] = 2
     p["head"]["type"] = args.head
     p["head"]["steps"] = args.steps or DEFAULT_STEPS[args.head]
-    if args.head == "ddim_dit":
-        p["head"].update({"train_timesteps": 1000, "beta_start": 1e-4, "beta_end": 0.02,
-                          "cfg_scale": 1.0, "clip_sample": 4.0})
     cfg = {"format": vm.FORMAT, "name": args.name}
     for k in ("image", "vision", "llm", "head"):
         cfg[k] = p[k]
@@ -349,6 +349,10 @@ def main():
     demos = ds.Demos(args.data, max_episodes_per_task=args.max_episodes_per_task,
                      cameras=2 if args.wrist_camera else 1)
     tr_idx, va_idx = demos.split(args.val_fraction, args.seed)
+    if len(va_idx) == 0 or len(tr_idx) == 0:
+        raise SystemExit(f"--data: {len(demos.episodes)} episodes give {len(tr_idx)} training and "
+                         f"{len(va_idx)} validation samples; record more episodes or change "
+                         f"--val-fraction ({args.val_fraction})")
     norm = demos.norm_stats(tr_idx, args.std_floor)
     words = ds.build_vocab(demos.instructions)
     tok = vm.Tokenizer(words)
