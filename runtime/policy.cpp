@@ -39,7 +39,7 @@ std::unique_ptr<Policy> Policy::load(const std::string& dir, const PolicyOptions
   if (options.backend != "cpu") p->open_vulkan(options);
   if (!p->backend_log_.empty()) std::fprintf(stderr, "%s\n", p->backend_log_.c_str());
   const auto& h = p->model_->config().head;
-  if (options.noise_scale >= 0.f && !std::isfinite(options.noise_scale))
+  if (!(options.noise_scale < 0.f) && !std::isfinite(options.noise_scale))  // NaN too
     throw Error("noise scale: " + std::to_string(options.noise_scale) + " is not finite");
   p->noise_scale_ = options.noise_scale >= 0.f ? options.noise_scale : h.noise_scale;
   p->noise_.resize(static_cast<size_t>(h.horizon) * h.action_dim);

@@ -236,6 +236,8 @@ TEST_CASE("policy: noise_scale scales x^0 and its stream; 0 gives the same chunk
   PolicyOptions bad;
   bad.noise_scale = std::numeric_limits<float>::infinity();
   CHECK_THROWS_WITH_AS(Policy::load(test::data_path("golden_flow"), bad), doctest::Contains("noise scale"), Error);
+  bad.noise_scale = std::numeric_limits<float>::quiet_NaN();  // not "use the config's"
+  CHECK_THROWS_WITH_AS(Policy::load(test::data_path("golden_flow"), bad), doctest::Contains("noise scale"), Error);
 }
 
 TEST_CASE("scheduler: random policy never picks a masked action and every window completes") {
