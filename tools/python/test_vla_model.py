@@ -362,6 +362,34 @@ def test_names_and_consistency(data):
         check(math.isfinite(float(loss)) and not [k for k in nograd if k not in allowed],
               f"{name}: {h['type']} loss {float(loss):.4f} finite, gradients reach every "
               f"parameter (missing: {nograd})")
+        if h["type"] == "ddim_dit":
+            check_snr_weight(m32, images.float(), ids, mask, state.float(), an)
+
+
+def check_snr_weight(model, images, ids, mask, state, an):
+    """ddim_loss(snr_weight_cap=C) == mean over samples of clamp(1/SNR_i, 1, C) * eps MSE_i,
+    recomputed here per sample from the unweighted loss (one timestep per call)."""
+    model.eval()
+    with torch.no_grad():
+        z, tm = model.backbone(images, ids, mask)
+        prep = model.prepare_batch(z, model.normalize_state(state), tm)
+        N = model.cfg["head"]["train_timesteps"]
+        i = torch.tensor([0, N // 2, N - 1])
+        noise = torch.randn(an.shape, generator=torch.Generator().manual_seed(9))
+        cap = 25.0
+        got = float(vm.ddim_loss(model, prep, an, cfg_drop_prob=0.0, i=i, noise=noise,
+                                 snr_weight_cap=cap))
+        want, ws = 0.0, []
+        for b in range(len(i)):
+            one = {k: (v[b:b + 1] if v.dim() > 1 else v) for k, v in prep.items()}
+            lb = float(vm.ddim_loss(model, one, an[b:b + 1], cfg_drop_prob=0.0, i=i[b:b + 1],
+                                    noise=noise[b:b + 1]))
+            ab = float(model.abar[int(i[b])])
+            ws.append(min(max((1 - ab) / ab, 1.0), cap))
+            want += ws[-1] * lb / len(i)
+    check(abs(got - want) <= 1e-5 * max(1.0, abs(want)) and ws[0] == 1.0 and ws[2] == cap,
+          f"ddim_loss snr_weight_cap: {got:.6f} == per-sample weighted {want:.6f} "
+          f"(weights {[round(w, 3) for w in ws]})")
 
 
 def test_io():

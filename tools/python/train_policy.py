@@ -159,14 +159,14 @@ class Batcher:
         return self.get(self.idx[self.rng.choice(len(self.idx), size=B, p=self.p)])
 
 
-def head_loss(model, prep, act_n, repeats, gen_seed=None):
+def head_loss(model, prep, act_n, repeats, gen_seed=None, snr_weight_cap=0.0):
     losses = []
     for r in range(repeats):
         if gen_seed is None:
             if model.head_type == "flow_dit":
                 losses.append(vm.flow_matching_loss(model, prep, act_n))
             else:
-                losses.append(vm.ddim_loss(model, prep, act_n))
+                losses.append(vm.ddim_loss(model, prep, act_n, snr_weight_cap=snr_weight_cap))
         else:
             g = torch.Generator(device="cpu").manual_seed(gen_seed + r)
             B = act_n.shape[0]
@@ -296,6 +296,9 @@ def main():
     ap.add_argument("--task-weight", action="append", default=[], metavar="TASK=W",
                     help="sample TASK's batches W times as often as a task of weight 1 (default: "
                          "every task equally often); repeatable, e.g. --task-weight stack=2")
+    ap.add_argument("--snr-weight-cap", type=float, default=0.0, metavar="C",
+                    help="ddim_dit: weight each eps MSE by clamp(1/SNR, 1, C) (0: plain eps MSE, "
+                         "the CogACT recipe); emphasises the action at high noise")
     ap.add_argument("--shift", type=int, default=3, help="augmentation: max shift in pixels")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--val-fraction", type=float, default=0.04)
@@ -339,6 +342,8 @@ def main():
             raise SystemExit(f"--task-weight {tw}: weight '{val}' is not a number")
         if not task_weights[name] > 0:
             raise SystemExit(f"--task-weight {tw}: the weight must be > 0")
+    if args.snr_weight_cap and (args.head != "ddim_dit" or not args.snr_weight_cap >= 1):
+        raise SystemExit(f"--snr-weight-cap {args.snr_weight_cap}: needs --head ddim_dit and C >= 1")
     args.name = args.name or os.path.basename(os.path.normpath(args.out))
     ckpt_path = args.ckpt or f"/tmp/evla-train-{args.name}.pt"
     torch.set_num_threads(args.threads)
@@ -466,7 +471,7 @@ def main():
             state_n = state_n * keep.to(state_n.device, state_n.dtype)
         z, tm = model.backbone(images, ids, mask)
         prep = model.prepare_batch(z, state_n, tm)
-        loss = head_loss(model, prep, act_n, args.head_repeats)
+        loss = head_loss(model, prep, act_n, args.head_repeats, snr_weight_cap=args.snr_weight_cap)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)

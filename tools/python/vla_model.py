@@ -801,10 +801,15 @@ def flow_matching_loss(model, prep, actions_n, t=None, noise=None, action_mask=N
     return _masked_mean(err, action_mask)
 
 
-def ddim_loss(model, prep, actions_n, cfg_drop_prob=None, i=None, noise=None, action_mask=None):
+def ddim_loss(model, prep, actions_n, cfg_drop_prob=None, i=None, noise=None, action_mask=None,
+              snr_weight_cap=0.0):
     """CogACT recipe: i ~ U{0..N-1}, x_i = sqrt(abar_i) a + sqrt(1-abar_i) eps, MSE on eps.
     The condition cbase is replaced by head.null_cond with probability `cfg_drop_prob`
-    (default: 0.1 if the config's cfg_scale != 1, else 0)."""
+    (default: 0.1 if the config's cfg_scale != 1, else 0).
+    snr_weight_cap C > 0 weights each sample's eps MSE by clamp(1/SNR_i, 1, C), SNR_i =
+    abar_i / (1 - abar_i): up to C, an x0 MSE where the noise dominates (there a plain eps MSE
+    barely rewards getting the action right, yet DDIM's first steps amplify eps errors by
+    1/sqrt(SNR)); the model still predicts eps, so the runtime is unchanged."""
     h = model.cfg["head"]
     B = actions_n.shape[0]
     dev, dt = actions_n.device, actions_n.dtype
@@ -821,7 +826,11 @@ def ddim_loss(model, prep, actions_n, cfg_drop_prob=None, i=None, noise=None, ac
         drop = torch.rand(B, device=dev) < cfg_drop_prob
         cond = torch.where(drop[:, None], prep["cnull"][None, :].expand_as(cond), cond)
     e = model.ddim_eps(x_i, i.to(torch.float64), cond)
-    return _masked_mean((e - noise) ** 2, action_mask)
+    err = (e - noise) ** 2
+    if snr_weight_cap > 0:
+        w = ((1 - ab) / ab).clamp(1.0, snr_weight_cap)
+        err = err * w
+    return _masked_mean(err, action_mask)
 
 
 def _masked_mean(err, mask):
