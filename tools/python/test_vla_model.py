@@ -364,6 +364,7 @@ def test_names_and_consistency(data):
               f"parameter (missing: {nograd})")
         if h["type"] == "ddim_dit":
             check_snr_weight(m32, images.float(), ids, mask, state.float(), an)
+            check_sampler_timesteps(h)
 
 
 def check_snr_weight(model, images, ids, mask, state, an):
@@ -390,6 +391,27 @@ def check_snr_weight(model, images, ids, mask, state, an):
     check(abs(got - want) <= 1e-5 * max(1.0, abs(want)) and ws[0] == 1.0 and ws[2] == cap,
           f"ddim_loss snr_weight_cap: {got:.6f} == per-sample weighted {want:.6f} "
           f"(weights {[round(w, 3) for w in ws]})")
+
+
+def check_sampler_timesteps(h):
+    """ddim_train_timesteps: P = 1 draws only the runtime's DDIM timesteps (docs/MODEL.md's
+    tau_m), P = 0 is uniform over 0..N-1, P = 0.5 about half from the sampler's set."""
+    N, M = h["train_timesteps"], h["steps"]
+    taus = vm.ddim_sampler_timesteps(h)
+    check(taus == [(M - 1 - m) * (N // M) for m in range(M)] and taus[-1] == 0 and len(set(taus)) == M,
+          f"ddim_sampler_timesteps: {taus}")
+    if N == 1000 and M == 10:
+        check(taus == list(range(900, -1, -100)), f"ddim_sampler_timesteps(N 1000, M 10): {taus}")
+    g = torch.Generator().manual_seed(3)
+    B = 4000
+    frac = {}
+    for p in (0.0, 0.5, 1.0):
+        i = vm.ddim_train_timesteps(h, B, p, generator=g)
+        check(int(i.min()) >= 0 and int(i.max()) < N, f"ddim_train_timesteps P {p}: range")
+        frac[p] = float(torch.isin(i, torch.tensor(taus)).float().mean())
+    chance = M / N
+    check(frac[1.0] == 1.0 and frac[0.0] < chance + 0.02 and abs(frac[0.5] - (0.5 + 0.5 * chance)) < 0.03,
+          f"ddim_train_timesteps: fraction on the sampler's timesteps {frac} (chance {chance:.3f})")
 
 
 def test_io():

@@ -159,14 +159,15 @@ class Batcher:
         return self.get(self.idx[self.rng.choice(len(self.idx), size=B, p=self.p)])
 
 
-def head_loss(model, prep, act_n, repeats, gen_seed=None, snr_weight_cap=0.0):
+def head_loss(model, prep, act_n, repeats, gen_seed=None, snr_weight_cap=0.0, sampler_fraction=0.0):
     losses = []
     for r in range(repeats):
         if gen_seed is None:
             if model.head_type == "flow_dit":
                 losses.append(vm.flow_matching_loss(model, prep, act_n))
             else:
-                losses.append(vm.ddim_loss(model, prep, act_n, snr_weight_cap=snr_weight_cap))
+                losses.append(vm.ddim_loss(model, prep, act_n, snr_weight_cap=snr_weight_cap,
+                                           sampler_fraction=sampler_fraction))
         else:
             g = torch.Generator(device="cpu").manual_seed(gen_seed + r)
             B = act_n.shape[0]
@@ -299,6 +300,9 @@ def main():
     ap.add_argument("--snr-weight-cap", type=float, default=0.0, metavar="C",
                     help="ddim_dit: weight each eps MSE by clamp(1/SNR, 1, C) (0: plain eps MSE, "
                          "the CogACT recipe); emphasises the action at high noise")
+    ap.add_argument("--sampler-timesteps", type=float, default=0.0, metavar="P",
+                    help="ddim_dit: draw each training timestep from the M timesteps the runtime's "
+                         "DDIM visits with probability P (0: uniform over all N, the CogACT recipe)")
     ap.add_argument("--shift", type=int, default=3, help="augmentation: max shift in pixels")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--val-fraction", type=float, default=0.04)
@@ -344,6 +348,9 @@ def main():
             raise SystemExit(f"--task-weight {tw}: the weight must be > 0")
     if args.snr_weight_cap and (args.head != "ddim_dit" or not args.snr_weight_cap >= 1):
         raise SystemExit(f"--snr-weight-cap {args.snr_weight_cap}: needs --head ddim_dit and C >= 1")
+    if args.sampler_timesteps and (args.head != "ddim_dit" or not 0 < args.sampler_timesteps <= 1):
+        raise SystemExit(f"--sampler-timesteps {args.sampler_timesteps}: needs --head ddim_dit and "
+                         "0 < P <= 1")
     args.name = args.name or os.path.basename(os.path.normpath(args.out))
     ckpt_path = args.ckpt or f"/tmp/evla-train-{args.name}.pt"
     torch.set_num_threads(args.threads)
@@ -471,7 +478,8 @@ def main():
             state_n = state_n * keep.to(state_n.device, state_n.dtype)
         z, tm = model.backbone(images, ids, mask)
         prep = model.prepare_batch(z, state_n, tm)
-        loss = head_loss(model, prep, act_n, args.head_repeats, snr_weight_cap=args.snr_weight_cap)
+        loss = head_loss(model, prep, act_n, args.head_repeats, snr_weight_cap=args.snr_weight_cap,
+                         sampler_fraction=args.sampler_timesteps)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)

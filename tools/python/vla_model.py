@@ -801,22 +801,42 @@ def flow_matching_loss(model, prep, actions_n, t=None, noise=None, action_mask=N
     return _masked_mean(err, action_mask)
 
 
+def ddim_sampler_timesteps(h):
+    """The runtime's DDIM timesteps tau_m = (M - 1 - m) * (N // M), m = 0..M-1 (docs/MODEL.md)."""
+    N, M = h["train_timesteps"], h["steps"]
+    return [(M - 1 - m) * (N // M) for m in range(M)]
+
+
+def ddim_train_timesteps(h, B, sampler_fraction=0.0, device="cpu", generator=None):
+    """B training timesteps: uniform in 0..N-1 (the CogACT recipe), except that each is drawn
+    instead from the M timesteps the runtime's DDIM visits with probability `sampler_fraction`
+    (a few-step sampler only ever evaluates the model there)."""
+    i = torch.randint(0, h["train_timesteps"], (B,), generator=generator)
+    if sampler_fraction > 0:
+        taus = torch.tensor(ddim_sampler_timesteps(h))
+        pick = torch.randint(0, len(taus), (B,), generator=generator)
+        use = torch.rand(B, generator=generator) < sampler_fraction
+        i = torch.where(use, taus[pick], i)
+    return i.to(device)
+
+
 def ddim_loss(model, prep, actions_n, cfg_drop_prob=None, i=None, noise=None, action_mask=None,
-              snr_weight_cap=0.0):
+              snr_weight_cap=0.0, sampler_fraction=0.0):
     """CogACT recipe: i ~ U{0..N-1}, x_i = sqrt(abar_i) a + sqrt(1-abar_i) eps, MSE on eps.
     The condition cbase is replaced by head.null_cond with probability `cfg_drop_prob`
     (default: 0.1 if the config's cfg_scale != 1, else 0).
     snr_weight_cap C > 0 weights each sample's eps MSE by clamp(1/SNR_i, 1, C), SNR_i =
     abar_i / (1 - abar_i): up to C, an x0 MSE where the noise dominates (there a plain eps MSE
     barely rewards getting the action right, yet DDIM's first steps amplify eps errors by
-    1/sqrt(SNR)); the model still predicts eps, so the runtime is unchanged."""
+    1/sqrt(SNR)); the model still predicts eps, so the runtime is unchanged.
+    sampler_fraction: see `ddim_train_timesteps` (used only when `i` is not given)."""
     h = model.cfg["head"]
     B = actions_n.shape[0]
     dev, dt = actions_n.device, actions_n.dtype
     if cfg_drop_prob is None:
         cfg_drop_prob = 0.1 if h["cfg_scale"] != 1.0 else 0.0
     if i is None:
-        i = torch.randint(0, h["train_timesteps"], (B,), device=dev)
+        i = ddim_train_timesteps(h, B, sampler_fraction, device=dev)
     if noise is None:
         noise = torch.randn_like(actions_n)
     ab = torch.tensor(model.abar, dtype=torch.float64, device=dev)[i].to(dt)[:, None, None]
