@@ -148,6 +148,21 @@ TEST_CASE("kernels: attention cross-attention (Tq != Tk), causal offset rule, ge
   MESSAGE("attention cross/generic: worst normwise relative error " << g_max_err);
 }
 
+TEST_CASE("kernels: attention over every row count of a query block (row groups and tails)") {
+  // A block of n rows runs in groups of R (8 for AVX-512, 4 for AVX2 and the portable path),
+  // the rest in groups of R/2, ..., 1: n = 1..17 and 64 + 1..9 reach every tail combination.
+  Rng rng(15);
+  int n = 0;
+  for (int64_t Tq = 1; Tq <= 17; ++Tq)
+    for (int causal = 0; causal < 2; ++causal) {
+      const int hd = (n % 2 == 0) ? 16 : 48;
+      run_case(Case{Tq, 40, 2, 2, hd, causal == 1, false, 1 + (n % 2)}, rng);
+      ++n;
+    }
+  for (int64_t Tq = 65; Tq <= 73; ++Tq) run_case(Case{Tq, Tq, 2, 1, 64, true, false, 2}, rng);
+  MESSAGE("attention row groups: worst normwise relative error " << g_max_err);
+}
+
 TEST_CASE("kernels: attention keeps an exact softmax with large logits and rows without keys") {
   Rng rng(13);
   // Logits of order +-100: the online max must keep exp() in range.
