@@ -395,18 +395,18 @@ def check_snr_weight(model, images, ids, mask, state, an):
 
 def check_sampler_timesteps(h):
     """ddim_train_timesteps: P = 1 draws only the runtime's DDIM timesteps (docs/MODEL.md's
-    tau_m), P = 0 is uniform over 0..N-1, P = 0.5 about half from the sampler's set."""
+    tau_m, from ddim_schedule), P = 0 is uniform over 0..N-1, P = 0.5 about half from that set."""
     N, M = h["train_timesteps"], h["steps"]
-    taus = vm.ddim_sampler_timesteps(h)
+    taus = vm.ddim_schedule({"head": h})[1]
     check(taus == [(M - 1 - m) * (N // M) for m in range(M)] and taus[-1] == 0 and len(set(taus)) == M,
-          f"ddim_sampler_timesteps: {taus}")
-    if N == 1000 and M == 10:
-        check(taus == list(range(900, -1, -100)), f"ddim_sampler_timesteps(N 1000, M 10): {taus}")
+          f"ddim_schedule taus: {taus}")
+    _, taus10 = vm.ddim_schedule({"head": dict(h, train_timesteps=1000, steps=10)})
+    check(taus10 == list(range(900, -1, -100)), f"ddim_schedule taus (N 1000, M 10): {taus10}")
     g = torch.Generator().manual_seed(3)
     B = 4000
     frac = {}
     for p in (0.0, 0.5, 1.0):
-        i = vm.ddim_train_timesteps(h, B, p, generator=g)
+        i = vm.ddim_train_timesteps(N, taus, B, p, generator=g)
         check(int(i.min()) >= 0 and int(i.max()) < N, f"ddim_train_timesteps P {p}: range")
         frac[p] = float(torch.isin(i, torch.tensor(taus)).float().mean())
     chance = M / N

@@ -801,19 +801,13 @@ def flow_matching_loss(model, prep, actions_n, t=None, noise=None, action_mask=N
     return _masked_mean(err, action_mask)
 
 
-def ddim_sampler_timesteps(h):
-    """The runtime's DDIM timesteps tau_m = (M - 1 - m) * (N // M), m = 0..M-1 (docs/MODEL.md)."""
-    N, M = h["train_timesteps"], h["steps"]
-    return [(M - 1 - m) * (N // M) for m in range(M)]
-
-
-def ddim_train_timesteps(h, B, sampler_fraction=0.0, device="cpu", generator=None):
+def ddim_train_timesteps(N, taus, B, sampler_fraction=0.0, device="cpu", generator=None):
     """B training timesteps: uniform in 0..N-1 (the CogACT recipe), except that each is drawn
-    instead from the M timesteps the runtime's DDIM visits with probability `sampler_fraction`
-    (a few-step sampler only ever evaluates the model there)."""
-    i = torch.randint(0, h["train_timesteps"], (B,), generator=generator)
+    instead from `taus`, the M timesteps the runtime's DDIM visits (`ddim_schedule`), with
+    probability `sampler_fraction` (a few-step sampler only ever evaluates the model there)."""
+    i = torch.randint(0, N, (B,), generator=generator)
     if sampler_fraction > 0:
-        taus = torch.tensor(ddim_sampler_timesteps(h))
+        taus = torch.tensor(taus)
         pick = torch.randint(0, len(taus), (B,), generator=generator)
         use = torch.rand(B, generator=generator) < sampler_fraction
         i = torch.where(use, taus[pick], i)
@@ -836,7 +830,7 @@ def ddim_loss(model, prep, actions_n, cfg_drop_prob=None, i=None, noise=None, ac
     if cfg_drop_prob is None:
         cfg_drop_prob = 0.1 if h["cfg_scale"] != 1.0 else 0.0
     if i is None:
-        i = ddim_train_timesteps(h, B, sampler_fraction, device=dev)
+        i = ddim_train_timesteps(h["train_timesteps"], model.taus, B, sampler_fraction, device=dev)
     if noise is None:
         noise = torch.randn_like(actions_n)
     ab = torch.tensor(model.abar, dtype=torch.float64, device=dev)[i].to(dt)[:, None, None]
