@@ -55,6 +55,12 @@ double percentile(std::vector<double> v, double q) {
 }
 }  // namespace
 
+int actions_before_grip_change(const float* chunk, int exec) {
+  for (int i = 1; i < exec; ++i)
+    if ((chunk[size_t(i) * kActionDim + 6] >= 0.5f) != (chunk[size_t(i - 1) * kActionDim + 6] >= 0.5f)) return i;
+  return exec;
+}
+
 EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOptions& opt) {
   if (opt.execute_actions < 1) throw SimError("execute_actions must be >= 1");
   if (!(opt.fixed_latency_s >= 0) || opt.fixed_latency_s > 10) throw SimError("fixed latency must be in [0, 10] s");
@@ -147,7 +153,9 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
     std::swap(cur, next);
     cursor = 0;
     sub = kStepsPerTick;
-    for (int64_t k = 0; k < int64_t(exec) * kStepsPerTick && !done; ++k) physics();
+    const int n = opt.replan_on_grip ? actions_before_grip_change(cur.data(), exec) : exec;
+    for (int64_t k = 0; k < int64_t(n) * kStepsPerTick && !done; ++k) physics();
+    if (n < exec) cursor = H;  // hold still (gripper as is) until the next chunk takes over
   }
   r.success = env.success();
   r.sim_time_s = w.time();

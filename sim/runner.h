@@ -35,6 +35,11 @@ std::vector<std::string> device_profile_names();
 
 struct RunnerOptions {
   int execute_actions = 8;  // actions of each chunk executed before the next call (default 8 of 16)
+  // Closed-loop gripper decisions: a chunk stops before its first gripper change after index 0
+  // (open <-> closed across 0.5) and the next call decides that change from a fresh observation;
+  // the arm holds still while that call runs. A change at index 0 was decided from the current
+  // observation and executes. Off: every chunk runs its first `execute_actions` actions.
+  bool replan_on_grip = false;
   LatencyMode latency = LatencyMode::None;
   double fixed_latency_s = 0.072;  // for LatencyMode::Fixed
   DeviceProfile profile = device_profile("robot-72ms", 1.0);
@@ -73,6 +78,10 @@ struct EpisodeResult {
   double control_hz = 0;    // agent calls per simulated second
   std::vector<StepRecord> steps;
 };
+
+// With RunnerOptions::replan_on_grip: how many of a chunk's first `exec` actions run before its first
+// gripper change after index 0 (exec when there is none).
+int actions_before_grip_change(const float* chunk, int exec);
 
 // Runs one episode: env.reset(seed), agent.reset(seed), loop until success or the step limit.
 EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOptions& opt);

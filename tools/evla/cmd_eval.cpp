@@ -31,7 +31,7 @@ struct EvalArgs {
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
   float noise_scale = -1.f;  // < 0: the model's head.noise_scale
-  bool deviation = false, wrist = false;
+  bool deviation = false, wrist = false, replan_on_grip = false;
 } args;
 
 struct TaskResult {
@@ -115,15 +115,17 @@ int run_eval() {
   lopt.head_shift = sched::parse_head_reuse(args.head_reuse, args.execute_actions);
 
   const ModelConfig& c = policy->model().config();
-  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g\n",
+  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g, %d actions per call%s\n",
               c.name.c_str(), args.scheduler.c_str(), args.probe.c_str(), args.level1.c_str(), args.head_reuse.c_str(), args.episodes,
-              static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str(), policy->noise_scale());
+              static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str(), policy->noise_scale(),
+              args.execute_actions, args.replan_on_grip ? " (replan on gripper change)" : "");
   std::vector<TaskResult> results;
   for (sim::TaskId task : tasks) {
     const sim::EnvConfig ec = env_config_for(c, task, args.variant, args.wrist);
     sim::Env env(ec);
     sim::RunnerOptions ro;
     ro.execute_actions = args.execute_actions;
+    ro.replan_on_grip = args.replan_on_grip;
     ro.latency = sim::parse_latency_mode(args.latency);
     // Full-step FLOPs for this task's instruction length, for the flops latency model and the speedup.
     std::vector<int> ids;
@@ -131,7 +133,8 @@ int run_eval() {
     policy->model().set_text(ids);
     const double full = policy->model().full_step_flops();
     ro.profile = sim::device_profile(args.profile, full);
-    const int max_calls = env.step_limit() / std::max(1, args.execute_actions) + 2;
+    // Replanning at gripper changes can add calls of fewer actions.
+    const int max_calls = env.step_limit() / std::max(1, args.replan_on_grip ? 1 : args.execute_actions) + 2;
     PolicyAgent agent(*policy, scheduler.get(), lopt, max_calls, shadow.get());
     TaskResult r;
     r.task = sim::task_name(task);
@@ -220,7 +223,7 @@ int run_eval() {
   nlohmann::json doc = {{"model", c.name}, {"scheduler", args.scheduler}, {"probe", args.probe},
                         {"level1", args.level1}, {"head_reuse", args.head_reuse}, {"variant", args.variant}, {"latency", args.latency},
                         {"profile", args.profile}, {"episodes_per_task", args.episodes}, {"seed", args.seed},
-                        {"execute_actions", args.execute_actions}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
+                        {"execute_actions", args.execute_actions}, {"replan_on_grip", args.replan_on_grip}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
   if (!args.json.empty()) {
     std::ofstream f(args.json);
     f << doc.dump(2) << "\n";
@@ -257,6 +260,8 @@ Registrar reg{"eval",
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops (robot-72ms, <N>ms)");
                 c->add_option("--execute-actions", args.execute_actions, "actions of each chunk executed per call");
+                c->add_flag("--replan-on-grip", args.replan_on_grip,
+                            "stop a chunk before its first gripper change after index 0 and decide it from a fresh observation");
                 c->add_option("--threads", args.threads, "threads (0: all cores)");
                 c->add_option("--noise-scale", args.noise_scale, "x^0 = S * N(0, I), replacing the model's head.noise_scale (1: the trained noise, 0: deterministic)")
                     ->check(CLI::NonNegativeNumber);
