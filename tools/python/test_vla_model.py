@@ -8,7 +8,7 @@
 3. The batched path (trainer) equals the segment path; padded text in a batch equals each
    sample alone; float32 agrees with float64.
 4. Losses are finite and backpropagate into every parameter that should get a gradient.
-5. safetensors F32/F16/BF16 round trip; tokenizer rules.
+5. safetensors F32/F16/BF16 round trip; tokenizer rules; the trainer's per-camera shift.
 """
 import argparse
 import json
@@ -464,6 +464,20 @@ def test_tokenizer():
             check(True, f"tokenizer rejects {bad!r} (max {n})")
 
 
+def test_augment_per_camera_shift():
+    """train_policy.augment with one shift per camera: a camera with shift 0 keeps its pixels
+    where they are (photometric jitter off here), the other one moves."""
+    import train_policy as tp
+    g = torch.Generator().manual_seed(0)
+    img = torch.randint(0, 256, (16, 2, 12, 12, 3), generator=g, dtype=torch.uint8)
+    out = tp.augment(img, g, shift=[3, 0], brightness=0, contrast=0, gain=0)
+    check(torch.equal(out[:, 1], img[:, 1].float()), "augment: shift [3, 0] leaves the wrist images unshifted")
+    check(not torch.equal(out[:, 0], img[:, 0].float()), "augment: shift [3, 0] still shifts the front images")
+    same = tp.augment(img, torch.Generator().manual_seed(5), shift=[2, 2])
+    ref = tp.augment(img, torch.Generator().manual_seed(5), shift=2)
+    check(torch.equal(same, ref), "augment: equal per-camera shifts draw as one shared shift")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.path.join(os.path.dirname(__file__), "..", "..",
@@ -471,6 +485,7 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(1)
     test_tokenizer()
+    test_augment_per_camera_shift()
     test_io()
     test_model_dir()
     test_golden(args.data)

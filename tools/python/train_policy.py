@@ -97,17 +97,28 @@ def init_weights(model):
 def augment(images, gen, shift=3, brightness=0.12, contrast=0.15, gain=0.05):
     """images [B, C, H, W, 3] uint8 on the device -> float, same shape, in 0..255.
     Each camera image is jittered on its own: random translation by up to `shift` pixels (edge
-    pixels replicated), then x' = (x - mean) * c + mean + 255 b with per-channel gains."""
+    pixels replicated), then x' = (x - mean) * c + mean + 255 b with per-channel gains.
+    `shift` may be a list with one maximum per camera (e.g. [3, 0]: the wrist camera is rigid
+    on the hand, so where things sit in its image is exact information, not camera jitter)."""
     if images.dim() == 5:
         B5, C5 = images.shape[:2]
+        if isinstance(shift, (list, tuple)):
+            if len(shift) != C5:
+                raise ValueError(f"augment: {len(shift)} shifts for {C5} cameras")
+            shift = shift[0] if len(set(shift)) == 1 else torch.tensor(shift).repeat(B5)
         return augment(images.reshape(B5 * C5, *images.shape[2:]), gen, shift, brightness,
                        contrast, gain).reshape(images.shape)
     B, H, W, _ = images.shape
     dev = images.device
     x = images.float()
-    if shift > 0:
+    if torch.is_tensor(shift):  # one maximum per image
+        m = shift.to(torch.float32)
+        dy = (torch.floor(torch.rand(B, generator=gen) * (2 * m + 1)) - m).long().to(dev)
+        dx = (torch.floor(torch.rand(B, generator=gen) * (2 * m + 1)) - m).long().to(dev)
+    elif shift > 0:
         dy = torch.randint(-shift, shift + 1, (B,), generator=gen, device="cpu").to(dev)
         dx = torch.randint(-shift, shift + 1, (B,), generator=gen, device="cpu").to(dev)
+    if torch.is_tensor(shift) or shift > 0:
         ys = (torch.arange(H, device=dev)[None, :] + dy[:, None]).clamp(0, H - 1)
         xs = (torch.arange(W, device=dev)[None, :] + dx[:, None]).clamp(0, W - 1)
         bi = torch.arange(B, device=dev)[:, None, None]
@@ -304,6 +315,9 @@ def main():
                     help="ddim_dit: draw each training timestep from the M timesteps the runtime's "
                          "DDIM visits with probability P (0: uniform over all N, the CogACT recipe)")
     ap.add_argument("--shift", type=int, default=3, help="augmentation: max shift in pixels")
+    ap.add_argument("--wrist-shift", type=int, default=None,
+                    help="max shift of the wrist camera's image (default: --shift); the wrist camera "
+                         "is rigid on the hand, so 0 keeps its image geometry exact")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--val-fraction", type=float, default=0.04)
     ap.add_argument("--val-samples", type=int, default=256)
@@ -429,6 +443,9 @@ def main():
     val_rows = va_idx if len(va_idx) <= args.val_samples else np.sort(
         vrng.choice(va_idx, args.val_samples, replace=False))
     aug_gen = torch.Generator(device="cpu").manual_seed(args.seed + 17 + it)
+    n_cams = model.cfg["image"]["cameras"]
+    wrist_shift = args.shift if args.wrist_shift is None else args.wrist_shift
+    shifts = [args.shift] + [wrist_shift] * (n_cams - 1)  # camera 0 is the front one
     t0 = time.time()
     last_export = time.time()
     run_loss, run_n, best_val = 0.0, 0, float("inf")
@@ -472,7 +489,7 @@ def main():
             g["lr"] = lr * g["lr_scale"]
         images, ids, mask, state_n, act_n = batcher.sample(args.batch)
         if not args.no_augment:
-            images = augment(images, aug_gen, shift=args.shift)
+            images = augment(images, aug_gen, shift=shifts)
         if args.state_dropout > 0:
             keep = torch.rand(state_n.shape[0], 1, generator=aug_gen) >= args.state_dropout
             state_n = state_n * keep.to(state_n.device, state_n.dtype)
