@@ -14,6 +14,14 @@ class Agent {
   // Writes horizon() x kActionDim floats (row-major) into chunk for the observation.
   virtual StepResult act(const SimObservation& obs, float* chunk) = 0;
   virtual int horizon() const = 0;
+  // A label-only call between the agent's own calls (RunnerOptions::label_every_tick): writes the
+  // chunk a recording would store for this observation (DAgger: the expert's) and returns true, or
+  // returns false when the agent has no labeller (the default). Must not change what act() does next.
+  virtual bool label(const SimObservation& obs, float* chunk) {
+    (void)obs;
+    (void)chunk;
+    return false;
+  }
 };
 
 }  // namespace evla::sim

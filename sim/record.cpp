@@ -91,6 +91,7 @@ std::string episode_json(const EpisodeResult& r, const RecordInfo& info) {
   j["execute_actions"] = info.execute_actions;
   if (info.action_noise_m > 0) j["action_noise_m"] = info.action_noise_m;
   if (!info.labels.empty()) j["labels"] = info.labels;
+  if (info.label_every_tick) j["label_every_tick"] = true;
   j["latency_mode"] = info.latency;
   j["device_profile"] = info.profile;
   j["control_dt_s"] = kControlDt;

@@ -23,6 +23,7 @@ struct RecordInfo {
   int execute_actions = 8;
   double action_noise_m = 0;  // DART noise of the recording (episode.json key only when > 0)
   std::string labels;         // "" (the chunks are the executed ones) or who labelled them ("expert")
+  bool label_every_tick = false;  // records at every tick, not only at calls (episode.json key only when true)
   std::string latency;
   std::string profile;
 };

@@ -94,11 +94,31 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
   World& w = env.world();
   bool done = false;
 
+  const bool dense = opt.record_steps && opt.label_every_tick;
+  SimObservation tick_obs = dense ? env.make_observation() : SimObservation{};
+  std::vector<float> tick_label(dense ? size_t(H) * kActionDim : 0);
+  // A record of the state at the start of a tick inside a chunk, labelled by the agent's labeller.
+  auto record_tick = [&](const float* executed) {
+    env.observe(tick_obs);
+    if (!agent.label(tick_obs, tick_label.data())) return;
+    StepRecord s;
+    s.time_s = tick_obs.time_s;
+    s.state = tick_obs.state;
+    s.chunk = tick_label;
+    s.action.assign(executed, executed + kActionDim);
+    if (opt.record_images) {
+      s.image = tick_obs.images[0];
+      if (tick_obs.images.size() > 1) s.wrist = tick_obs.images[1];
+    }
+    r.steps.push_back(std::move(s));
+  };
+
   // Advances one physics step, feeding actions tick by tick from `cur`.
   auto physics = [&]() {
     if (sub >= kStepsPerTick) {
       if (cursor < H) {
         const float* a = &cur[size_t(cursor) * kActionDim];
+        if (dense && cursor > 0) record_tick(a);  // index 0's state is the call's own record
         if (opt.action_noise_m > 0) {
           std::copy(a, a + kActionDim, noisy);
           for (int d = 0; d < 3; ++d) noisy[d] += float(opt.action_noise_m * gauss());

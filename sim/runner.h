@@ -45,6 +45,10 @@ struct RunnerOptions {
   DeviceProfile profile = device_profile("robot-72ms", 1.0);
   bool record_steps = false;   // keep per-call records (observation images, state, chunk)
   bool record_images = false;  // copy images into the records (for recording)
+  // With record_steps: also record every tick inside an executing chunk, with Agent::label()'s
+  // chunk (DAgger labels at the states between the learner's calls, 8x the samples at 8 actions per
+  // call). Only the labeller is asked; the learner's calls, and so the episode, stay the same.
+  bool label_every_tick = false;
   int max_ticks = 0;           // 0: the task's step limit
   // Demonstrations with noise injection (DART, Laskey et al. 2017): Gaussian noise of this
   // standard deviation (metres per tick) is added to the translation of every *executed* action;

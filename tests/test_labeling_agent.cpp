@@ -68,3 +68,62 @@ TEST_CASE("labeling agent: executes the learner, records the expert's chunk for 
   for (int i = 0; i < 16; ++i) later += std::fabs(r.steps[2].chunk[i * sim::kActionDim]) + std::fabs(r.steps[2].chunk[i * sim::kActionDim + 1]);
   CHECK(later > 0.01);
 }
+
+namespace {
+
+// A learner that moves +1 cm in x per action, gripper open.
+class SlideLearner : public sim::Agent {
+ public:
+  void reset(uint64_t) override { calls = 0; }
+  sim::StepResult act(const sim::SimObservation&, float* chunk) override {
+    for (int i = 0; i < 16; ++i)
+      for (int d = 0; d < sim::kActionDim; ++d) chunk[i * sim::kActionDim + d] = d == 0 ? 0.01f : (d == 6 ? 1.f : 0.f);
+    ++calls;
+    return {};
+  }
+  int horizon() const override { return 16; }
+  int calls = 0;
+};
+
+}  // namespace
+
+TEST_CASE("labeling agent: label_every_tick records the expert's label at every tick, the episode unchanged") {
+  sim::EnvConfig cfg;
+  cfg.task = sim::TaskId::PickPlace;
+  sim::RunnerOptions ro;
+  ro.execute_actions = 8;
+  ro.max_ticks = 24;
+  ro.record_steps = true;
+
+  sim::Env env(cfg);
+  SlideLearner learner;
+  tool::LabelingAgent agent(learner, env);
+  const sim::EpisodeResult sparse = sim::run_episode(env, agent, 7, ro);
+  REQUIRE(sparse.steps.size() == 3);
+  ro.label_every_tick = true;
+  const sim::EpisodeResult dense = sim::run_episode(env, agent, 7, ro);
+  CHECK(learner.calls == 3);  // only the labeller was asked in between
+  CHECK(dense.calls == sparse.calls);
+  CHECK(dense.ticks == sparse.ticks);
+  REQUIRE(dense.steps.size() == 24);  // 3 calls + 7 ticks inside each of their chunks
+  for (size_t k = 0; k < dense.steps.size(); ++k) {
+    const auto& s = dense.steps[k];
+    CHECK(s.time_s == doctest::Approx(0.1 * double(k)));
+    CHECK(s.action[0] == doctest::Approx(0.01f));  // the learner's action executed from this state
+    if (k % 8 == 0) {
+      // The calls' records: the same states as without the extra ones (the labels may differ: the
+      // expert keeps its phase between calls, and now it is asked every tick, as in `evla sim`).
+      CHECK(s.state == sparse.steps[k / 8].state);
+    } else {
+      CHECK(s.state[0] > dense.steps[k - 1].state[0] + 0.005f);  // the arm slid on between records
+      double travel = 0;  // an expert's label heads for the cube, not along the learner's +x
+      for (int i = 0; i < 16; ++i) travel += std::fabs(s.chunk[i * sim::kActionDim + 1]);
+      CHECK(travel > 0.005);
+    }
+  }
+
+  // An agent without a labeller gets no extra records.
+  SlideLearner plain;
+  const sim::EpisodeResult alone = sim::run_episode(env, plain, 7, ro);
+  CHECK(alone.steps.size() == 3);
+}

@@ -31,7 +31,7 @@ struct EvalArgs {
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
   float noise_scale = -1.f;  // < 0: the model's head.noise_scale
-  bool deviation = false, wrist = false, replan_on_grip = false;
+  bool deviation = false, wrist = false, replan_on_grip = false, label_every_tick = false;
 } args;
 
 struct TaskResult {
@@ -86,6 +86,8 @@ int run_eval() {
   if (args.episodes < 1) throw Error("--episodes must be >= 1");
   if (args.plot_episodes < 0) throw Error("--plot-episodes must be >= 0");
   if (!args.plot.empty()) sim::ensure_writable_dir(args.plot);
+  if (args.label_every_tick && args.record_expert.empty())
+    throw Error("--label-every-tick labels recordings: it needs --record-expert DIR");
   if (!args.record_expert.empty()) {
     // The recordings are training data: keep them off the evaluation seeds (dataset.py refuses
     // seeds below 100000 for the same reason).
@@ -126,6 +128,7 @@ int run_eval() {
     sim::RunnerOptions ro;
     ro.execute_actions = args.execute_actions;
     ro.replan_on_grip = args.replan_on_grip;
+    ro.label_every_tick = args.label_every_tick;
     ro.latency = sim::parse_latency_mode(args.latency);
     // Full-step FLOPs for this task's instruction length, for the flops latency model and the speedup.
     std::vector<int> ids;
@@ -157,6 +160,7 @@ int run_eval() {
       rinfo.latency = args.latency;
       rinfo.profile = args.profile;
       rinfo.labels = "expert";
+      rinfo.label_every_tick = args.label_every_tick;
     }
     for (int e = 0; e < args.episodes; ++e) {
       episode_seed = static_cast<uint64_t>(args.seed + e);
@@ -276,6 +280,8 @@ Registrar reg{"eval",
                 c->add_option("--record-expert", args.record_expert,
                               "DAgger: record every episode into this folder (evla sim --record layout) with the "
                               "scripted expert's chunk as the label of each state the policy visits (training seeds only)");
+                c->add_flag("--label-every-tick", args.label_every_tick,
+                            "with --record-expert: record and label the state at every tick, not only at the policy's calls");
                 return c;
               },
               run_eval};

@@ -21,4 +21,9 @@ sim::StepResult LabelingAgent::act(const sim::SimObservation& obs, float* chunk)
   return r;
 }
 
+bool LabelingAgent::label(const sim::SimObservation& obs, float* chunk) {
+  expert_->act(obs, chunk);
+  return true;
+}
+
 }  // namespace evla::tool

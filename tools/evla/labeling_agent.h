@@ -17,6 +17,7 @@ class LabelingAgent : public sim::Agent {
   LabelingAgent(sim::Agent& learner, const sim::Env& env);
   void reset(uint64_t seed) override;
   sim::StepResult act(const sim::SimObservation& obs, float* chunk) override;
+  bool label(const sim::SimObservation& obs, float* chunk) override;
   int horizon() const override { return learner_.horizon(); }
 
  private:
