@@ -209,9 +209,14 @@ class Demos:
     def __len__(self):
         return len(self.images)
 
-    def split(self, val_fraction=0.05, seed=0):
-        """Held-out episodes: per (task, variant), the last val_fraction of the episodes in seed
-        order (at least one when a group has >= 2). -> (train_idx, val_idx) sample indices."""
+    def split(self, val_fraction=0.05, seed=0, mode="last"):
+        """Held-out episodes, per (task, variant) in seed order: mode "last" takes the last
+        val_fraction of them (the newest recordings, e.g. the latest DAgger round), "stride" every
+        round(1 / val_fraction)-th one (every recording set contributes its share, so a new round is
+        not mostly held out); at least one when a group has >= 2. -> (train_idx, val_idx) sample
+        indices."""
+        if mode not in ("last", "stride"):
+            raise ValueError(f"split mode '{mode}': expected last or stride")
         groups = {}
         for i, e in enumerate(self.episodes):
             groups.setdefault((e["task"], e["variant"]), []).append(i)
@@ -221,7 +226,13 @@ class Demos:
             n = int(round(len(g) * val_fraction))
             if len(g) >= 2:
                 n = max(1, n)
-            val_eps.update(g[len(g) - n:] if n else [])
+            if not n:
+                continue
+            if mode == "last":
+                val_eps.update(g[len(g) - n:])
+            else:
+                step = max(1, len(g) // n)
+                val_eps.update(g[step - 1::step][:n])
         is_val = np.array([i in val_eps for i in range(len(self.episodes))])[self.episode]
         return np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
 

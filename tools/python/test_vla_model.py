@@ -478,6 +478,34 @@ def test_augment_per_camera_shift():
     check(torch.equal(same, ref), "augment: equal per-camera shifts draw as one shared shift")
 
 
+def test_split_modes():
+    """dataset.Demos.split: "last" holds out the highest seeds of each (task, variant), "stride"
+    the same count spread over the seed range; every sample of an episode goes to one side."""
+    import numpy as np
+    import dataset as ds
+    d = ds.Demos.__new__(ds.Demos)
+    d.episodes = ([{"task": "stack", "variant": "visual_matching", "seed": 1000 + i} for i in range(100)] +
+                  [{"task": "open_drawer", "variant": "visual_matching", "seed": 5 * i} for i in range(25)])
+    d.episode = np.repeat(np.arange(len(d.episodes)), 3)
+    for mode in ("last", "stride"):
+        tr, va = d.split(0.04, 0, mode)
+        val_eps = sorted(set(d.episode[va].tolist()))
+        check(len(tr) + len(va) == len(d.episode) and not set(tr) & set(va), f"split {mode}: a partition")
+        check(not set(d.episode[tr].tolist()) & set(val_eps), f"split {mode}: whole episodes")
+        stack = [d.episodes[i]["seed"] for i in val_eps if d.episodes[i]["task"] == "stack"]
+        drawer = [i for i in val_eps if d.episodes[i]["task"] == "open_drawer"]
+        check(len(stack) == 4 and len(drawer) == 1, f"split {mode}: 4% per group, at least one ({len(stack)}, {len(drawer)})")
+        if mode == "last":
+            check(stack == [1096, 1097, 1098, 1099], f"split last: the highest seeds ({stack})")
+        else:
+            check(min(stack) < 1050 and max(stack) >= 1090, f"split stride: spread over the seeds ({stack})")
+    try:
+        d.split(0.04, 0, "random")
+        check(False, "split rejects an unknown mode")
+    except ValueError:
+        check(True, "split rejects an unknown mode")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.path.join(os.path.dirname(__file__), "..", "..",
@@ -486,6 +514,7 @@ def main():
     torch.set_num_threads(1)
     test_tokenizer()
     test_augment_per_camera_shift()
+    test_split_modes()
     test_io()
     test_model_dir()
     test_golden(args.data)

@@ -320,6 +320,9 @@ def main():
                          "is rigid on the hand, so 0 keeps its image geometry exact")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--val-fraction", type=float, default=0.04)
+    ap.add_argument("--val-split", choices=["last", "stride"], default="last",
+                    help="held-out episodes per (task, variant) in seed order: the last --val-fraction "
+                         "(the newest recordings) or every 1/fraction-th (each recording set its share)")
     ap.add_argument("--val-samples", type=int, default=256)
     ap.add_argument("--val-every", type=int, default=200)
     ap.add_argument("--export-minutes", type=float, default=5.0)
@@ -374,7 +377,7 @@ def main():
 
     demos = ds.Demos(args.data, max_episodes_per_task=args.max_episodes_per_task,
                      cameras=2 if args.wrist_camera else 1)
-    tr_idx, va_idx = demos.split(args.val_fraction, args.seed)
+    tr_idx, va_idx = demos.split(args.val_fraction, args.seed, args.val_split)
     if len(va_idx) == 0 or len(tr_idx) == 0:
         raise SystemExit(f"--data: {len(demos.episodes)} episodes give {len(tr_idx)} training and "
                          f"{len(va_idx)} validation samples; record more episodes or change "
