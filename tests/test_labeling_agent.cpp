@@ -13,18 +13,22 @@ using namespace evla;
 
 namespace {
 
-// A learner that never moves: zero deltas, gripper open.
-class StillLearner : public sim::Agent {
+// A learner that moves dx metres in x per action (0: it never moves), gripper open.
+class ConstantLearner : public sim::Agent {
  public:
+  explicit ConstantLearner(float dx = 0.f) : dx_(dx) {}
   void reset(uint64_t) override { calls = 0; }
   sim::StepResult act(const sim::SimObservation&, float* chunk) override {
     for (int i = 0; i < 16; ++i)
-      for (int d = 0; d < sim::kActionDim; ++d) chunk[i * sim::kActionDim + d] = d == 6 ? 1.f : 0.f;
+      for (int d = 0; d < sim::kActionDim; ++d) chunk[i * sim::kActionDim + d] = d == 0 ? dx_ : (d == 6 ? 1.f : 0.f);
     ++calls;
     return {};
   }
   int horizon() const override { return 16; }
   int calls = 0;
+
+ private:
+  float dx_;
 };
 
 }  // namespace
@@ -33,7 +37,7 @@ TEST_CASE("labeling agent: executes the learner, records the expert's chunk for 
   sim::EnvConfig cfg;
   cfg.task = sim::TaskId::PickPlace;
   sim::Env env(cfg);
-  StillLearner learner;
+  ConstantLearner learner;
   tool::LabelingAgent agent(learner, env);
   sim::RunnerOptions ro;
   ro.execute_actions = 8;
@@ -69,24 +73,6 @@ TEST_CASE("labeling agent: executes the learner, records the expert's chunk for 
   CHECK(later > 0.01);
 }
 
-namespace {
-
-// A learner that moves +1 cm in x per action, gripper open.
-class SlideLearner : public sim::Agent {
- public:
-  void reset(uint64_t) override { calls = 0; }
-  sim::StepResult act(const sim::SimObservation&, float* chunk) override {
-    for (int i = 0; i < 16; ++i)
-      for (int d = 0; d < sim::kActionDim; ++d) chunk[i * sim::kActionDim + d] = d == 0 ? 0.01f : (d == 6 ? 1.f : 0.f);
-    ++calls;
-    return {};
-  }
-  int horizon() const override { return 16; }
-  int calls = 0;
-};
-
-}  // namespace
-
 TEST_CASE("labeling agent: label_every_tick records the expert's label at every tick, the episode unchanged") {
   sim::EnvConfig cfg;
   cfg.task = sim::TaskId::PickPlace;
@@ -96,7 +82,7 @@ TEST_CASE("labeling agent: label_every_tick records the expert's label at every 
   ro.record_steps = true;
 
   sim::Env env(cfg);
-  SlideLearner learner;
+  ConstantLearner learner(0.01f);
   tool::LabelingAgent agent(learner, env);
   const sim::EpisodeResult sparse = sim::run_episode(env, agent, 7, ro);
   REQUIRE(sparse.steps.size() == 3);
@@ -123,7 +109,7 @@ TEST_CASE("labeling agent: label_every_tick records the expert's label at every 
   }
 
   // An agent without a labeller gets no extra records.
-  SlideLearner plain;
+  ConstantLearner plain(0.01f);
   const sim::EpisodeResult alone = sim::run_episode(env, plain, 7, ro);
   CHECK(alone.steps.size() == 3);
 }
