@@ -53,6 +53,20 @@ double percentile(std::vector<double> v, double q) {
   double f = pos - double(i);
   return i + 1 < v.size() ? v[i] * (1 - f) + v[i + 1] * f : v[i];
 }
+// A record of an observation: its chunk (n floats: the label or the executed chunk) and the
+// action executed from it.
+StepRecord make_record(const SimObservation& obs, const float* chunk, size_t n, const float* action, bool images) {
+  StepRecord s;
+  s.time_s = obs.time_s;
+  s.state = obs.state;
+  s.chunk.assign(chunk, chunk + n);
+  s.action.assign(action, action + kActionDim);
+  if (images) {
+    s.image = obs.images[0];
+    if (obs.images.size() > 1) s.wrist = obs.images[1];
+  }
+  return s;
+}
 }  // namespace
 
 int actions_before_grip_change(const float* chunk, int exec) {
@@ -101,16 +115,7 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
   auto record_tick = [&](const float* executed) {
     env.observe(tick_obs);
     if (!agent.label(tick_obs, tick_label.data())) return;
-    StepRecord s;
-    s.time_s = tick_obs.time_s;
-    s.state = tick_obs.state;
-    s.chunk = tick_label;
-    s.action.assign(executed, executed + kActionDim);
-    if (opt.record_images) {
-      s.image = tick_obs.images[0];
-      if (tick_obs.images.size() > 1) s.wrist = tick_obs.images[1];
-    }
-    r.steps.push_back(std::move(s));
+    r.steps.push_back(make_record(tick_obs, tick_label.data(), tick_label.size(), executed, opt.record_images));
   };
 
   // Advances one physics step, feeding actions tick by tick from `cur`.
@@ -150,19 +155,10 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
     r.total_flops += sr.flops;
     ++r.calls;
     if (opt.record_steps) {
-      StepRecord s;
-      s.time_s = obs.time_s;
+      StepRecord s = make_record(obs, sr.label ? sr.label : next.data(), next.size(), next.data(), opt.record_images);
       s.latency_s = latency;
       s.wall_s = sr.wall_seconds;
       s.flops = sr.flops;
-      s.state = obs.state;
-      if (sr.label) s.chunk.assign(sr.label, sr.label + next.size());
-      else s.chunk = next;
-      s.action.assign(next.begin(), next.begin() + kActionDim);
-      if (opt.record_images) {
-        s.image = obs.images[0];
-        if (obs.images.size() > 1) s.wrist = obs.images[1];
-      }
       r.steps.push_back(std::move(s));
     }
     // The old chunk keeps executing while the policy thinks.

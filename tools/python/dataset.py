@@ -211,9 +211,9 @@ class Demos:
 
     def split(self, val_fraction=0.05, seed=0, mode="last"):
         """Held-out episodes, per (task, variant) in seed order: mode "last" takes the last
-        val_fraction of them (the newest recordings, e.g. the latest DAgger round), "stride" every
-        round(1 / val_fraction)-th one (every recording set contributes its share, so a new round is
-        not mostly held out); at least one when a group has >= 2. -> (train_idx, val_idx) sample
+        val_fraction of them (the newest recordings, e.g. the latest DAgger round), "stride" the same
+        count evenly spaced over the seed order (every recording set contributes its share, so a new
+        round is not mostly held out); at least one when a group has >= 2. -> (train_idx, val_idx) sample
         indices."""
         if mode not in ("last", "stride"):
             raise ValueError(f"split mode '{mode}': expected last or stride")
