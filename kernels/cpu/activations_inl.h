@@ -54,6 +54,13 @@ inline void silu_inplace(float* x, int64_t n) {
   for (int64_t i = 0; i < n; ++i) x[i] = silu_scalar(x[i]);
 }
 
+// The kLanes partial sums added pairwise (depth 4 instead of a 16-long dependency chain).
+inline float lane_tree_sum(float* acc) {
+  for (int w = kLanes / 2; w > 0; w /= 2)
+    for (int j = 0; j < w; ++j) acc[j] += acc[j + w];
+  return acc[0];
+}
+
 // sum x[i]
 inline float lane_sum(const float* x, int64_t n) {
   float acc[kLanes] = {};
@@ -62,8 +69,7 @@ inline float lane_sum(const float* x, int64_t n) {
     for (int j = 0; j < kLanes; ++j) acc[j] += x[i + j];
   float s = 0.f;
   for (; i < n; ++i) s += x[i];
-  for (int j = 0; j < kLanes; ++j) s += acc[j];
-  return s;
+  return s + lane_tree_sum(acc);
 }
 
 // sum (x[i] - c)^2
@@ -90,8 +96,11 @@ inline float lane_max(const float* x, int64_t n) {
     for (int j = 0; j < kLanes; ++j) acc[j] = acc[j] < x[i + j] ? x[i + j] : acc[j];
   float m = -INFINITY;
   for (; i < n; ++i) m = m < x[i] ? x[i] : m;
-  for (int j = 0; j < kLanes; ++j) m = m < acc[j] ? acc[j] : m;
-  return m;
+  // The partials pairwise (depth 4, not a 16-long dependency chain: the softmax of attention
+  // reduces every 64-key tile of every row, where the chain cost ~6% of the kernel).
+  for (int w = kLanes / 2; w > 0; w /= 2)
+    for (int j = 0; j < w; ++j) acc[j] = acc[j] < acc[j + w] ? acc[j + w] : acc[j];
+  return m < acc[0] ? acc[0] : m;
 }
 
 // sum of a[i]*b[i] in double over float inputs (used where the result feeds a ratio, e.g. CKA).
