@@ -31,6 +31,12 @@ TEST_CASE("model: the trained two-camera tiny-gr00t-wrist agrees with PyTorch fl
                test::data_path("agreement_tiny_gr00t_wrist/io.safetensors"));
 }
 
+TEST_CASE("model: the trained two-camera tiny-cogact-wrist (DDIM) agrees with PyTorch float64 on a recorded observation") {
+  // tests/data/agreement_tiny_cogact_wrist/README.md: front + wrist images, valid for the committed weights only.
+  check_golden("agreement_tiny_cogact_wrist", test::source_dir() + "/models/tiny-cogact-wrist",
+               test::data_path("agreement_tiny_cogact_wrist/io.safetensors"));
+}
+
 TEST_CASE("model: results do not depend on the thread count") {
   const std::string dir = test::data_path("golden_flow");
   tool::OwnedObservation obs = tool::load_observation(dir + "/io.safetensors");
