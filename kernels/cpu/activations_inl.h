@@ -83,8 +83,7 @@ inline float lane_sum_sq_centred(const float* x, int64_t n, float c) {
     }
   float s = 0.f;
   for (; i < n; ++i) s += (x[i] - c) * (x[i] - c);
-  for (int j = 0; j < kLanes; ++j) s += acc[j];
-  return s;
+  return s + lane_tree_sum(acc);
 }
 
 // max x[i] (n >= 1)
