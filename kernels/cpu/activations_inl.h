@@ -61,6 +61,13 @@ inline float lane_tree_sum(float* acc) {
   return acc[0];
 }
 
+// The kLanes partial maxima, pairwise (max is exact in any order).
+inline float lane_tree_max(float* acc) {
+  for (int w = kLanes / 2; w > 0; w /= 2)
+    for (int j = 0; j < w; ++j) acc[j] = acc[j] < acc[j + w] ? acc[j + w] : acc[j];
+  return acc[0];
+}
+
 // sum x[i]
 inline float lane_sum(const float* x, int64_t n) {
   float acc[kLanes] = {};
@@ -95,11 +102,10 @@ inline float lane_max(const float* x, int64_t n) {
     for (int j = 0; j < kLanes; ++j) acc[j] = acc[j] < x[i + j] ? x[i + j] : acc[j];
   float m = -INFINITY;
   for (; i < n; ++i) m = m < x[i] ? x[i] : m;
-  // The partials pairwise (depth 4, not a 16-long dependency chain: the softmax of attention
-  // reduces every 64-key tile of every row, where the chain cost ~6% of the kernel).
-  for (int w = kLanes / 2; w > 0; w /= 2)
-    for (int j = 0; j < w; ++j) acc[j] = acc[j] < acc[j + w] ? acc[j + w] : acc[j];
-  return m < acc[0] ? acc[0] : m;
+  // Pairwise, not a 16-long dependency chain: the softmax of attention reduces every 64-key
+  // tile of every row, where the chain took ~6% of the kernel's samples.
+  const float t = lane_tree_max(acc);
+  return m < t ? t : m;
 }
 
 // sum of a[i]*b[i] in double over float inputs (used where the result feeds a ratio, e.g. CKA).

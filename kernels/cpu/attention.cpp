@@ -76,17 +76,13 @@ inline float tile_max(const float* s) {
   for (int j = 0; j < kLanes; ++j) acc[j] = s[j];
   for (int i = kLanes; i < kBK; i += kLanes)
     for (int j = 0; j < kLanes; ++j) acc[j] = acc[j] < s[i + j] ? s[i + j] : acc[j];
-  float m = acc[0];
-  for (int j = 1; j < kLanes; ++j) m = m < acc[j] ? acc[j] : m;
-  return m;
+  return lane_tree_max(acc);
 }
 inline float tile_sum(const float* s) {
   float acc[kLanes] = {};
   for (int i = 0; i < kBK; i += kLanes)
     for (int j = 0; j < kLanes; ++j) acc[j] += s[i + j];
-  float t = 0.f;
-  for (int j = 0; j < kLanes; ++j) t += acc[j];
-  return t;
+  return lane_tree_sum(acc);
 }
 static_assert(kBK % kLanes == 0);
 
