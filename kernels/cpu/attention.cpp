@@ -22,6 +22,7 @@
 #endif
 
 #include "kernels/cpu/activations_inl.h"
+#include "kernels/cpu/avx512_inl.h"
 #include "kernels/cpu/attention_internal.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernels.h"
@@ -281,6 +282,48 @@ inline void pv_tail(float* const* a, const float* p, const float* vt, int64_t ld
 }
 #endif
 
+#ifdef __AVX512F__
+// The online-softmax update of one score row in zmm registers: n (a multiple of 32, <= kBK)
+// scores of which the first L (1 <= L <= n) are keys this row sees; the rest become 0.
+inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* acc_row, int hd) {
+  constexpr int NV = kBK / 16;
+  __m512 x[NV];
+  __mmask16 valid[NV];
+  const int nv = n / 16;
+  V16f mx = reinterpret_cast<V16f>(_mm512_set1_ps(-INFINITY));
+  for (int c = 0; c < NV; ++c) {
+    if (c >= nv) break;
+    const int left = std::clamp(L - 16 * c, 0, 16);
+    valid[c] = static_cast<__mmask16>((1u << left) - 1u);
+    x[c] = _mm512_mask_loadu_ps(_mm512_set1_ps(-INFINITY), valid[c], sr + 16 * c);
+    const V16f xc = reinterpret_cast<V16f>(x[c]);
+    mx = mx < xc ? xc : mx;
+  }
+  const float mnew = std::max(m, hmax512(reinterpret_cast<__m512>(mx)));
+  const float corr = exp_approx(m - mnew);
+  const __m512 vm = _mm512_set1_ps(mnew);
+  __m512 sum = _mm512_setzero_ps();
+  for (int c = 0; c < NV; ++c) {
+    if (c >= nv) break;
+    const __m512 p = _mm512_maskz_mov_ps(valid[c], exp512(_mm512_sub_ps(x[c], vm)));
+    _mm512_storeu_ps(sr + 16 * c, p);
+    sum = _mm512_add_ps(sum, p);
+  }
+  l = l * corr + hsum512(sum);
+  m = mnew;
+  if (corr != 1.f) {
+    const __m512 vc = _mm512_set1_ps(corr);
+    int d = 0;
+    for (; d + 16 <= hd; d += 16)
+      _mm512_storeu_ps(acc_row + d, _mm512_mul_ps(_mm512_loadu_ps(acc_row + d), vc));
+    if (d < hd) {
+      const __mmask16 t = static_cast<__mmask16>((1u << (hd - d)) - 1u);
+      _mm512_mask_storeu_ps(acc_row + d, t, _mm512_mul_ps(_mm512_maskz_loadu_ps(t, acc_row + d), vc));
+    }
+  }
+}
+#endif
+
 // The tile state one work item carries through its key tiles.
 struct BlockState {
   const float* kT;  // [hd, kBK] this tile's keys, transposed
@@ -340,6 +383,12 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
       for (int j = 0; j < n; ++j) sr[j] = 0.f;
       continue;
     }
+#ifdef __AVX512F__
+    if constexpr (std::is_same_v<S, Avx512>) {
+      softmax_row512(sr, n, L, m, l, t.acc + (r0 + rr) * hd, hd);
+      continue;
+    }
+#endif
     for (int j = L; j < n; ++j) sr[j] = -INFINITY;
     const float mt = lane_max(sr, n);
     const float mnew = std::max(m, mt);

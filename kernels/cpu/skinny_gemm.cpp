@@ -12,9 +12,7 @@
 #include <algorithm>
 #include <vector>
 
-#ifdef __AVX512F__
-#include <immintrin.h>
-#endif
+#include "kernels/cpu/avx512_inl.h"
 
 namespace evla::cpu {
 
@@ -54,19 +52,6 @@ void micro(const float* x, int64_t ldx, const float* w, int64_t K, int64_t k0, i
   }
   for (int i = 0; i < M; ++i)
     for (int j = 0; j < N; ++j) part[i * kNB + j] = acc[i][j];
-}
-
-// Sum of the 16 lanes, folded in halves through the vector extension (GCC 12's reduce and
-// extract intrinsics trip -Wmaybe-uninitialized inside its own header).
-inline float lane_sum(__m512 v) {
-  typedef float V16 __attribute__((vector_size(64)));
-  typedef float V8 __attribute__((vector_size(32)));
-  typedef float V4 __attribute__((vector_size(16)));
-  const V16 x = reinterpret_cast<V16>(v);
-  const V8 a = __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7) +
-               __builtin_shufflevector(x, x, 8, 9, 10, 11, 12, 13, 14, 15);
-  const V4 b = __builtin_shufflevector(a, a, 0, 1, 2, 3) + __builtin_shufflevector(a, a, 4, 5, 6, 7);
-  return (b[0] + b[2]) + (b[1] + b[3]);
 }
 
 using MicroFn = void (*)(const float*, int64_t, const float*, int64_t, int64_t, int64_t, __m512*,
@@ -149,7 +134,7 @@ bool skinny_gemm(const float* x, int64_t ldx, const float* w, int64_t K, float* 
       for (int64_t i = 0; i < nr; ++i) {
         float* yr = y + (r0 + i) * ldy + n0;
         for (int j = 0; j < nb; ++j) {
-          const float s = lane_sum(part[i * kNB + j]);
+          const float s = hsum512(part[i * kNB + j]);
           yr[j] = accumulate ? yr[j] + s : s;
         }
       }

@@ -1,0 +1,64 @@
+// AVX-512 helpers shared by the CPU kernels (included by files that test __AVX512F__ first):
+// exp_approx on 16 lanes and the lane reductions of one zmm register.
+#pragma once
+#ifdef __AVX512F__
+#include <immintrin.h>
+
+#include <cstdint>
+
+namespace evla::cpu {
+
+// exp_approx (activations_inl.h) on 16 lanes: the same range reduction and polynomial. The
+// auto-vectorised scalar loop ran at 256 bits with per-lane selects (GCC's default vector width
+// for Intel targets) and took ~20% of self-attention's samples on the project's Xeon VM.
+// The clamp, shift and half extractions go through the vector extension: GCC 12's max/min/slli/
+// extract intrinsics trip -Wuninitialized inside its own header. A NaN input stays NaN.
+typedef float V16f __attribute__((vector_size(64)));
+typedef int32_t V16i __attribute__((vector_size(64)));
+typedef float V8f __attribute__((vector_size(32)));
+typedef float V4f __attribute__((vector_size(16)));
+
+inline __m512 exp512(__m512 xin) {
+  V16f xv = reinterpret_cast<V16f>(xin);
+  xv = xv < -87.3f ? V16f{} - 87.3f : xv;
+  xv = xv > 88.3f ? V16f{} + 88.3f : xv;
+  const __m512 x = reinterpret_cast<__m512>(xv);
+  const __m512 big = _mm512_set1_ps(12582912.f);  // 1.5*2^23: round to nearest
+  const __m512 kf = _mm512_fmadd_ps(x, _mm512_set1_ps(1.44269504088896341f), big);
+  const __m512 n = _mm512_sub_ps(kf, big);
+  const __m512i ki = _mm512_sub_epi32(_mm512_castps_si512(kf), _mm512_set1_epi32(0x4B400000));
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+  __m512 p = _mm512_set1_ps(1.9875691500e-4f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.3981999507e-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.3334519073e-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894e-2f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459e-1f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
+  const __m512 e =
+      _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.f));
+  const V16i bits = (reinterpret_cast<V16i>(ki) + 127) << 23;
+  return _mm512_mul_ps(e, reinterpret_cast<__m512>(bits));
+}
+
+// Lane reductions folded in halves (the order of lane_tree_sum).
+inline float hsum512(__m512 v) {
+  const V16f x = reinterpret_cast<V16f>(v);
+  const V8f a = __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7) +
+                __builtin_shufflevector(x, x, 8, 9, 10, 11, 12, 13, 14, 15);
+  const V4f b = __builtin_shufflevector(a, a, 0, 1, 2, 3) + __builtin_shufflevector(a, a, 4, 5, 6, 7);
+  return (b[0] + b[2]) + (b[1] + b[3]);
+}
+inline float hmax512(__m512 v) {
+  const V16f x = reinterpret_cast<V16f>(v);
+  const V8f lo = __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7);
+  const V8f hi = __builtin_shufflevector(x, x, 8, 9, 10, 11, 12, 13, 14, 15);
+  const V8f a = lo < hi ? hi : lo;
+  const V4f a0 = __builtin_shufflevector(a, a, 0, 1, 2, 3), a1 = __builtin_shufflevector(a, a, 4, 5, 6, 7);
+  const V4f b = a0 < a1 ? a1 : a0;
+  const float c0 = b[0] < b[2] ? b[2] : b[0], c1 = b[1] < b[3] ? b[3] : b[1];
+  return c0 < c1 ? c1 : c0;
+}
+
+}  // namespace evla::cpu
+#endif
