@@ -322,6 +322,66 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
     }
   }
 }
+
+// softmax_row512 for the 8 rows of a full row group, with the per-row max and sum reduced
+// across rows (reduce_rows8) and the running max / sum / correction of the 8 rows in one
+// register: the per-row scalar tail was ~15% of self-attention's samples. lim[r] may be <= 0
+// (a causal row that sees no key of this tile): its scores become 0 and its m, l stay.
+inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* l, float* acc,
+                              int hd) {
+  constexpr int NV = kBK / 16;
+  const int nv = n / 16;
+  const V16f ninf = V16f{} - INFINITY;
+  __mmask16 valid[8][NV];
+  V16f mx[8];
+  for (int r = 0; r < 8; ++r) {
+    mx[r] = ninf;
+    for (int c = 0; c < nv; ++c) {
+      const int left = std::clamp(lim[r] - 16 * c, 0, 16);
+      valid[r][c] = static_cast<__mmask16>((1u << left) - 1u);
+      const V16f x = reinterpret_cast<V16f>(
+          _mm512_mask_loadu_ps(reinterpret_cast<__m512>(ninf), valid[r][c], s + r * kBK + 16 * c));
+      mx[r] = mx[r] < x ? x : mx[r];
+    }
+  }
+  const V16f mt = reduce_rows8(mx, [](V16f a, V16f b) { return a < b ? b : a; });
+  const __mmask16 rows8 = 0xff;
+  const V16f mold = reinterpret_cast<V16f>(_mm512_maskz_loadu_ps(rows8, m));
+  const V16f mnew = mold < mt ? mt : mold;
+  // A row with no key here keeps its max: corr = exp(0) = 1 exactly (m - m would be NaN at -inf).
+  const V16f diff = mt == ninf ? V16f{} : mold - mnew;
+  const V16f corr = reinterpret_cast<V16f>(exp512(reinterpret_cast<__m512>(diff)));
+  alignas(64) float mrow[16];
+  _mm512_store_ps(mrow, reinterpret_cast<__m512>(mnew));
+  V16f sum[8];
+  for (int r = 0; r < 8; ++r) {
+    sum[r] = V16f{};
+    const __m512 vm = _mm512_set1_ps(mrow[r]);
+    for (int c = 0; c < nv; ++c) {
+      float* sc = s + r * kBK + 16 * c;
+      const __m512 p =
+          _mm512_maskz_mov_ps(valid[r][c], exp512(_mm512_sub_ps(_mm512_loadu_ps(sc), vm)));
+      _mm512_storeu_ps(sc, p);
+      sum[r] += reinterpret_cast<V16f>(p);
+    }
+  }
+  const V16f lnew = reinterpret_cast<V16f>(_mm512_maskz_loadu_ps(rows8, l)) * corr +
+                    reduce_rows8(sum, [](V16f a, V16f b) { return a + b; });
+  _mm512_mask_storeu_ps(m, rows8, reinterpret_cast<__m512>(mnew));
+  _mm512_mask_storeu_ps(l, rows8, reinterpret_cast<__m512>(lnew));
+  for (int r = 0; r < 8; ++r) {
+    if (corr[r] == 1.f) continue;
+    const __m512 vc = _mm512_set1_ps(corr[r]);
+    float* ar = acc + r * hd;
+    int d = 0;
+    for (; d + 16 <= hd; d += 16)
+      _mm512_storeu_ps(ar + d, _mm512_mul_ps(_mm512_loadu_ps(ar + d), vc));
+    if (d < hd) {
+      const __mmask16 t = static_cast<__mmask16>((1u << (hd - d)) - 1u);
+      _mm512_mask_storeu_ps(ar + d, t, _mm512_mul_ps(_mm512_maskz_loadu_ps(t, ar + d), vc));
+    }
+  }
+}
 #endif
 
 // The tile state one work item carries through its key tiles.
@@ -374,6 +434,11 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   }
   // Online softmax per row over the keys this group touches (n = nkc * KC).
   const int n = nkc * KC;
+#ifdef __AVX512F__
+  if constexpr (std::is_same_v<S, Avx512> && R == 8) {
+    softmax_rows8_512(s, n, lim, t.m + r0, t.l + r0, t.acc + r0 * hd, hd);
+  } else
+#endif
   for (int rr = 0; rr < R; ++rr) {
     float* sr = s + rr * kBK;
     const int L = lim[rr];

@@ -60,5 +60,31 @@ inline float hmax512(__m512 v) {
   return c0 < c1 ? c1 : c0;
 }
 
+// Reduces each of 8 registers over its 16 lanes at once: lane r of the result (r < 8) is
+// op-folded v[r], with the pairing of lane_tree_sum (lanes j and j + 8, then j + 4, j + 2, j + 1),
+// so a sum equals hsum512(v[r]) bit for bit. 15 two-source shuffles instead of 8 x 4 with a
+// scalar tail.
+template <class Op>
+inline V16f reduce_rows8(const V16f* v, Op op) {
+  V16f p[4], q[2];
+  for (int i = 0; i < 4; ++i)  // [row 2i, row 2i+1] x 8 lanes
+    p[i] = op(__builtin_shufflevector(v[2 * i], v[2 * i + 1], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18,
+                                      19, 20, 21, 22, 23),
+              __builtin_shufflevector(v[2 * i], v[2 * i + 1], 8, 9, 10, 11, 12, 13, 14, 15, 24,
+                                      25, 26, 27, 28, 29, 30, 31));
+  for (int i = 0; i < 2; ++i)  // rows 4i .. 4i+3 x 4 lanes
+    q[i] = op(__builtin_shufflevector(p[2 * i], p[2 * i + 1], 0, 1, 2, 3, 8, 9, 10, 11, 16, 17,
+                                      18, 19, 24, 25, 26, 27),
+              __builtin_shufflevector(p[2 * i], p[2 * i + 1], 4, 5, 6, 7, 12, 13, 14, 15, 20, 21,
+                                      22, 23, 28, 29, 30, 31));
+  // block k: row k lanes 0-1, row k+4 lanes 2-3
+  const V16f r = op(__builtin_shufflevector(q[0], q[1], 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25,
+                                            12, 13, 28, 29),
+                    __builtin_shufflevector(q[0], q[1], 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26,
+                                            27, 14, 15, 30, 31));
+  return op(__builtin_shufflevector(r, r, 0, 4, 8, 12, 2, 6, 10, 14, 0, 4, 8, 12, 2, 6, 10, 14),
+            __builtin_shufflevector(r, r, 1, 5, 9, 13, 3, 7, 11, 15, 1, 5, 9, 13, 3, 7, 11, 15));
+}
+
 }  // namespace evla::cpu
 #endif
