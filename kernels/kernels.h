@@ -15,9 +15,11 @@ enum class Epilogue : uint8_t { None, Gelu, Silu };
 // y = epilogue(x W^T + b) (+ y if accumulate: residual add fused after the epilogue).
 // x [M, K], W [N, K] contiguous, b [N] or nullptr, y [M, N]. OpenBLAS sgemm (sgemv for M == 1),
 // split over N (or over M when N has fewer 64-wide tiles than threads); accumulate composes with
-// a bias but not with an activation epilogue (an Error).
+// a bias but not with an activation epilogue (an Error). `panels`: W packed by pack_panels
+// (kernels/cpu/panel_gemm.h) at load, or nullptr; with it, calls of up to kPanelMaxRows rows
+// run the panel kernel instead of sgemm.
 void linear(ThreadPool& pool, const Tensor& x, const Tensor& w, const float* bias, Tensor& y,
-            Epilogue ep = Epilogue::None, bool accumulate = false);
+            Epilogue ep = Epilogue::None, bool accumulate = false, const float* panels = nullptr);
 
 struct AttentionShape {
   int heads = 1;      // query heads
@@ -50,13 +52,20 @@ void rope(ThreadPool& pool, Tensor& x, int heads, int head_dim, float theta, int
 void gelu_tanh(float* x, int64_t n);
 void silu(float* x, int64_t n);
 
+// Panel-packed copies of an MLP's weights (see linear), each nullptr when not packed.
+struct MlpPanels {
+  const float* first = nullptr;   // gate (swiglu) or fc1 (gelu)
+  const float* up = nullptr;      // swiglu only
+  const float* second = nullptr;  // down (swiglu) or fc2 (gelu)
+};
 // y = down(silu(gate(x)) * up(x)) (+ y if accumulate). scratch needs 2 * M * mlp floats.
 void swiglu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w_gate, const Tensor& w_up,
-                const Tensor& w_down, Tensor& y, float* scratch, bool accumulate = false);
+                const Tensor& w_down, Tensor& y, float* scratch, bool accumulate = false,
+                const MlpPanels& panels = {});
 // y = fc2(gelu(fc1(x) + b1)) + b2 (+ y if accumulate). scratch needs M * mlp floats.
 void gelu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w1, const float* b1,
               const Tensor& w2, const float* b2, Tensor& y, float* scratch,
-              bool accumulate = false);
+              bool accumulate = false, const MlpPanels& panels = {});
 
 // x[r, :] += gate[:] * y[r, :] (the gated residual of adaLN blocks).
 void gated_residual(Tensor& x, const Tensor& y, const float* gate);

@@ -20,10 +20,10 @@ void VlaModel::run_ddim_prepare() {
     const float inv = 1.f / static_cast<float>(T);
     for (int64_t j = 0; j < Dl; ++j) pooled_.data[j] *= inv;
   }
-  cpu::linear(pool_, pooled_, h.cond_proj.w, h.cond_proj.b, cbase_);
+  apply_linear(pooled_, h.cond_proj, cbase_);
   Tensor s(io_.state.data, {1, cfg_.head.state_dim});
-  cpu::linear(pool_, s, h.state_fc1.w, h.state_fc1.b, temb_, cpu::Epilogue::Silu);
-  cpu::linear(pool_, temb_, h.state_fc2.w, h.state_fc2.b, cbase_, cpu::Epilogue::None,
+  apply_linear(s, h.state_fc1, temb_, cpu::Epilogue::Silu);
+  apply_linear(temb_, h.state_fc2, cbase_, cpu::Epilogue::None,
               /*accumulate=*/true);
 }
 
@@ -34,7 +34,7 @@ void VlaModel::ddim_eps(const float* cond, const Tensor& x, int m, Tensor& eps) 
   const int64_t Dh = c.width, K = c.horizon, Nh = 1 + K;
   cpu::add(cond, c_.data, X_.row(0), Dh);
   Tensor act_rows = X_.row_slice(1, K);
-  cpu::linear(pool_, x, h.action_enc.w, h.action_enc.b, act_rows);
+  apply_linear(x, h.action_enc, act_rows);
   cpu::add(X_.data, h.pos_embed.data, X_.data, Nh * Dh);
   for (const DitBlockWeights& b : h.blocks) {
     cpu::layernorm(pool_, X_, b.ln1_w, b.ln1_b, c.eps, Xn_);
@@ -42,11 +42,11 @@ void VlaModel::ddim_eps(const float* cond, const Tensor& x, int m, Tensor& eps) 
     cpu::add(X_.data, hbranch_.data, X_.data, Nh * Dh);
     cpu::layernorm(pool_, X_, b.ln2_w, b.ln2_b, c.eps, Xn_);
     cpu::gelu_mlp(pool_, Xn_, b.fc1.w, b.fc1.b, b.fc2.w, b.fc2.b, X_, hmlp_.data,
-                  /*accumulate=*/true);
+                  /*accumulate=*/true, {b.fc1.panels, nullptr, b.fc2.panels});
   }
   Tensor xa = X_.row_slice(1, K), xna = Xn_.row_slice(1, K);
   cpu::layernorm(pool_, xa, h.ln_out_w, h.ln_out_b, c.eps, xna);
-  cpu::linear(pool_, xna, h.out.w, h.out.b, eps);
+  apply_linear(xna, h.out, eps);
 }
 
 void VlaModel::run_ddim_step(int m, const Tensor& x, Tensor& out) {
@@ -55,8 +55,8 @@ void VlaModel::run_ddim_step(int m, const Tensor& x, Tensor& out) {
   const int64_t Dh = c.width;
   const int tau = ddim_timesteps_[m];
   cpu::timestep_embedding(static_cast<float>(tau), static_cast<int>(Dh), temb_.data);
-  cpu::linear(pool_, temb_, h.time_fc1.w, h.time_fc1.b, csilu_, cpu::Epilogue::Silu);
-  cpu::linear(pool_, csilu_, h.time_fc2.w, h.time_fc2.b, c_);
+  apply_linear(temb_, h.time_fc1, csilu_, cpu::Epilogue::Silu);
+  apply_linear(csilu_, h.time_fc2, c_);
   ddim_eps(cbase_.data, x, m, eps_c_);
   if (c.cfg_scale != 1.f) {
     ddim_eps(h.null_cond, x, m, eps_n_);

@@ -14,9 +14,9 @@ void VlaModel::run_llm_layer(int i, const Tensor& in, Tensor& out) {
   Tensor n = ntmp_.row_slice(0, T), q = q_.row_slice(0, T), k = k_.row_slice(0, T),
          v = v_.row_slice(0, T), a = attn_.row_slice(0, T);
   cpu::rmsnorm(pool_, in, l.attn_norm, c.eps, n);
-  cpu::linear(pool_, n, l.q.w, nullptr, q);
-  cpu::linear(pool_, n, l.k.w, nullptr, k);
-  cpu::linear(pool_, n, l.v.w, nullptr, v);
+  apply_linear(n, l.q, q);
+  apply_linear(n, l.k, k);
+  apply_linear(n, l.v, v);
   cpu::rope(pool_, q, c.heads, c.head_dim, c.rope_theta);
   cpu::rope(pool_, k, c.kv_heads, c.head_dim, c.rope_theta);
   cpu::AttentionShape as;
@@ -27,9 +27,10 @@ void VlaModel::run_llm_layer(int i, const Tensor& in, Tensor& out) {
   cpu::attention(pool_, q, k, v, a, as);
   // h = x + o(attn): copy the residual, then accumulate the projection into it.
   for (int64_t r = 0; r < T; ++r) std::memcpy(out.row(r), in.row(r), in.cols() * sizeof(float));
-  cpu::linear(pool_, a, l.o.w, nullptr, out, cpu::Epilogue::None, /*accumulate=*/true);
+  apply_linear(a, l.o, out, cpu::Epilogue::None, /*accumulate=*/true);
   cpu::rmsnorm(pool_, out, l.mlp_norm, c.eps, n);
-  cpu::swiglu_mlp(pool_, n, l.gate, l.up, l.down, out, llm_mlp_scratch_, /*accumulate=*/true);
+  cpu::swiglu_mlp(pool_, n, l.gate, l.up, l.down, out, llm_mlp_scratch_, /*accumulate=*/true,
+                  {l.gate_panels, l.up_panels, l.down_panels});
   if (i == c.layers - 1) cpu::rmsnorm(pool_, out, w_.llm.final_norm, c.eps, out);
 }
 

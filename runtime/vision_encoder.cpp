@@ -21,16 +21,16 @@ void VlaModel::run_vision(Tensor& out) {
                      vw.patch_embed.w, vw.patch_embed.b, vw.pos_embed, vx_, patches_.data);
     for (const auto& b : vw.blocks) {
       cpu::layernorm(pool_, vx_, b.ln1_w, b.ln1_b, c.vision.eps, vtmp_);
-      cpu::linear(pool_, vtmp_, b.qkv.w, b.qkv.b, vqkv_);
+      apply_linear(vtmp_, b.qkv, vqkv_);
       cpu::attention(pool_, q, k, v, vattn_, as);
-      cpu::linear(pool_, vattn_, b.out.w, b.out.b, vx_, cpu::Epilogue::None, /*accumulate=*/true);
+      apply_linear(vattn_, b.out, vx_, cpu::Epilogue::None, /*accumulate=*/true);
       cpu::layernorm(pool_, vx_, b.ln2_w, b.ln2_b, c.vision.eps, vtmp_);
       cpu::gelu_mlp(pool_, vtmp_, b.fc1.w, b.fc1.b, b.fc2.w, b.fc2.b, vx_, vmlp_.data,
-                    /*accumulate=*/true);
+                    /*accumulate=*/true, {b.fc1.panels, nullptr, b.fc2.panels});
     }
     cpu::layernorm(pool_, vx_, vw.ln_post_w, vw.ln_post_b, c.vision.eps, vtmp_);
     Tensor rows = out.row_slice(int64_t(cam) * Np, Np);
-    cpu::linear(pool_, vtmp_, vw.proj.w, vw.proj.b, rows);
+    apply_linear(vtmp_, vw.proj, rows);
   }
   write_text_rows(out);
 }

@@ -9,7 +9,9 @@
 #include "runtime/arena.h"
 #include "runtime/config.h"
 #include "runtime/hooks.h"
+#include "kernels/kernels.h"
 #include "runtime/observation.h"
+#include "runtime/packed_weights.h"
 #include "runtime/safetensors.h"
 #include "runtime/segment_device.h"
 #include "runtime/thread_pool.h"
@@ -67,6 +69,8 @@ class VlaModel {
   ModuleFlops module_flops() const;
 
   size_t arena_bytes() const { return arena_.capacity(); }
+  // Bytes of the weights repacked at load for the few-row GEMM (runtime/packed_weights.h).
+  size_t packed_weight_bytes() const { return packed_.bytes(); }
   size_t arena_used() const { return arena_.used(); }
 
   // A hook that writes z itself (instead of keeping z_bar) must call this so that head_prepare
@@ -112,10 +116,16 @@ class VlaModel {
   void run_ddim_step(int m, const Tensor& x, Tensor& out);
   void ddim_eps(const float* cond, const Tensor& x, int m, Tensor& eps);
   void dit_self_attention(const DitBlockWeights& b, int rows, Tensor& xn, Tensor& branch);
+  // cpu::linear with the Linear's bias and its packed panels (if any).
+  void apply_linear(const Tensor& x, const Linear& l, Tensor& y,
+                    cpu::Epilogue ep = cpu::Epilogue::None, bool accumulate = false) {
+    cpu::linear(pool_, x, l.w, l.b, y, ep, accumulate, l.panels);
+  }
 
   ModelConfig cfg_;
   SafeTensors st_;
   ModelWeights w_;
+  PackedWeights packed_;  // few-row weights in the panel layout; w_'s `panels` point here
   ThreadPool& pool_;
   Arena arena_;
   std::vector<SegmentId> plan_;

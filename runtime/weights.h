@@ -14,6 +14,7 @@ namespace evla {
 struct Linear {
   Tensor w;                 // [out, in]
   const float* b = nullptr;  // [out] or nullptr
+  const float* panels = nullptr;  // w packed for few-row calls (runtime/packed_weights.h) or nullptr
   int64_t out() const { return w.rows(); }
   int64_t in() const { return w.cols(); }
 };
@@ -33,6 +34,7 @@ struct LlmLayerWeights {
   const float *attn_norm, *mlp_norm;
   Linear q, k, v, o;
   Tensor gate, up, down;
+  const float *gate_panels = nullptr, *up_panels = nullptr, *down_panels = nullptr;  // see Linear
 };
 struct LlmWeights {
   Tensor embed;  // [vocab, Dl]

@@ -9,6 +9,7 @@
 #include <nlohmann/json.hpp>
 #include <sstream>
 
+#include "kernels/cpu/panel_gemm.h"
 #include "runtime/checksum.h"
 #include "runtime/policy.h"
 #include "sim/runner.h"
@@ -70,6 +71,8 @@ TEST_CASE("models: every committed model loads, matches its checksum and its rec
     opt.threads = 2;
     auto p = Policy::load(dir, opt);  // config validated against the weights
     CHECK(p->model().config().name.size() > 0);
+    // 24-token models: every linear runs at <= 96 rows, so the loader packs them (AVX-512 builds).
+    CHECK((p->model().packed_weight_bytes() > 0) == cpu::panel_gemm_available());
     std::ifstream cf(dir + "/checksum.txt");
     REQUIRE_MESSAGE(cf.good(), dir << "/checksum.txt is missing (evla info prints the checksum)");
     std::string want;

@@ -392,7 +392,7 @@ struct BlockState {
   float* acc;       // [nq, hd] unnormalised output rows
   float* m;         // running max per row
   float* l;         // running sum per row
-  float* s;         // [S::R, kBK] scores of one row group
+  float* s;         // [S::R + 1, kBK] scores of one row group
 };
 
 // Rows r0 .. r0 + R of the block against one key tile: scores (R rows x 2W keys in registers
@@ -434,12 +434,14 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   }
   // Online softmax per row over the keys this group touches (n = nkc * KC).
   const int n = nkc * KC;
+  int rr0 = 0;
 #ifdef __AVX512F__
-  if constexpr (std::is_same_v<S, Avx512> && R == 8) {
+  if constexpr (std::is_same_v<S, Avx512> && R >= 8) {
     softmax_rows8_512(s, n, lim, t.m + r0, t.l + r0, t.acc + r0 * hd, hd);
-  } else
+    rr0 = 8;
+  }
 #endif
-  for (int rr = 0; rr < R; ++rr) {
+  for (int rr = rr0; rr < R; ++rr) {
     float* sr = s + rr * kBK;
     const int L = lim[rr];
     float& m = t.m[r0 + rr];
@@ -531,7 +533,7 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
   alignas(64) float vP[kBK * kMaxHeadDim];  // the V tile, rows hd apart
   alignas(64) float acc[kBQ * kMaxHeadDim];
   alignas(64) float qs[kBQ * kMaxHeadDim];
-  alignas(64) float s[R * kBK];
+  alignas(64) float s[(R + 1) * kBK];  // a last group may take R + 1 rows
   float m[kBQ], l[kBQ];
   const int nqi = static_cast<int>(nq);
   for (int r = 0; r < nqi; ++r) {
@@ -562,7 +564,17 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
       prefetch_tile(a, k, v, kt0 + kBK, kend, hd);
     }
     int r0 = 0;
-    for (; r0 + R <= nqi; r0 += R) row_group<S, R>(a, t, hd, q0, r0, kt0, bk);
+    for (; r0 + R <= nqi; r0 += R) {
+      // One row left after this group (17 = 8 + 9: the DiT's cross-attention): a group of R + 1
+      // rows (AVX-512: 18 + 3 of 32 registers) instead of a 1-row group that is load-bound:
+      // 4-5% faster at 64-128 keys, the same past 256 (best of 0.3 s, this VM).
+      if (nqi - r0 == R + 1) {
+        row_group<S, R + 1>(a, t, hd, q0, r0, kt0, bk);
+        r0 += R + 1;
+        break;
+      }
+      row_group<S, R>(a, t, hd, q0, r0, kt0, bk);
+    }
     if (r0 < nqi) row_tail<S, R / 2>(a, t, hd, q0, r0, nqi - r0, kt0, bk);
   }
   for (int i = 0; i < nqi; ++i) {
@@ -587,6 +599,7 @@ BlockFn pick(int hd, bool portable) {
   if (!portable && hd % 8 == 0) {
     switch (hd) {
       case 32: return attend_block_simd<Avx512, 32>;
+      case 48: return attend_block_simd<Avx512, 48>;  // GR00T's DiT (1536 / 32 heads)
       case 64: return attend_block_simd<Avx512, 64>;
       case 80: return attend_block_simd<Avx512, 80>;
       case 72: return attend_block_simd<Avx512, 72>;

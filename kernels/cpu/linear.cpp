@@ -9,6 +9,7 @@
 #include <string>
 
 #include "kernels/cpu/activations_inl.h"
+#include "kernels/cpu/panel_gemm.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/cpu/skinny_gemm.h"
 #include "kernels/kernels.h"
@@ -57,7 +58,8 @@ bool one_row_prefers_sgemm(int64_t n, int64_t K) {
 // One GEMM block: y[rows, n] (+)= x[rows, K] w[n, K]^T. `skinny`: a few rows against a weight
 // that streams from memory (decided on the whole weight, skinny_gemm.h).
 void gemm_block(const float* x, int64_t ldx, const float* w, int64_t K, float* y, int64_t ldy,
-                int64_t rows, int64_t n, bool accumulate, bool skinny) {
+                int64_t rows, int64_t n, bool accumulate, bool skinny, const float* panels) {
+  if (panels && panel_gemm(x, ldx, panels, K, y, ldy, rows, n, accumulate)) return;
   if (K == 0) {
     if (!accumulate)
       for (int64_t r = 0; r < rows; ++r) std::fill(y + r * ldy, y + r * ldy + n, 0.f);
@@ -77,7 +79,7 @@ void gemm_block(const float* x, int64_t ldx, const float* w, int64_t K, float* y
 }  // namespace
 
 void linear(ThreadPool& pool, const Tensor& x, const Tensor& w, const float* bias, Tensor& y,
-            Epilogue ep, bool accumulate) {
+            Epilogue ep, bool accumulate, const float* panels) {
   const int64_t M = x.rows(), K = x.cols(), N = w.rows();
   if (w.cols() != K || y.rows() != M || y.cols() != N)
     throw Error("linear: shape mismatch: x [" + std::to_string(M) + ", " + std::to_string(K) +
@@ -91,28 +93,33 @@ void linear(ThreadPool& pool, const Tensor& x, const Tensor& w, const float* bia
   if (M == 0 || N == 0) return;
   const int64_t ldx = x.row_stride(), ldy = y.row_stride();
   const bool skinny = skinny_gemm_applies(M, N, K);
+  // Up to kPanelMaxRows rows the packed weight wins (docs/PERFORMANCE.md); past that sgemm's
+  // blocking over many rows does.
+  const float* pw = M <= kPanelMaxRows ? panels : nullptr;
   // Tiles of 64 output features keep each sgemm call big enough to be efficient; a thread's
   // contiguous range of tiles is one sgemm call.
   constexpr int64_t tile = 64;
+  static_assert(tile == kPanelWidth, "a thread's tile range must start on a panel");
   const int64_t tiles = (N + tile - 1) / tile;
   const int threads = pool.size();
   // Small problems stay on one thread (see parallel_inl.h).
   const bool tiny = 2.0 * M * N * K < kMinParallelFlops;
   if (tiny || threads == 1) {
-    gemm_block(x.data, ldx, w.data, K, y.data, ldy, M, N, accumulate, skinny);
+    gemm_block(x.data, ldx, w.data, K, y.data, ldy, M, N, accumulate, skinny, pw);
     epilogue_rows(y.data, ldy, M, N, bias, ep);
     return;
   }
   if (tiles >= threads || M < 16 * threads) {
     pool.parallel_for(tiles, [&](int64_t t0, int64_t t1) {
       const int64_t n0 = t0 * tile, n1 = std::min(N, t1 * tile), nn = n1 - n0;
-      gemm_block(x.data, ldx, w.data + n0 * K, K, y.data + n0, ldy, M, nn, accumulate, skinny);
+      gemm_block(x.data, ldx, w.data + n0 * K, K, y.data + n0, ldy, M, nn, accumulate, skinny,
+                 pw ? pw + n0 * K : nullptr);  // n0 is a multiple of the panel width
       epilogue_rows(y.data + n0, ldy, M, nn, bias ? bias + n0 : nullptr, ep);
     }, 1);
   } else {
     pool.parallel_for(M, [&](int64_t r0, int64_t r1) {
       gemm_block(x.data + r0 * ldx, ldx, w.data, K, y.data + r0 * ldy, ldy, r1 - r0, N,
-                 accumulate, skinny);
+                 accumulate, skinny, pw);
       epilogue_rows(y.data + r0 * ldy, ldy, r1 - r0, N, bias, ep);
     }, 16);
   }

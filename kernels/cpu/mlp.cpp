@@ -6,6 +6,7 @@
 #include <string>
 
 #include "kernels/cpu/activations_inl.h"
+#include "kernels/cpu/panel_gemm.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
@@ -13,7 +14,8 @@
 namespace evla::cpu {
 
 void swiglu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w_gate, const Tensor& w_up,
-                const Tensor& w_down, Tensor& y, float* scratch, bool accumulate) {
+                const Tensor& w_down, Tensor& y, float* scratch, bool accumulate,
+                const MlpPanels& panels) {
   const int64_t M = x.rows(), D = x.cols(), F = w_gate.rows();
   if (w_gate.cols() != D || w_up.rows() != F || w_up.cols() != D || w_down.rows() != y.cols() ||
       w_down.cols() != F || y.rows() != M || w_gate.row_stride() != D || w_up.row_stride() != D)
@@ -29,20 +31,26 @@ void swiglu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w_gate, const T
   const int64_t ldx = x.row_stride();
   // Gate and up GEMMs per tile of hidden features; silu(g) * u fused on the hot tile.
   constexpr int64_t tile = 64;
+  static_assert(tile == kPanelWidth, "a thread's tile range must start on a panel");
   const int64_t tiles = (F + tile - 1) / tile;
   const bool tiny = 4.0 * M * F * D < kMinParallelFlops;
+  const bool use_panels = panels.first && panels.up && M <= kPanelMaxRows;
   auto run = [&](int64_t t0, int64_t t1) {
     const int64_t n0 = t0 * tile, nn = std::min(F, t1 * tile) - n0;
     if (D == 0) {
       for (int64_t r = 0; r < M; ++r) std::fill(g + r * F + n0, g + r * F + n0 + nn, 0.f);
       return;
     }
-    cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(M),
-                static_cast<int>(nn), static_cast<int>(D), 1.f, x.data, static_cast<int>(ldx),
-                w_gate.data + n0 * D, static_cast<int>(D), 0.f, g + n0, static_cast<int>(F));
-    cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(M),
-                static_cast<int>(nn), static_cast<int>(D), 1.f, x.data, static_cast<int>(ldx),
-                w_up.data + n0 * D, static_cast<int>(D), 0.f, u + n0, static_cast<int>(F));
+    if (!(use_panels &&
+          panel_gemm(x.data, ldx, panels.first + n0 * D, D, g + n0, F, M, nn, false) &&
+          panel_gemm(x.data, ldx, panels.up + n0 * D, D, u + n0, F, M, nn, false))) {
+      cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(M),
+                  static_cast<int>(nn), static_cast<int>(D), 1.f, x.data, static_cast<int>(ldx),
+                  w_gate.data + n0 * D, static_cast<int>(D), 0.f, g + n0, static_cast<int>(F));
+      cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(M),
+                  static_cast<int>(nn), static_cast<int>(D), 1.f, x.data, static_cast<int>(ldx),
+                  w_up.data + n0 * D, static_cast<int>(D), 0.f, u + n0, static_cast<int>(F));
+    }
     for (int64_t r = 0; r < M; ++r) {
       float* gr = g + r * F + n0;
       const float* ur = u + r * F + n0;
@@ -52,18 +60,19 @@ void swiglu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w_gate, const T
   if (tiny) run(0, tiles);
   else pool.parallel_for(tiles, [&](int64_t t0, int64_t t1) { run(t0, t1); }, 1);
   Tensor h(g, {M, F});
-  linear(pool, h, w_down, nullptr, y, Epilogue::None, accumulate);
+  linear(pool, h, w_down, nullptr, y, Epilogue::None, accumulate, panels.second);
 }
 
 void gelu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w1, const float* b1,
-              const Tensor& w2, const float* b2, Tensor& y, float* scratch, bool accumulate) {
+              const Tensor& w2, const float* b2, Tensor& y, float* scratch, bool accumulate,
+              const MlpPanels& panels) {
   const int64_t M = x.rows(), F = w1.rows();
   if (w2.cols() != F)
     throw Error("gelu_mlp: fc1 has " + std::to_string(F) + " outputs but fc2 takes " +
                 std::to_string(w2.cols()));
   Tensor h(scratch, {M, F});
-  linear(pool, x, w1, b1, h, Epilogue::Gelu, false);
-  linear(pool, h, w2, b2, y, Epilogue::None, accumulate);
+  linear(pool, x, w1, b1, h, Epilogue::Gelu, false, panels.first);
+  linear(pool, h, w2, b2, y, Epilogue::None, accumulate, panels.second);
 }
 
 void patch_embed(ThreadPool& pool, const uint8_t* image, int height, int width, int patch,

@@ -1,0 +1,34 @@
+// Internal to kernels/cpu, the model loader and the tests: a GEMM for a few rows of x against a
+// weight repacked once at load into column panels (the action head at batch 1: 17 rows per
+// denoising step, over and over, against the same weights).
+//
+// Layout: W [N, K] row-major becomes ceil(N / 64) panels; panel p holds output features
+// 64p .. 64p + 63 as [K][64] floats (feature j of row k at k * 64 + j), zero past N. A micro-tile
+// of up to 6 rows x 64 features keeps 24 zmm accumulators while K is walked: per k, 4 aligned
+// panel loads and 6 broadcasts of x feed 24 FMAs, and each weight element is read from memory
+// once per call (OpenBLAS repacks the weight at every call, and the dot-product skinny_gemm
+// needs a lane reduction per output).
+#pragma once
+#include <cstdint>
+
+namespace evla::cpu {
+
+inline constexpr int64_t kPanelWidth = 64;   // output features per panel
+inline constexpr int64_t kPanelMaxRows = 96; // linear() takes the panel path up to this many rows
+
+// Whether this build has the panel kernel (AVX-512). Without it nothing should be packed.
+bool panel_gemm_available();
+
+// Floats of the packed form of a [n, K] weight.
+int64_t panel_floats(int64_t n, int64_t K);
+
+// Packs w [n, K] (row-major, contiguous) into dst (panel_floats(n, K) floats, 64-byte aligned).
+void pack_panels(const float* w, int64_t n, int64_t K, float* dst);
+
+// y[rows, n] (+)= x[rows, K] W^T with W given as panels; the first output feature n0 must be a
+// multiple of kPanelWidth (panels points at panel n0 / 64). Returns false (and does nothing) on
+// builds without AVX-512.
+bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, float* y,
+                int64_t ldy, int64_t rows, int64_t n, bool accumulate);
+
+}  // namespace evla::cpu

@@ -1,0 +1,131 @@
+// The panel GEMM (a few rows against a weight packed at load, kernels/cpu/panel_gemm.*) against a
+// double reference: every row-group size (1-6) and their combinations, partial last panels, K
+// blocks and K tails, strided x and y, accumulate; `linear` / `gelu_mlp` / `swiglu_mlp` with
+// panels on 1 and 2 threads (a thread's panel range starts mid-weight) against the same calls
+// without; and the model loader packing the tiny models but not a GR00T-sized head weight.
+// Tolerance: normwise relative error 1e-5, as the linear tests.
+#include <cstdlib>
+#include <memory>
+
+#include "kernels/cpu/panel_gemm.h"
+#include "kernels/cpu/skinny_gemm.h"
+#include "tests/test_kernels_common.h"
+
+using namespace evla;
+using namespace evla::ktest;
+
+namespace {
+constexpr double kTol = 1e-5;
+
+struct Panels {
+  std::unique_ptr<float, decltype(&std::free)> p{nullptr, &std::free};
+  Panels(const Mat& w) {
+    const int64_t n = w.rows, K = w.cols;
+    p.reset(static_cast<float*>(std::aligned_alloc(64, cpu::panel_floats(n, K) * 4 + 64)));
+    const auto dense = w.dense();
+    std::vector<float> wf(dense.begin(), dense.end());
+    cpu::pack_panels(wf.data(), n, K, p.get());
+  }
+};
+}  // namespace
+
+TEST_CASE("kernels: panel_gemm matches a double reference (row groups, partial panels, K blocks, strides, accumulate)") {
+  if (!cpu::panel_gemm_available()) {
+    MESSAGE("panel_gemm: not built for this target (no AVX-512); linear uses sgemm here");
+    return;
+  }
+  Rng rng(21);
+  int cases = 0;
+  double worst = 0;
+  for (int64_t M : {1, 2, 3, 4, 5, 6, 7, 11, 17, 32, 96})
+    for (int64_t N : {1, 15, 64, 65, 130})
+      for (int64_t K : {1, 2, 7, 128, 129, 300}) {
+        const bool acc = rng.pick(0, 1);
+        const int64_t padx = rng.pick(0, 1) * 5, pady = rng.pick(0, 1) * 3;
+        Mat x(M, K, padx), w(N, K), y(M, N, pady);
+        x.randn(rng);
+        w.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+        y.randn(rng);
+        auto ref = matmul_ref(x.dense(), w.dense(), nullptr, M, K, N);
+        if (acc) {
+          auto y0 = y.dense();
+          for (size_t i = 0; i < ref.size(); ++i) ref[i] += y0[i];
+        }
+        Panels pw(w);
+        REQUIRE(cpu::panel_gemm(x.buf.data(), x.ld, pw.p.get(), K, y.buf.data(), y.ld, M, N, acc));
+        INFO("M " << M << " N " << N << " K " << K << " accumulate " << acc);
+        const double err = rel_err(y.dense(), ref);
+        worst = std::max(worst, err);
+        CHECK(err < kTol);
+        CHECK(y.padding_intact());
+        ++cases;
+      }
+  MESSAGE("panel_gemm: " << cases << " cases, worst normwise relative error " << worst);
+}
+
+TEST_CASE("kernels: linear and the MLPs with packed panels agree with the unpacked calls") {
+  if (!cpu::panel_gemm_available()) return;
+  Rng rng(22);
+  for (int threads : {1, 2})
+    for (int64_t M : {1, 17, 72, 97}) {  // 97: past kPanelMaxRows, so sgemm even with panels
+      ThreadPool pool(threads);
+      const int64_t K = 192, N = 640, F = 384;  // 10 panels: a thread's range starts mid-weight
+      Mat x(M, K), w(N, K), y(M, N), y0(M, N);
+      x.randn(rng);
+      w.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+      std::vector<float> b = rng.normals(static_cast<size_t>(N));
+      Panels pw(w);
+      Tensor xt = x.t(), wt = w.t(), yt = y.t(), y0t = y0.t();
+      INFO("threads " << threads << " rows " << M);
+      for (cpu::Epilogue ep : {cpu::Epilogue::None, cpu::Epilogue::Gelu, cpu::Epilogue::Silu}) {
+        cpu::linear(pool, xt, wt, b.data(), y0t, ep);
+        cpu::linear(pool, xt, wt, b.data(), yt, ep, false, pw.p.get());
+        CHECK(rel_err(y.dense(), y0.dense()) < kTol);
+      }
+      // gelu_mlp: fc1 [F, K], fc2 [N, F]; swiglu_mlp: gate/up [F, K], down [N, F].
+      Mat w1(F, K), w2(N, F), wu(F, K);
+      w1.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+      wu.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+      w2.randn(rng, 1.f / std::sqrt(static_cast<float>(F)));
+      std::vector<float> b1 = rng.normals(static_cast<size_t>(F));
+      Panels p1(w1), p2(w2), pu(wu);
+      std::vector<float> scratch(static_cast<size_t>(2 * M * F));
+      Tensor w1t = w1.t(), w2t = w2.t(), wut = wu.t();
+      cpu::gelu_mlp(pool, xt, w1t, b1.data(), w2t, b.data(), y0t, scratch.data());
+      cpu::gelu_mlp(pool, xt, w1t, b1.data(), w2t, b.data(), yt, scratch.data(), false,
+                    {p1.p.get(), nullptr, p2.p.get()});
+      CHECK(rel_err(y.dense(), y0.dense()) < kTol);
+      cpu::swiglu_mlp(pool, xt, w1t, wut, w2t, y0t, scratch.data());
+      cpu::swiglu_mlp(pool, xt, w1t, wut, w2t, yt, scratch.data(), false,
+                      {p1.p.get(), pu.p.get(), p2.p.get()});
+      CHECK(rel_err(y.dense(), y0.dense()) < kTol);
+    }
+}
+
+#include "runtime/packed_weights.h"
+
+TEST_CASE("packed weights: few-row head weights are packed, a skinny-GEMM-sized one is not") {
+  ModelConfig c;
+  c.head.horizon = 16;  // 17 head rows
+  const int64_t big = 1536, small_n = 128, small_k = 512;
+  std::vector<float> wb(static_cast<size_t>(big * big), 0.5f), ws(static_cast<size_t>(small_n * small_k), 0.25f);
+  ModelWeights w;
+  DitBlockWeights blk;
+  blk.q.w = Tensor(wb.data(), {big, big});           // 9 MiB at 17 rows: skinny_gemm's case
+  blk.fc1.w = Tensor(ws.data(), {small_n, small_k});  // 256 KiB: panels
+  w.head.blocks.push_back(blk);
+  PackedWeights pw;
+  pw.pack(w, c);
+  const DitBlockWeights& b = w.head.blocks[0];
+  if (!cpu::panel_gemm_available()) {
+    CHECK(pw.bytes() == 0);
+    CHECK(b.fc1.panels == nullptr);
+    return;
+  }
+  CHECK(b.q.panels == nullptr);
+  REQUIRE(b.fc1.panels != nullptr);
+  CHECK(pw.bytes() == static_cast<size_t>(cpu::panel_floats(small_n, small_k)) * sizeof(float));
+  CHECK(reinterpret_cast<uintptr_t>(b.fc1.panels) % 64 == 0);
+  // Feature 3, k 5 sits at panel 0, row 5, column 3.
+  CHECK(b.fc1.panels[5 * cpu::kPanelWidth + 3] == 0.25f);
+}
