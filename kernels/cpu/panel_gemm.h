@@ -1,4 +1,4 @@
-// Internal to kernels/cpu, the model loader and the tests: a GEMM for a few rows of x against a
+// Internal to kernels/cpu, the model loader, the kernel benchmark and the tests: a GEMM for a few rows of x against a
 // weight repacked once at load into column panels (the action head at batch 1: 17 rows per
 // denoising step, over and over, against the same weights).
 //

@@ -60,6 +60,7 @@ int run_bench_step() {
                             {"mean_ms", t.mean_ms}, {"median_ms", t.median_ms}, {"min_ms", t.min_ms},
                             {"hz", t.hz}, {"mflop", t.flops / 1e6},
                             {"arena_bytes", p->model().arena_bytes()},
+                            {"packed_weight_bytes", p->model().packed_weight_bytes()},
                             {"tokens", p->model().tokens()}, {"full_mflop", p->model().full_step_flops() / 1e6}};
       nlohmann::json segs = nlohmann::json::object();
       for (const auto& s : t.segments) segs[s.name] = {{"ms", s.mean_ms}, {"mflop", s.flops / 1e6}};
@@ -85,8 +86,9 @@ int run_bench_step() {
       row["rss_bytes"] = current_rss_bytes();
       row["peak_rss_bytes"] = peak_rss_bytes();
       row["load_average"] = load_average();
-      std::printf("  RSS %.1f MiB, peak RSS %.1f MiB (process)\n", current_rss_bytes() / 1048576.0,
-                  peak_rss_bytes() / 1048576.0);
+      std::printf("  RSS %.1f MiB, peak RSS %.1f MiB (process); weights packed at load %.1f MiB\n",
+                  current_rss_bytes() / 1048576.0, peak_rss_bytes() / 1048576.0,
+                  p->model().packed_weight_bytes() / 1048576.0);
       out.push_back(row);
     }
   }
