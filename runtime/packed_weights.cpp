@@ -4,7 +4,6 @@
 #include <vector>
 
 #include "kernels/cpu/panel_gemm.h"
-#include "kernels/cpu/skinny_gemm.h"
 #include "runtime/error.h"
 
 namespace evla {
@@ -22,8 +21,7 @@ struct Job {
 
 bool pays(const Job& j) {
   const int64_t n = j.w->rows(), K = j.w->cols();
-  return cpu::panel_gemm_available() && j.w->data && j.rows <= cpu::kPanelMaxRows &&
-         j.w->row_stride() == K && !cpu::skinny_gemm_applies(j.rows, n, K);
+  return j.w->data && j.w->row_stride() == K && cpu::panel_packing_pays(j.rows, n, K);
 }
 
 }  // namespace

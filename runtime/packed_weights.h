@@ -1,8 +1,9 @@
 // The weights that run against few rows, repacked once at load into the panel layout of
 // kernels/cpu/panel_gemm.h (the tiny models everywhere; any model's small head weights). The
-// copies live here; each packed Linear's `panels` points into them. Weights of >= 2 MiB at <= 32
-// rows (the skinny GEMM's case, e.g. GR00T's DiT) are left alone: they stream from DRAM at the
-// same rate either way, and a copy would double their memory.
+// copies live here; each packed Linear's `panels` points into them. Which weights: those
+// panel_packing_pays says so for, at the rows the model runs them with. Weights of >= 2 MiB at
+// <= 32 rows (the skinny GEMM's case, e.g. GR00T's DiT) are left alone: they stream from DRAM at
+// the same rate either way, and a copy would double their memory.
 #pragma once
 #include <cstddef>
 #include <memory>

@@ -1,5 +1,6 @@
 #include "scheduler/compute_ladder.h"
 
+#include <chrono>
 #include <cmath>
 #include <cstring>
 
@@ -96,12 +97,21 @@ void ComputeLadder::align_noise_tail(Tensor& x0) const {
   for (int64_t r = K - s; r < K; ++r) std::memcpy(x0.row(r), x0.row(K - 1 - s), x0.cols() * sizeof(float));
 }
 
+namespace {
+using Clock = std::chrono::steady_clock;
+double seconds_since(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+}  // namespace
+
 void ComputeLadder::begin_step(std::span<const float> state) {
   ++t_;
   if (opt_.head_shift > 0 && t_ > 0 && have_deltas_) shift_deltas();
   rec_ = StepRecord{};
   decided_ = false;
+  const auto t0 = Clock::now();
   state_ok_ = motion_.update(state, xi_);
+  rec_.scheduler_seconds += seconds_since(t0);
   xi_.progress = static_cast<float>(t_) / static_cast<float>(max_steps_);
   xi_.rho = last_rho_;
 }
@@ -129,6 +139,7 @@ ActionMask ComputeLadder::current_mask() const {
 }
 
 void ComputeLadder::decide() {
+  const auto t0 = Clock::now();
   rec_.mask = current_mask();
   rec_.in_window = window_left_ > 0;
   Decision d;
@@ -158,6 +169,7 @@ void ComputeLadder::decide() {
   rec_.decision = d;
   rec_.xi = xi_;
   decided_ = true;
+  rec_.scheduler_seconds += seconds_since(t0);
 }
 
 bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
@@ -227,7 +239,9 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
           copy_rows(io.output, h1);
         }
         const bool finite = output_finite(seg, io);
+        auto t0 = Clock::now();
         const double rho = finite ? probe_.measure(io.output) : NAN;
+        rec_.scheduler_seconds += seconds_since(t0);
         rec_.scheduler_flops += probe_.flops(static_cast<int>(io.output.rows()));
         last_rho_ = static_cast<float>(rho);
         if (!decided_) {
@@ -240,7 +254,9 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
           Tensor tau = h1_tau_.row_slice(0, io.output.rows());
           copy_rows(io.output, tau);
         }
+        t0 = Clock::now();
         if (rec_.decision.backbone == 0 && finite) probe_.promote_last_to_anchor();
+        rec_.scheduler_seconds += seconds_since(t0);
       } else if (seg.index == L_ - 1 && rec_.decision.backbone == 0) {
         have_full_ = output_finite(seg, io);
         full_tokens_ = static_cast<int>(io.output.rows());

@@ -50,6 +50,9 @@ struct StepRecord {
   bool in_window = false;     // lB was forced by a reuse window
   double flops = 0;           // model FLOPs executed plus the scheduler's own
   double scheduler_flops = 0;
+  // Wall time of the scheduler's own work this step: the motion signals, the CKA probe (and
+  // its anchor update) and the decision; not the cache copies (issue 7's "scheduler + CKA").
+  double scheduler_seconds = 0;
 };
 
 class ComputeLadder : public ExecutionHooks {

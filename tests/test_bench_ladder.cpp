@@ -41,6 +41,10 @@ TEST_CASE("bench ladder: 15 level combinations, FLOPs ordered by reuse") {
     INFO("lB " << t.backbone << " lH " << t.head);
     CHECK(t.mean_ms > 0);
     CHECK(t.flops > 0);
+    // The scheduler's own work is timed every step (motion signals, CKA, decision): nonzero,
+    // and a part of the step.
+    CHECK(t.scheduler_ms > 0);
+    CHECK(t.scheduler_ms < t.mean_ms);
     CHECK(t.segments.size() == p->model().plan().size());
   }
   CHECK(at(0, 0).flops >= b.full_flops);

@@ -9,11 +9,18 @@
 
 #include <algorithm>
 
+#include "kernels/cpu/skinny_gemm.h"
+
 #ifdef __AVX512F__
 #include <immintrin.h>
 #endif
 
 namespace evla::cpu {
+
+bool panel_packing_pays(int64_t rows, int64_t n, int64_t K) {
+  return panel_gemm_available() && rows >= 1 && rows <= kPanelMaxRows &&
+         !skinny_gemm_applies(rows, n, K) && (rows > 1 || n * K <= 256 * 1024);
+}
 
 int64_t panel_floats(int64_t n, int64_t K) {
   return (n + kPanelWidth - 1) / kPanelWidth * K * kPanelWidth;

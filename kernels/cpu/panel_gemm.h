@@ -19,6 +19,12 @@ inline constexpr int64_t kPanelMaxRows = 96; // linear() takes the panel path up
 // Whether this build has the panel kernel (AVX-512). Without it nothing should be packed.
 bool panel_gemm_available();
 
+// Whether keeping a [n, K] weight packed pays for calls of `rows` rows: up to kPanelMaxRows rows,
+// except where the skinny GEMM streams a large weight at the same rate without a copy (>= 2 MiB
+// at 2-32 rows) and one-row calls against > 1 MiB, where sgemv reads faster (the kernel
+// benchmark's packed rows: 1x4320x720 at 30 GB/s).
+bool panel_packing_pays(int64_t rows, int64_t n, int64_t K);
+
 // Floats of the packed form of a [n, K] weight.
 int64_t panel_floats(int64_t n, int64_t K);
 

@@ -25,7 +25,6 @@
 #endif
 
 #include "kernels/cpu/panel_gemm.h"
-#include "kernels/cpu/skinny_gemm.h"
 #include "kernels/kernels.h"
 #include "runtime/config.h"
 #include "runtime/error.h"
@@ -218,19 +217,17 @@ struct Builder {
     add(std::move(c), src);
     // The weight as the model loader keeps it when the shape runs at few rows
     // (runtime/packed_weights.h): packed into panels once, outside the timed call.
-    if (M <= cpu::kPanelMaxRows && cpu::panel_gemm_available() &&
-        !cpu::skinny_gemm_applies(M, N, K)) {
+    if (cpu::panel_packing_pays(M, N, K)) {
       Case pk = unpacked;
       pk.variant = "packed";
       pk.setup = [M, N, K, p] {
         auto x = std::make_shared<Buf>(M * K, 1), w = std::make_shared<Buf>(N * K, 2, 0.05f),
              b = std::make_shared<Buf>(N, 4), y = std::make_shared<Buf>(M * N, 3),
              panels = std::make_shared<Buf>(cpu::panel_floats(N, K), 5);  // 64-byte aligned
-        float* pp = panels->p;
-        cpu::pack_panels(w->p, N, K, pp);
-        return std::function<void()>([=] {
+        cpu::pack_panels(w->p, N, K, panels->p);
+        return std::function<void()>([=] {  // owns the buffers, panels included
           Tensor xt = x->t(M, K), wt = w->t(N, K), yt = y->t(M, N);
-          cpu::linear(*p, xt, wt, b->p, yt, cpu::Epilogue::None, false, pp);
+          cpu::linear(*p, xt, wt, b->p, yt, cpu::Epilogue::None, false, panels->p);
         });
       };
       add(std::move(pk), src);

@@ -109,7 +109,7 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
       t.steps = reps;
       t.segments.resize(plan.size());
       for (size_t i = 0; i < plan.size(); ++i) t.segments[i].name = segment_label(plan[i]);
-      std::vector<double> totals, hooks;
+      std::vector<double> totals, hooks, sched_ms;
       for (int r = 0; r < reps; ++r) {
         full_step();
         script.target = {lb, lh};
@@ -122,6 +122,7 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
                       ") but the ladder ran (" + std::to_string(rec.decision.backbone) + ", " +
                       std::to_string(rec.decision.head) + ")");
         totals.push_back(ms);
+        sched_ms.push_back(rec.scheduler_seconds * 1e3);
         t.flops += rec.flops / reps;
         t.scheduler_flops += rec.scheduler_flops / reps;
         double seg_ms = 0;
@@ -143,6 +144,7 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
       // The hooks' cost is a difference of two timers over a few steps: one preempted step
       // (tens of us on this shared VM) would dominate a mean, so the median is reported.
       t.hooks_ms = median(hooks);
+      t.scheduler_ms = median(sched_ms);
       double sum = 0;
       for (double v : totals) sum += v;
       t.mean_ms = sum / std::max<size_t>(1, totals.size());
@@ -156,14 +158,15 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
 
 void print_ladder_bench(const LadderBench& b) {
   std::printf("  ladder levels (%s; each timed step follows a full step; mean of the timed steps):\n", b.probe.c_str());
-  std::printf("  %2s %2s %10s %8s %10s %8s %9s %9s %9s %9s %9s\n", "lB", "lH", "total ms", "Hz", "MFLOP", "FLOPx",
-              "vision", "llm", "prepare", "steps", "hooks");
+  std::printf("  %2s %2s %10s %8s %10s %8s %9s %9s %9s %9s %9s %9s\n", "lB", "lH", "total ms", "Hz", "MFLOP",
+              "FLOPx", "vision", "llm", "prepare", "steps", "hooks", "sched");
   for (const auto& t : b.levels)
-    std::printf("  %2d %2d %10.3f %8.1f %10.2f %8.2f %9.3f %9.3f %9.3f %9.3f %9.3f\n", t.backbone, t.head, t.mean_ms,
-                t.hz, t.flops / 1e6, t.flops > 0 ? b.full_flops / t.flops : 0.0, t.vision_ms, t.llm_ms, t.prepare_ms,
-                t.head_steps_ms, t.hooks_ms);
+    std::printf("  %2d %2d %10.3f %8.1f %10.2f %8.2f %9.3f %9.3f %9.3f %9.3f %9.3f %9.4f\n", t.backbone, t.head,
+                t.mean_ms, t.hz, t.flops / 1e6, t.flops > 0 ? b.full_flops / t.flops : 0.0, t.vision_ms, t.llm_ms,
+                t.prepare_ms, t.head_steps_ms, t.hooks_ms, t.scheduler_ms);
   std::printf("  (FLOPx: full-step FLOPs / executed FLOPs; hooks: step wall time not in any segment = scheduler, "
-              "CKA probe, cache copies)\n");
+              "CKA probe, cache copies; sched: of which the motion signals, CKA probe and decision, timed "
+              "inside the ladder)\n");
   std::printf("  arena %.2f MiB, ladder caches %.2f MiB\n", b.arena_bytes / 1048576.0, b.cache_bytes / 1048576.0);
 }
 

@@ -78,6 +78,7 @@ int run_bench_step() {
           lv.push_back({{"lB", x.backbone}, {"lH", x.head}, {"mean_ms", x.mean_ms}, {"median_ms", x.median_ms},
                         {"min_ms", x.min_ms}, {"hz", x.hz}, {"mflop", x.flops / 1e6},
                         {"scheduler_mflop", x.scheduler_flops / 1e6}, {"hooks_ms", x.hooks_ms},
+                        {"scheduler_ms", x.scheduler_ms},
                         {"vision_ms", x.vision_ms}, {"llm_ms", x.llm_ms}, {"prepare_ms", x.prepare_ms},
                         {"head_steps_ms", x.head_steps_ms}, {"steps", x.steps}, {"segments", sg}});
         }
