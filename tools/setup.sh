@@ -16,7 +16,7 @@ pkgs=(cmake ninja-build g++ pkg-config ccache libeigen3-dev libopenblas-dev nloh
       libcli11-dev doctest-dev libstb-dev libode-dev libbenchmark-dev
       libvulkan-dev glslang-tools mesa-vulkan-drivers vulkan-validationlayers vulkan-tools
       clang libclang-rt-14-dev jq)  # clang: the libFuzzer targets (tools/fuzz); jq: tools/results
-[ "$python" = 1 ] && pkgs+=(python3-torch python3-numpy)
+[ "$python" = 1 ] && pkgs+=(python3-torch python3-numpy python3-matplotlib)  # matplotlib: bench-report plots
 
 missing=()
 for p in "${pkgs[@]}"; do
