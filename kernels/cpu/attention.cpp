@@ -311,16 +311,7 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
   }
   l = l * corr + hsum512(sum);
   m = mnew;
-  if (corr != 1.f) {
-    const __m512 vc = _mm512_set1_ps(corr);
-    int d = 0;
-    for (; d + 16 <= hd; d += 16)
-      _mm512_storeu_ps(acc_row + d, _mm512_mul_ps(_mm512_loadu_ps(acc_row + d), vc));
-    if (d < hd) {
-      const __mmask16 t = static_cast<__mmask16>((1u << (hd - d)) - 1u);
-      _mm512_mask_storeu_ps(acc_row + d, t, _mm512_mul_ps(_mm512_maskz_loadu_ps(t, acc_row + d), vc));
-    }
-  }
+  if (corr != 1.f) scale512(acc_row, hd, corr);
 }
 
 // softmax_row512 for the 8 rows of a full row group, with the per-row max and sum reduced
@@ -369,18 +360,8 @@ inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* 
                     reduce_rows8(sum, [](V16f a, V16f b) { return a + b; });
   _mm512_mask_storeu_ps(m, rows8, reinterpret_cast<__m512>(mnew));
   _mm512_mask_storeu_ps(l, rows8, reinterpret_cast<__m512>(lnew));
-  for (int r = 0; r < 8; ++r) {
-    if (corr[r] == 1.f) continue;
-    const __m512 vc = _mm512_set1_ps(corr[r]);
-    float* ar = acc + r * hd;
-    int d = 0;
-    for (; d + 16 <= hd; d += 16)
-      _mm512_storeu_ps(ar + d, _mm512_mul_ps(_mm512_loadu_ps(ar + d), vc));
-    if (d < hd) {
-      const __mmask16 t = static_cast<__mmask16>((1u << (hd - d)) - 1u);
-      _mm512_mask_storeu_ps(ar + d, t, _mm512_mul_ps(_mm512_maskz_loadu_ps(t, ar + d), vc));
-    }
-  }
+  for (int r = 0; r < 8; ++r)
+    if (corr[r] != 1.f) scale512(acc + r * hd, hd, corr[r]);
 }
 #endif
 

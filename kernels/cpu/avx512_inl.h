@@ -41,6 +41,17 @@ inline __m512 exp512(__m512 xin) {
   return _mm512_mul_ps(e, reinterpret_cast<__m512>(bits));
 }
 
+// x[0..n) *= c (full registers, then one masked one).
+inline void scale512(float* x, int n, float c) {
+  const __m512 vc = _mm512_set1_ps(c);
+  int d = 0;
+  for (; d + 16 <= n; d += 16) _mm512_storeu_ps(x + d, _mm512_mul_ps(_mm512_loadu_ps(x + d), vc));
+  if (d < n) {
+    const __mmask16 t = static_cast<__mmask16>((1u << (n - d)) - 1u);
+    _mm512_mask_storeu_ps(x + d, t, _mm512_mul_ps(_mm512_maskz_loadu_ps(t, x + d), vc));
+  }
+}
+
 // Lane reductions folded in halves (the order of lane_tree_sum).
 inline float hsum512(__m512 v) {
   const V16f x = reinterpret_cast<V16f>(v);
