@@ -20,8 +20,9 @@ struct Job {
 };
 
 bool pays(const Job& j) {
+  if (!j.w->data || j.w->ndim != 2) return false;  // a weight this model does not have
   const int64_t n = j.w->rows(), K = j.w->cols();
-  return j.w->data && j.w->row_stride() == K && cpu::panel_packing_pays(j.rows, n, K);
+  return j.w->row_stride() == K && cpu::panel_packing_pays(j.rows, n, K);
 }
 
 }  // namespace
