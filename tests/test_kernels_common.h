@@ -100,4 +100,26 @@ inline std::vector<double> matmul_ref(const std::vector<double>& x, const std::v
   return y;
 }
 
+// One y[M, N] (+)= x[M, K] w[N, K]^T case of a raw GEMM kernel against the double reference:
+// random x (row padding padx), w scaled by 1/sqrt(K), y (padding pady) and accumulate flag;
+// run(x, w, y, accumulate) calls the kernel and returns whether it ran. Returns the normwise
+// relative error, after checking that the padding of y is intact.
+template <class Run>
+double gemm_case(Rng& rng, int64_t M, int64_t N, int64_t K, int64_t padx, int64_t pady, Run&& run) {
+  const bool acc = rng.pick(0, 1);
+  INFO("accumulate " << acc << " padx " << padx << " pady " << pady);
+  Mat x(M, K, padx), w(N, K), y(M, N, pady);
+  x.randn(rng);
+  w.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+  y.randn(rng);
+  auto ref = matmul_ref(x.dense(), w.dense(), nullptr, M, K, N);
+  if (acc) {
+    auto y0 = y.dense();
+    for (size_t i = 0; i < ref.size(); ++i) ref[i] += y0[i];
+  }
+  REQUIRE(run(x, w, y, acc));
+  CHECK(y.padding_intact());
+  return rel_err(y.dense(), ref);
+}
+
 }  // namespace evla::ktest

@@ -27,23 +27,13 @@ TEST_CASE("kernels: skinny_gemm matches a double reference (row and column tails
   for (int64_t M : {1, 2, 3, 4, 5, 17, 32, 33, 70})
     for (int64_t N : {1, 7, 8, 9, 23})
       for (int64_t K : {5, 16, 100, 256, 257, 600}) {
-        const bool acc = rng.pick(0, 1);
         const int64_t padx = rng.pick(0, 1) * 11, pady = rng.pick(0, 1) * 3;
-        Mat x(M, K, padx), w(N, K), y(M, N, pady);
-        x.randn(rng);
-        w.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
-        y.randn(rng);
-        auto ref = matmul_ref(x.dense(), w.dense(), nullptr, M, K, N);
-        if (acc) {
-          auto y0 = y.dense();
-          for (size_t i = 0; i < ref.size(); ++i) ref[i] += y0[i];
-        }
-        REQUIRE(cpu::skinny_gemm(x.buf.data(), x.ld, w.buf.data(), K, y.buf.data(), y.ld, M, N, acc));
-        INFO("M " << M << " N " << N << " K " << K << " accumulate " << acc);
-        const double err = rel_err(y.dense(), ref);
+        INFO("M " << M << " N " << N << " K " << K);
+        const double err = gemm_case(rng, M, N, K, padx, pady, [&](Mat& x, Mat& w, Mat& y, bool acc) {
+          return cpu::skinny_gemm(x.buf.data(), x.ld, w.buf.data(), K, y.buf.data(), y.ld, M, N, acc);
+        });
         worst = std::max(worst, err);
         CHECK(err < kTol);
-        CHECK(y.padding_intact());
         ++cases;
       }
   MESSAGE("skinny_gemm: " << cases << " cases, worst normwise relative error " << worst);
