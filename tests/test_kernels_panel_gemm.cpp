@@ -8,7 +8,6 @@
 #include <memory>
 
 #include "kernels/cpu/panel_gemm.h"
-#include "kernels/cpu/skinny_gemm.h"
 #include "tests/test_kernels_common.h"
 
 using namespace evla;

@@ -3,8 +3,9 @@
 // Loop order: panel (64 output features) -> K block of kKC -> group of up to 6 rows -> k. The
 // K block of one panel (kKC x 64 floats = 32 KiB) stays in L1 while the row groups pass over it,
 // and the panels are walked in memory order, so a weight that does not fit the caches streams
-// from DRAM as one sequential read. Accumulators go back to y between K blocks (rows x 64
-// floats, in L1). The sum over k runs in order per output: no reassociation, no lane reduction.
+// from DRAM as one sequential read. Each K block's sum starts from zero in registers and is then
+// added to y (rows x 64 floats, in L1): per output, chains of at most kKC terms, no lane
+// reduction.
 #include "kernels/cpu/panel_gemm.h"
 
 #include <algorithm>

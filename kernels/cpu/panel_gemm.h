@@ -33,7 +33,8 @@ void pack_panels(const float* w, int64_t n, int64_t K, float* dst);
 
 // y[rows, n] (+)= x[rows, K] W^T with W given as panels; the first output feature n0 must be a
 // multiple of kPanelWidth (panels points at panel n0 / 64). Returns false (and does nothing) on
-// builds without AVX-512.
+// builds without AVX-512. linear() calls it up to kPanelMaxRows rows (past that sgemm's
+// blocking over many rows wins, docs/PERFORMANCE.md).
 bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, float* y,
                 int64_t ldy, int64_t rows, int64_t n, bool accumulate);
 

@@ -1,4 +1,4 @@
-// Internal to kernels/cpu, the model loader, the kernel benchmark and the tests: y[rows, n] (+)= x[rows, K] w[n, K]^T for a few rows
+// Internal to kernels/cpu and its tests: y[rows, n] (+)= x[rows, K] w[n, K]^T for a few rows
 // against a weight too large for the caches (the DiT head at batch 1: 17 rows against 9-38 MB
 // matrices). OpenBLAS packs such a weight panel by panel and runs its 16-row micro-kernel plus a
 // 1-row edge, i.e. it streams the weight at 5-9 GB/s (docs/PERFORMANCE.md); this kernel reads each
