@@ -27,7 +27,7 @@ bool pays(const Job& j) {
 
 }  // namespace
 
-void PackedWeights::pack(ModelWeights& w, const ModelConfig& c) {
+void PackedWeights::pack(ModelWeights& w, const ModelConfig& c, const SafeTensors* source) {
   std::vector<Job> jobs;
   auto add = [&](Linear& l, int64_t rows) { jobs.push_back({&l.w, rows, &l.panels}); };
   const int64_t Np = c.patches_per_camera(), T = c.max_tokens(), K = c.head.horizon, Nh = 1 + K;
@@ -84,6 +84,7 @@ void PackedWeights::pack(ModelWeights& w, const ModelConfig& c) {
     const Tensor& t = *jobs[i].w;
     cpu::pack_panels(t.data, t.rows(), t.cols(), base + offset[i]);
     *jobs[i].panels = base + offset[i];
+    if (source) released_ += source->release_pages(t.data, static_cast<size_t>(t.numel()) * sizeof(float));
   }
 }
 

@@ -206,6 +206,21 @@ SafeTensors SafeTensors::open(const std::string& path) {
   return st;
 }
 
+size_t SafeTensors::release_pages(const void* p, size_t bytes) const {
+  if (owned_copy_ || !map_ || bytes == 0) return 0;
+  const auto map_begin = reinterpret_cast<uintptr_t>(map_);
+  uintptr_t b = reinterpret_cast<uintptr_t>(p), e = b + bytes;
+  if (b < map_begin || e > map_begin + map_size_) return 0;
+  const auto page = static_cast<uintptr_t>(::sysconf(_SC_PAGESIZE));
+  b = (b + page - 1) / page * page;  // pages shared with a neighbouring tensor stay
+  e = e / page * page;
+  if (e <= b) return 0;
+  // The mapping is private: a page this process wrote would revert to the file's bytes. Nothing
+  // writes weights (the model hands them out const); the packed copy was made before this.
+  if (::madvise(reinterpret_cast<void*>(b), e - b, MADV_DONTNEED) != 0) return 0;
+  return e - b;
+}
+
 SafeTensors SafeTensors::from_bytes(const uint8_t* data, size_t size, const std::string& source) {
   SafeTensors st;
   st.path_ = source;

@@ -39,6 +39,13 @@ class SafeTensors {
   Tensor get(const std::string& name, const std::vector<int64_t>& expected = {}) const;
   std::vector<std::string> names() const;
   const std::string& path() const { return path_; }
+  // Gives the memory of [p, p + bytes) back to the kernel when it lies in the file mapping: the
+  // whole pages inside the range are dropped from this process (MADV_DONTNEED) and a later read
+  // faults them in again from the file, unchanged. For a tensor whose packed copy replaces it
+  // (runtime/packed_weights.h), so packing does not double the weights' memory. No-op for an
+  // in-memory copy (from_bytes), for converted tensors and for ranges outside the mapping.
+  // Returns the bytes released.
+  size_t release_pages(const void* p, size_t bytes) const;
   const std::map<std::string, std::string>& metadata() const { return metadata_; }
 
  private:

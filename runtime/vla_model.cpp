@@ -23,7 +23,7 @@ const char* segment_kind_name(SegmentKind k) {
 VlaModel::VlaModel(ModelConfig config, SafeTensors weights, ThreadPool& pool)
     : cfg_(std::move(config)), st_(std::move(weights)), pool_(pool) {
   w_ = bind_weights(st_, cfg_);
-  packed_.pack(w_, cfg_);
+  packed_.pack(w_, cfg_, &st_);
   vis_tokens_ = cfg_.vision_tokens();
   plan_.push_back({SegmentKind::Vision, 0});
   for (int i = 0; i < cfg_.llm.layers; ++i) plan_.push_back({SegmentKind::LlmLayer, i});

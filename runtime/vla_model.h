@@ -71,6 +71,8 @@ class VlaModel {
   size_t arena_bytes() const { return arena_.capacity(); }
   // Bytes of the weights repacked at load for the few-row GEMM (runtime/packed_weights.h).
   size_t packed_weight_bytes() const { return packed_.bytes(); }
+  // Bytes of the weights file's pages given back after packing (the copies replace them).
+  size_t released_weight_bytes() const { return packed_.released_bytes(); }
   size_t arena_used() const { return arena_.used(); }
 
   // A hook that writes z itself (instead of keeping z_bar) must call this so that head_prepare

@@ -36,7 +36,7 @@ TEST_CASE("kernels: panel_gemm matches a double reference (row groups, partial p
   Rng rng(21);
   int cases = 0;
   double worst = 0;
-  for (int64_t M : {1, 2, 3, 4, 5, 6, 7, 11, 17, 32, 96})
+  for (int64_t M : {1, 2, 3, 4, 5, 6, 7, 11, 17, 32, 96, 97, 102, 131})  // > 96: many-rows path
     for (int64_t N : {1, 15, 64, 65, 130})
       for (int64_t K : {1, 2, 7, 128, 129, 300}) {
         const int64_t padx = rng.pick(0, 1) * 5, pady = rng.pick(0, 1) * 3;
@@ -56,7 +56,7 @@ TEST_CASE("kernels: linear and the MLPs with packed panels agree with the unpack
   if (!cpu::panel_gemm_available()) return;
   Rng rng(22);
   for (int threads : {1, 2})
-    for (int64_t M : {1, 17, 72, 97}) {  // 97: past kPanelMaxRows, so sgemm even with panels
+    for (int64_t M : {1, 17, 72, 97, 131}) {  // 97, 131: the many-rows path
       ThreadPool pool(threads);
       const int64_t K = 192, N = 640, F = 384;  // 10 panels: a thread's range starts mid-weight
       Mat x(M, K), w(N, K), y(M, N), y0(M, N);
@@ -93,9 +93,11 @@ TEST_CASE("kernels: linear and the MLPs with packed panels agree with the unpack
 
 #include "runtime/packed_weights.h"
 
-TEST_CASE("packed weights: few-row head weights are packed, a skinny-GEMM-sized one is not") {
+TEST_CASE("packed weights: few-row head weights and many-row vision weights are packed, a skinny-GEMM-sized one is not") {
   ModelConfig c;
   c.head.horizon = 16;  // 17 head rows
+  c.image.height = c.image.width = 224;
+  c.vision.patch = 14;  // 256 vision rows: the many-rows path
   const int64_t big = 1536, small_n = 128, small_k = 512;
   std::vector<float> wb(static_cast<size_t>(big * big), 0.5f), ws(static_cast<size_t>(small_n * small_k), 0.25f);
   ModelWeights w;
@@ -103,6 +105,9 @@ TEST_CASE("packed weights: few-row head weights are packed, a skinny-GEMM-sized 
   blk.q.w = Tensor(wb.data(), {big, big});           // 9 MiB at 17 rows: skinny_gemm's case
   blk.fc1.w = Tensor(ws.data(), {small_n, small_k});  // 256 KiB: panels
   w.head.blocks.push_back(blk);
+  VitBlockWeights vit;
+  vit.fc1.w = Tensor(wb.data(), {big, big});  // 9 MiB at 256 rows: packed
+  w.vision.blocks.push_back(vit);
   PackedWeights pw;
   pw.pack(w, c);
   const DitBlockWeights& b = w.head.blocks[0];
@@ -113,7 +118,11 @@ TEST_CASE("packed weights: few-row head weights are packed, a skinny-GEMM-sized 
   }
   CHECK(b.q.panels == nullptr);
   REQUIRE(b.fc1.panels != nullptr);
-  CHECK(pw.bytes() == static_cast<size_t>(cpu::panel_floats(small_n, small_k)) * sizeof(float));
+  REQUIRE(w.vision.blocks[0].fc1.panels != nullptr);
+  CHECK(w.vision.blocks[0].fc1.panels[7 * cpu::kPanelWidth + 1] == 0.5f);
+  CHECK(pw.bytes() == static_cast<size_t>(cpu::panel_floats(small_n, small_k) +
+                                          cpu::panel_floats(big, big)) * sizeof(float));
+  CHECK(pw.released_bytes() == 0);  // heap weights, no file given
   CHECK(reinterpret_cast<uintptr_t>(b.fc1.panels) % 64 == 0);
   // Feature 3, k 5 sits at panel 0, row 5, column 3.
   CHECK(b.fc1.panels[5 * cpu::kPanelWidth + 3] == 0.25f);

@@ -73,6 +73,8 @@ TEST_CASE("models: every committed model loads, matches its checksum and its rec
     CHECK(p->model().config().name.size() > 0);
     // 24-token models: every linear runs at <= 96 rows, so the loader packs them (AVX-512 builds).
     CHECK((p->model().packed_weight_bytes() > 0) == cpu::panel_gemm_available());
+    // The packed weights' file pages went back to the kernel; the episodes below run without them.
+    CHECK((p->model().released_weight_bytes() > 0) == cpu::panel_gemm_available());
     std::ifstream cf(dir + "/checksum.txt");
     REQUIRE_MESSAGE(cf.good(), dir << "/checksum.txt is missing (evla info prints the checksum)");
     std::string want;

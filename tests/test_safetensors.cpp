@@ -252,6 +252,61 @@ TEST_CASE("io: safetensors F32 round trip with metadata, scalars and empty tenso
   CHECK(other.get("b").data[1] == -7);
 }
 
+namespace {
+size_t rss_bytes() {
+  std::ifstream f("/proc/self/statm");
+  size_t pages = 0, rss = 0;
+  f >> pages >> rss;
+  return rss * static_cast<size_t>(sysconf(_SC_PAGESIZE));
+}
+}  // namespace
+
+TEST_CASE("io: release_pages drops a mapped tensor's pages; a later read gets the file's values") {
+  TempDir td;
+  const std::string path = td.file("big.safetensors");
+  const int64_t n = 4 * 1024 * 1024;  // 16 MiB
+  std::vector<float> big(static_cast<size_t>(n));
+  for (int64_t i = 0; i < n; ++i) big[static_cast<size_t>(i)] = static_cast<float>(i % 1000) - 0.5f;
+  write_safetensors(path, {{"big", {n}, big}, {"small", {3}, {1, 2, 3}}});
+  SafeTensors st = SafeTensors::open(path);
+  Tensor t = st.get("big");
+  double sum = 0;
+  for (int64_t i = 0; i < n; ++i) sum += t.data[i];  // every page resident
+  const size_t before = rss_bytes();
+  const size_t released = st.release_pages(t.data, static_cast<size_t>(n) * sizeof(float));
+  const size_t page = static_cast<size_t>(sysconf(_SC_PAGESIZE));
+  CHECK(released >= static_cast<size_t>(n) * sizeof(float) - 2 * page);  // all but the 2 edges
+  CHECK(released % page == 0);
+#if defined(__x86_64__)
+  // (qemu-user, which runs the aarch64 suite, does not pass madvise on to the host.)
+  const size_t after = rss_bytes();
+  INFO("RSS before " << before << ", after " << after);
+  CHECK(after + released / 2 < before);
+#else
+  (void)before;
+#endif
+  // Read again: the pages come back from the file, bit for bit.
+  double again = 0;
+  bool same = true;
+  for (int64_t i = 0; i < n; ++i) {
+    again += t.data[i];
+    same = same && bits(t.data[i]) == bits(big[static_cast<size_t>(i)]);
+  }
+  CHECK(same);
+  CHECK(again == sum);
+  CHECK(st.get("small").data[2] == 3.f);
+  // Outside the mapping, empty, or an in-memory copy: nothing to release.
+  CHECK(st.release_pages(big.data(), big.size() * sizeof(float)) == 0);
+  CHECK(st.release_pages(t.data, 0) == 0);
+  std::ifstream f(path, std::ios::binary);
+  const std::string bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  SafeTensors mem = SafeTensors::from_bytes(reinterpret_cast<const uint8_t*>(bytes.data()),
+                                            bytes.size(), "mem");
+  Tensor m = mem.get("big");
+  CHECK(mem.release_pages(m.data, static_cast<size_t>(n) * sizeof(float)) == 0);
+  CHECK(m.data[n - 1] == big.back());
+}
+
 TEST_CASE("io: safetensors F16 and BF16 files convert to F32 on load, exactly") {
   TempDir td;
   const float inf = std::numeric_limits<float>::infinity();

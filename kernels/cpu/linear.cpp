@@ -93,9 +93,9 @@ void linear(ThreadPool& pool, const Tensor& x, const Tensor& w, const float* bia
   if (M == 0 || N == 0) return;
   const int64_t ldx = x.row_stride(), ldy = y.row_stride();
   const bool skinny = skinny_gemm_applies(M, N, K);
-  // Up to kPanelMaxRows rows the packed weight wins (docs/PERFORMANCE.md); past that sgemm's
-  // blocking over many rows does.
-  const float* pw = M <= kPanelMaxRows ? panels : nullptr;
+  // A packed weight (runtime/packed_weights.h) runs on the panel kernel at any row count: the
+  // loader packs only where that beats sgemm (panel_packing_pays).
+  const float* pw = panels;
   // Tiles of 64 output features keep each sgemm call big enough to be efficient; a thread's
   // contiguous range of tiles is one sgemm call.
   constexpr int64_t tile = 64;

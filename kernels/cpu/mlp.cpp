@@ -34,7 +34,7 @@ void swiglu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w_gate, const T
   static_assert(tile == kPanelWidth, "a thread's tile range must start on a panel");
   const int64_t tiles = (F + tile - 1) / tile;
   const bool tiny = 4.0 * M * F * D < kMinParallelFlops;
-  const bool use_panels = panels.first && panels.up && M <= kPanelMaxRows;
+  const bool use_panels = panels.first && panels.up;
   auto run = [&](int64_t t0, int64_t t1) {
     const int64_t n0 = t0 * tile, nn = std::min(F, t1 * tile) - n0;
     if (D == 0) {

@@ -6,9 +6,19 @@
 // from DRAM as one sequential read. Each K block's sum starts from zero in registers and is then
 // added to y (rows x 64 floats, in L1): per output, chains of at most kKC terms, no lane
 // reduction.
+//
+// Many rows (> kPanelMaxRows: the vision encoder's and the LLM's 256-264 tokens) take two more
+// steps. x is first copied into groups of 6 rows laid out [K][6], so a micro-tile's broadcasts
+// read one contiguous stream (row-major x puts the 6 rows K floats apart: at K = 2048 they share
+// one L1 set) and the group stays in L2 across panels. And while the row groups pass over one
+// weight block, the next block is prefetched a few lines per group: it comes from DRAM, and the
+// hardware prefetchers do not run 32 KiB ahead. GR00T's 256-264-row shapes, one thread, this VM:
+// 59-72% of the FMA peak without either, 73-81% with both; sgemm 66-70% (`evla bench kernels`,
+// linear/packed rows: 1.09-1.15x sgemm).
 #include "kernels/cpu/panel_gemm.h"
 
 #include <algorithm>
+#include <vector>
 
 #include "kernels/cpu/skinny_gemm.h"
 
@@ -19,8 +29,9 @@
 namespace evla::cpu {
 
 bool panel_packing_pays(int64_t rows, int64_t n, int64_t K) {
-  return panel_gemm_available() && rows >= 1 && rows <= kPanelMaxRows &&
-         !skinny_gemm_applies(rows, n, K) && (rows > 1 || n * K <= 256 * 1024);
+  if (!panel_gemm_available() || rows < 1) return false;
+  if (rows > kPanelMaxRows) return n * K > 0;  // the many-rows path: 1.03-1.4x sgemm measured
+  return !skinny_gemm_applies(rows, n, K) && (rows > 1 || n * K <= 256 * 1024);
 }
 
 int64_t panel_floats(int64_t n, int64_t K) {
@@ -52,7 +63,8 @@ constexpr int64_t kKC = 128;    // K block: 128 x 64 floats = 32 KiB of panel in
 // panel, y at the tile's first output. The block's sum starts from zero and is then added to y
 // (add: a later K block, or accumulate): one rounding chain of kKC terms per block instead of
 // one of K (sgemm's accuracy at K = 512-6144, where a single chain measured 1.4x its error).
-template <int R>
+// SK: x's stride along k. 1: row-major x, rows ldx apart; kMR: a packed group ([k][kMR], ldx 1).
+template <int R, int SK = 1>
 void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, int64_t ldy,
            bool add, const __mmask16* m) {
   // The accumulators must live in registers: unrolled at -O2 as well (GCC keeps acc[][] on the
@@ -64,7 +76,7 @@ void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, in
     for (int j = 0; j < 4; ++j)
       acc[r][j] = _mm512_setzero_ps();
   int64_t k = 0;
-  if constexpr (R == 1) {
+  if constexpr (R == 1 && SK == 1) {
     // One row has registers to spare: a second chain over the odd k halves the rounding chain
     // (and the FMA latency that one chain of 4 accumulators waits on).
     __m512 odd[4] = {_mm512_setzero_ps(), _mm512_setzero_ps(), _mm512_setzero_ps(),
@@ -87,7 +99,7 @@ void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, in
                  w2 = _mm512_load_ps(pk + 32), w3 = _mm512_load_ps(pk + 48);
 #pragma GCC unroll 8
     for (int r = 0; r < R; ++r) {
-      const __m512 b = _mm512_set1_ps(x[r * ldx + k]);
+      const __m512 b = _mm512_set1_ps(SK == 1 ? x[r * ldx + k] : x[k * SK + r]);
       acc[r][0] = _mm512_fmadd_ps(b, w0, acc[r][0]);
       acc[r][1] = _mm512_fmadd_ps(b, w1, acc[r][1]);
       acc[r][2] = _mm512_fmadd_ps(b, w2, acc[r][2]);
@@ -106,6 +118,66 @@ void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, in
 
 using MicroFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, bool,
                          const __mmask16*);
+
+MicroFn micro_packed_for(int rows) {
+  switch (rows) {
+    case 1: return micro<1, kMR>;
+    case 2: return micro<2, kMR>;
+    case 3: return micro<3, kMR>;
+    case 4: return micro<4, kMR>;
+    case 5: return micro<5, kMR>;
+    default: return micro<6, kMR>;
+  }
+}
+
+// x rows into groups of kMR, each [K][kMR] (group g at g * K * kMR); rows past `rows` are zero.
+void pack_row_groups(const float* x, int64_t ldx, int64_t rows, int64_t K, float* dst) {
+  for (int64_t r0 = 0; r0 < rows; r0 += kMR, dst += K * kMR) {
+    const int nr = static_cast<int>(std::min<int64_t>(kMR, rows - r0));
+    for (int64_t k = 0; k < K; ++k)
+      for (int r = 0; r < kMR; ++r) dst[k * kMR + r] = r < nr ? x[(r0 + r) * ldx + k] : 0.f;
+  }
+}
+
+// The many-rows path (see the top of the file). The packed rows live in a per-thread buffer that
+// only grows: no allocation once a shape has run.
+void panel_gemm_many_rows(const float* x, int64_t ldx, const float* panels, int64_t K, float* y,
+                          int64_t ldy, int64_t rows, int64_t n, bool accumulate) {
+  thread_local std::vector<float> packed;
+  const int64_t groups = (rows + kMR - 1) / kMR;
+  const size_t need = static_cast<size_t>(groups * K * kMR);
+  if (packed.size() < need) packed.resize(need);
+  pack_row_groups(x, ldx, rows, K, packed.data());
+  const int64_t np = (n + kPanelWidth - 1) / kPanelWidth;
+  for (int64_t pi = 0; pi < np; ++pi) {
+    const int64_t n0 = pi * kPanelWidth, cols = std::min(kPanelWidth, n - n0);
+    __mmask16 m[4];
+    for (int j = 0; j < 4; ++j) {
+      const int64_t c = std::clamp<int64_t>(cols - 16 * j, 0, 16);
+      m[j] = static_cast<__mmask16>((1u << c) - 1u);
+    }
+    const float* panel = panels + n0 * K;
+    for (int64_t k0 = 0; k0 < K; k0 += kKC) {
+      const int64_t kc = std::min(kKC, K - k0);
+      const bool add = accumulate || k0 > 0;
+      // The weight block after this one: the next K block of this panel, or the next panel's
+      // first (panels are contiguous, so it is the next kc x 64 floats either way).
+      const float* next = panel + (k0 + kc) * kPanelWidth;
+      const int64_t next_lines =
+          pi + 1 < np || k0 + kc < K ? std::min(kKC, k0 + kc < K ? K - k0 - kc : K) * 4 : 0;
+      const int64_t per_group = (next_lines + groups - 1) / groups;
+      for (int64_t g = 0; g < groups; ++g) {
+        const int64_t l1 = std::min(next_lines, (g + 1) * per_group);
+        for (int64_t l = g * per_group; l < l1; ++l)
+          _mm_prefetch(reinterpret_cast<const char*>(next + l * 16), _MM_HINT_T0);
+        const int64_t r0 = g * kMR;
+        micro_packed_for(static_cast<int>(std::min<int64_t>(kMR, rows - r0)))(
+            packed.data() + g * K * kMR + k0 * kMR, 1, panel + k0 * kPanelWidth, kc,
+            y + r0 * ldy + n0, ldy, add, m);
+      }
+    }
+  }
+}
 
 MicroFn micro_for(int rows) {
   switch (rows) {
@@ -128,6 +200,10 @@ bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, flo
   if (K == 0) {
     if (!accumulate)
       for (int64_t r = 0; r < rows; ++r) std::fill(y + r * ldy, y + r * ldy + n, 0.f);
+    return true;
+  }
+  if (rows > kPanelMaxRows) {
+    panel_gemm_many_rows(x, ldx, panels, K, y, ldy, rows, n, accumulate);
     return true;
   }
   for (int64_t n0 = 0; n0 < n; n0 += kPanelWidth) {

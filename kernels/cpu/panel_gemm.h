@@ -1,6 +1,7 @@
-// Internal to kernels/cpu, the model loader, the kernel benchmark and the tests: a GEMM for a few rows of x against a
-// weight repacked once at load into column panels (the action head at batch 1: 17 rows per
-// denoising step, over and over, against the same weights).
+// Internal to kernels/cpu, the model loader, the kernel benchmark and the tests: a GEMM of x
+// against a weight repacked once at load into column panels (the action head at batch 1: 17 rows
+// per denoising step, over and over, against the same weights; and the 256-264-token vision
+// encoder / LLM GEMMs, where the prepacked weight beats sgemm's repacking at every call).
 //
 // Layout: W [N, K] row-major becomes ceil(N / 64) panels; panel p holds output features
 // 64p .. 64p + 63 as [K][64] floats (feature j of row k at k * 64 + j), zero past N. A micro-tile
@@ -14,13 +15,14 @@
 namespace evla::cpu {
 
 inline constexpr int64_t kPanelWidth = 64;   // output features per panel
-inline constexpr int64_t kPanelMaxRows = 96; // linear() takes the panel path up to this many rows
+inline constexpr int64_t kPanelMaxRows = 96; // up to here x is read in place; past it, copied per call
 
 // Whether this build has the panel kernel (AVX-512). Without it nothing should be packed.
 bool panel_gemm_available();
 
-// Whether keeping a [n, K] weight packed pays for calls of `rows` rows: up to kPanelMaxRows rows,
-// except where the skinny GEMM streams a large weight at the same rate without a copy (>= 2 MiB
+// Whether keeping a [n, K] weight packed pays for calls of `rows` rows: always past
+// kPanelMaxRows rows (the many-rows path measured 1.03-1.4x sgemm from 97 x 64 x 64 to
+// 4096 x 128 x 128 and GR00T's 264 x 2048 x 6144); up to it too, except where the skinny GEMM streams a large weight at the same rate without a copy (>= 2 MiB
 // at 2-32 rows) and one-row calls against > 1 MiB, where sgemv reads faster (the kernel
 // benchmark's packed rows: 1x4320x720 at 30 GB/s).
 bool panel_packing_pays(int64_t rows, int64_t n, int64_t K);
@@ -33,8 +35,7 @@ void pack_panels(const float* w, int64_t n, int64_t K, float* dst);
 
 // y[rows, n] (+)= x[rows, K] W^T with W given as panels; the first output feature n0 must be a
 // multiple of kPanelWidth (panels points at panel n0 / 64). Returns false (and does nothing) on
-// builds without AVX-512. linear() calls it up to kPanelMaxRows rows (past that sgemm's
-// blocking over many rows wins, docs/PERFORMANCE.md).
+// builds without AVX-512. linear() and the MLPs call it whenever the weight was packed.
 bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, float* y,
                 int64_t ldy, int64_t rows, int64_t n, bool accumulate);
 

@@ -61,6 +61,7 @@ int run_bench_step() {
                             {"hz", t.hz}, {"mflop", t.flops / 1e6},
                             {"arena_bytes", p->model().arena_bytes()},
                             {"packed_weight_bytes", p->model().packed_weight_bytes()},
+                            {"released_weight_bytes", p->model().released_weight_bytes()},
                             {"tokens", p->model().tokens()}, {"full_mflop", p->model().full_step_flops() / 1e6}};
       nlohmann::json segs = nlohmann::json::object();
       for (const auto& s : t.segments) segs[s.name] = {{"ms", s.mean_ms}, {"mflop", s.flops / 1e6}};
@@ -87,9 +88,11 @@ int run_bench_step() {
       row["rss_bytes"] = current_rss_bytes();
       row["peak_rss_bytes"] = peak_rss_bytes();
       row["load_average"] = load_average();
-      std::printf("  RSS %.1f MiB, peak RSS %.1f MiB (process); weights packed at load %.1f MiB\n",
+      std::printf("  RSS %.1f MiB, peak RSS %.1f MiB (process); weights packed at load %.1f MiB "
+                  "(their %.1f MiB of file pages released)\n",
                   current_rss_bytes() / 1048576.0, peak_rss_bytes() / 1048576.0,
-                  p->model().packed_weight_bytes() / 1048576.0);
+                  p->model().packed_weight_bytes() / 1048576.0,
+                  p->model().released_weight_bytes() / 1048576.0);
       out.push_back(row);
     }
   }

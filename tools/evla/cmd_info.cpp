@@ -62,8 +62,9 @@ int run_info() {
               checksum_hex(file_checksum(dir + "/model.safetensors")).c_str());
   std::printf("arena      %.2f MiB reserved, %.2f MiB used (activations and caches)\n",
               m.arena_bytes() / 1048576.0, m.arena_used() / 1048576.0);
-  std::printf("packed     %.2f MiB (weights repacked at load for the few-row GEMM; 0 without AVX-512)\n",
-              m.packed_weight_bytes() / 1048576.0);
+  std::printf("packed     %.2f MiB (weights repacked at load for the panel GEMM; 0 without AVX-512); "
+              "%.2f MiB of the file's pages released in exchange\n",
+              m.packed_weight_bytes() / 1048576.0, m.released_weight_bytes() / 1048576.0);
   return 0;
 }
 
