@@ -318,8 +318,9 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
 // across rows (reduce_rows8) and the running max / sum / correction of the 8 rows in one
 // register: the per-row scalar tail was ~15% of self-attention's samples. lim[r] may be <= 0
 // (a causal row that sees no key of this tile): its scores become 0 and its m, l stay.
-inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* l, float* acc,
-                              int hd) {
+template <bool Full>
+inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, float* l, float* acc,
+                                   int hd) {
   constexpr int NV = kBK / 16;
   const int nv = n / 16;
   const V16f ninf = V16f{} - INFINITY;
@@ -328,10 +329,15 @@ inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* 
   for (int r = 0; r < 8; ++r) {
     mx[r] = ninf;
     for (int c = 0; c < nv; ++c) {
-      const int left = std::clamp(lim[r] - 16 * c, 0, 16);
-      valid[r][c] = static_cast<__mmask16>((1u << left) - 1u);
-      const V16f x = reinterpret_cast<V16f>(
-          _mm512_mask_loadu_ps(reinterpret_cast<__m512>(ninf), valid[r][c], s + r * kBK + 16 * c));
+      V16f x;
+      if constexpr (Full) {
+        x = reinterpret_cast<V16f>(_mm512_loadu_ps(s + r * kBK + 16 * c));
+      } else {
+        const int left = std::clamp(lim[r] - 16 * c, 0, 16);
+        valid[r][c] = static_cast<__mmask16>((1u << left) - 1u);
+        x = reinterpret_cast<V16f>(_mm512_mask_loadu_ps(reinterpret_cast<__m512>(ninf),
+                                                        valid[r][c], s + r * kBK + 16 * c));
+      }
       mx[r] = mx[r] < x ? x : mx[r];
     }
   }
@@ -350,8 +356,8 @@ inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* 
     const __m512 vm = _mm512_set1_ps(mrow[r]);
     for (int c = 0; c < nv; ++c) {
       float* sc = s + r * kBK + 16 * c;
-      const __m512 p =
-          _mm512_maskz_mov_ps(valid[r][c], exp512(_mm512_sub_ps(_mm512_loadu_ps(sc), vm)));
+      __m512 p = exp512(_mm512_sub_ps(_mm512_loadu_ps(sc), vm));
+      if constexpr (!Full) p = _mm512_maskz_mov_ps(valid[r][c], p);
       _mm512_storeu_ps(sc, p);
       sum[r] += reinterpret_cast<V16f>(p);
     }
@@ -362,6 +368,15 @@ inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* 
   _mm512_mask_storeu_ps(l, rows8, reinterpret_cast<__m512>(lnew));
   for (int r = 0; r < 8; ++r)
     if (corr[r] != 1.f) scale512(acc + r * hd, hd, corr[r]);
+}
+
+// Every row sees all n keys (no causal cut, a whole number of 32-key chunks): no masks.
+inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* l, float* acc,
+                              int hd) {
+  bool full = true;
+  for (int r = 0; r < 8; ++r) full = full && lim[r] == n;
+  if (full) softmax_rows8_512_impl<true>(s, n, lim, m, l, acc, hd);
+  else softmax_rows8_512_impl<false>(s, n, lim, m, l, acc, hd);
 }
 #endif
 

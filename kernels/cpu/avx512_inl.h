@@ -26,7 +26,6 @@ inline __m512 exp512(__m512 xin) {
   const __m512 big = _mm512_set1_ps(12582912.f);  // 1.5*2^23: round to nearest
   const __m512 kf = _mm512_fmadd_ps(x, _mm512_set1_ps(1.44269504088896341f), big);
   const __m512 n = _mm512_sub_ps(kf, big);
-  const __m512i ki = _mm512_sub_epi32(_mm512_castps_si512(kf), _mm512_set1_epi32(0x4B400000));
   __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
   r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
   __m512 p = _mm512_set1_ps(1.9875691500e-4f);
@@ -37,8 +36,9 @@ inline __m512 exp512(__m512 xin) {
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
   const __m512 e =
       _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.f));
-  const V16i bits = (reinterpret_cast<V16i>(ki) + 127) << 23;
-  return _mm512_mul_ps(e, reinterpret_cast<__m512>(bits));
+  // e * 2^n in one instruction (n is integral, -126..127 after the clamp): the same product as
+  // exp_approx's multiply by the exponent bits, 3 integer ops fewer.
+  return _mm512_scalef_ps(e, n);
 }
 
 // x[0..n) *= c (full registers, then one masked one).
