@@ -11,6 +11,8 @@
 #include <cmath>
 #include <cstdint>
 
+#include "kernels/cpu/avx512_inl.h"
+
 namespace evla::cpu {
 
 inline constexpr int kLanes = 16;
@@ -46,12 +48,58 @@ inline float gelu_tanh_scalar(float x) {
 
 inline float silu_scalar(float x) { return x / (1.f + exp_approx(-x)); }
 
+#ifdef __AVX512F__
+// The activations on 16 lanes with exp512 (GCC vectorises the scalar loops at 256 bits with
+// per-lane selects on Intel targets): the same formulas, so the results match the scalar ones
+// to an ulp or so (FMA contraction may differ). `n` floats; a masked last register.
+template <class F>
+inline void map512(float* x, int64_t n, F f) {
+  int64_t i = 0;
+  for (; i + 16 <= n; i += 16) _mm512_storeu_ps(x + i, f(_mm512_loadu_ps(x + i)));
+  if (i < n) {
+    const __mmask16 t = static_cast<__mmask16>((1u << (n - i)) - 1u);
+    _mm512_mask_storeu_ps(x + i, t, f(_mm512_maskz_loadu_ps(t, x + i)));
+  }
+}
+inline __m512 gelu_tanh512(__m512 x) {
+  const __m512 x3 = _mm512_mul_ps(_mm512_mul_ps(x, x), x);
+  const __m512 u = _mm512_mul_ps(_mm512_set1_ps(0.7978845608028654f),
+                                 _mm512_fmadd_ps(_mm512_set1_ps(0.044715f), x3, x));
+  const __m512 e = exp512(_mm512_mul_ps(_mm512_set1_ps(-2.f), u));
+  return _mm512_div_ps(x, _mm512_add_ps(_mm512_set1_ps(1.f), e));
+}
+inline __m512 silu512(__m512 x) {
+  const __m512 e = exp512(_mm512_sub_ps(_mm512_setzero_ps(), x));
+  return _mm512_div_ps(x, _mm512_add_ps(_mm512_set1_ps(1.f), e));
+}
+#endif
+
 inline void gelu_tanh_inplace(float* x, int64_t n) {
+#ifdef __AVX512F__
+  map512(x, n, gelu_tanh512);
+#else
   for (int64_t i = 0; i < n; ++i) x[i] = gelu_tanh_scalar(x[i]);
+#endif
 }
 
 inline void silu_inplace(float* x, int64_t n) {
+#ifdef __AVX512F__
+  map512(x, n, silu512);
+#else
   for (int64_t i = 0; i < n; ++i) x[i] = silu_scalar(x[i]);
+#endif
+}
+
+// g[i] = silu(g[i]) * u[i] (SwiGLU's gate).
+inline void silu_mul_inplace(float* g, const float* u, int64_t n) {
+#ifdef __AVX512F__
+  int64_t i = 0;
+  for (; i + 16 <= n; i += 16)
+    _mm512_storeu_ps(g + i, _mm512_mul_ps(silu512(_mm512_loadu_ps(g + i)), _mm512_loadu_ps(u + i)));
+  for (; i < n; ++i) g[i] = silu_scalar(g[i]) * u[i];
+#else
+  for (int64_t i = 0; i < n; ++i) g[i] = silu_scalar(g[i]) * u[i];
+#endif
 }
 
 // The kLanes partial sums added pairwise (depth 4 instead of a 16-long dependency chain).

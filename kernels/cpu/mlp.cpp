@@ -51,11 +51,7 @@ void swiglu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w_gate, const T
                   static_cast<int>(nn), static_cast<int>(D), 1.f, x.data, static_cast<int>(ldx),
                   w_up.data + n0 * D, static_cast<int>(D), 0.f, u + n0, static_cast<int>(F));
     }
-    for (int64_t r = 0; r < M; ++r) {
-      float* gr = g + r * F + n0;
-      const float* ur = u + r * F + n0;
-      for (int64_t j = 0; j < nn; ++j) gr[j] = silu_scalar(gr[j]) * ur[j];
-    }
+    for (int64_t r = 0; r < M; ++r) silu_mul_inplace(g + r * F + n0, u + r * F + n0, nn);
   };
   if (tiny) run(0, tiles);
   else pool.parallel_for(tiles, [&](int64_t t0, int64_t t1) { run(t0, t1); }, 1);
