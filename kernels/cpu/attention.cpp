@@ -283,7 +283,7 @@ inline void pv_tail(float* const* a, const float* p, const float* vt, int64_t ld
 #endif
 
 #ifdef __AVX512F__
-// The online-softmax update of one score row in zmm registers: n (a multiple of 32, <= kBK)
+// The online-softmax update of one score row in zmm registers: n (a multiple of 16, <= kBK)
 // scores of which the first L (1 <= L <= n) are keys this row sees; the rest become 0.
 inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* acc_row, int hd) {
   constexpr int NV = kBK / 16;
@@ -407,10 +407,25 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
     maxlim = std::max(maxlim, lim[rr]);
   }
   if (maxlim <= 0) return;
-  const int nkc = (maxlim + KC - 1) / KC;
+  int nkc = (maxlim + KC - 1) / KC;
+  // AVX-512: a last chunk of <= W keys (the causal diagonal, a short last tile) is scored one
+  // register wide; the softmax512 routines take any multiple of 16 keys.
+  constexpr bool kHalfChunks = W == 16;
+  const bool half_last = kHalfChunks && maxlim - (nkc - 1) * KC <= W;
   float* s = t.s;
   const float* qr[R];
   for (int r = 0; r < R; ++r) qr[r] = t.qs + (r0 + r) * hd;
+  if (half_last) {
+    --nkc;
+    V acc_s[R];
+    for (int r = 0; r < R; ++r) acc_s[r] = S::zero();
+    const float* kc = t.kT + nkc * KC;
+    for (int d = 0; d < hd; ++d) {
+      const V k0 = S::load(kc + d * kBK);
+      for (int r = 0; r < R; ++r) acc_s[r] = S::fma(S::bcast(qr[r] + d), k0, acc_s[r]);
+    }
+    for (int r = 0; r < R; ++r) S::store(s + r * kBK + nkc * KC, acc_s[r]);
+  }
   for (int c = 0; c < nkc; ++c) {
     V acc_s[R][2];
     for (int r = 0; r < R; ++r) acc_s[r][0] = acc_s[r][1] = S::zero();
@@ -428,8 +443,8 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
       S::store(s + r * kBK + c * KC + W, acc_s[r][1]);
     }
   }
-  // Online softmax per row over the keys this group touches (n = nkc * KC).
-  const int n = nkc * KC;
+  // Online softmax per row over the keys this group touches.
+  const int n = nkc * KC + (half_last ? W : 0);
   int rr0 = 0;
 #ifdef __AVX512F__
   if constexpr (std::is_same_v<S, Avx512> && R >= 8) {
