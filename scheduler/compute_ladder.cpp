@@ -109,6 +109,7 @@ void ComputeLadder::begin_step(std::span<const float> state) {
   if (opt_.head_shift > 0 && t_ > 0 && have_deltas_) shift_deltas();
   rec_ = StepRecord{};
   decided_ = false;
+  keep_cache_ = false;
   const auto t0 = Clock::now();
   state_ok_ = motion_.update(state, xi_);
   rec_.scheduler_seconds += seconds_since(t0);
@@ -188,7 +189,7 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
       const int T_in = static_cast<int>(io.input.rows());
       if (dev_) {
         if (lb == 1) dev_->level1_input(T_in, opt_.level1 != Level1Form::PlainReuse);
-        else dev_->save_u(T_in);
+        else if (!keep_cache_) dev_->save_u(T_in);
         return false;
       }
       if (lb == 1) {
@@ -203,7 +204,7 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
             for (int64_t j = 0; j < io.input.cols(); ++j) dst[j] = h1[j] + (u[j] - h1t[j]);
           }
         }
-      } else {
+      } else if (!keep_cache_) {
         Tensor u = u_.row_slice(0, io.input.rows());
         copy_rows(io.input, u);
       }
@@ -248,16 +249,17 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
           xi_.rho = last_rho_;
           decide();
         }
+        keep_cache_ = rec_.decision.backbone == 0 && !finite;
         if (dev_) {
-          dev_->save_h1(static_cast<int>(io.output.rows()), rec_.decision.backbone == 0);
-        } else if (rec_.decision.backbone == 0) {
+          dev_->save_h1(static_cast<int>(io.output.rows()), rec_.decision.backbone == 0 && finite);
+        } else if (rec_.decision.backbone == 0 && finite) {
           Tensor tau = h1_tau_.row_slice(0, io.output.rows());
           copy_rows(io.output, tau);
         }
         t0 = Clock::now();
         if (rec_.decision.backbone == 0 && finite) probe_.promote_last_to_anchor();
         rec_.scheduler_seconds += seconds_since(t0);
-      } else if (seg.index == L_ - 1 && rec_.decision.backbone == 0) {
+      } else if (seg.index == L_ - 1 && rec_.decision.backbone == 0 && !keep_cache_) {
         have_full_ = output_finite(seg, io);
         full_tokens_ = static_cast<int>(io.output.rows());
       }

@@ -111,6 +111,9 @@ class ComputeLadder : public ExecutionHooks {
   Signals xi_;
   float last_rho_ = 1.f;
   bool have_full_ = false;   // u, h1_tau, anchor valid for full_tokens_
+  // This full step's layer-0 output was non-finite: it must not replace the reuse cache (u,
+  // h1_tau), which keeps the last clean full step's consistent pair.
+  bool keep_cache_ = false;
   int full_tokens_ = 0;
   bool have_deltas_ = false;
   int head_moves_ = 0;  // shift_deltas calls since the last full head (aligned head reuse)

@@ -5,6 +5,7 @@
 // x86) and the portable plain-loop path, against a naive double-precision softmax(QK^T)V.
 // Tolerance: normwise relative error 1e-5 (F32 dot products over head_dim and an F32 online
 // softmax over up to 257 keys with a ~2-ulp expf land around 1e-6).
+#include "kernels/cpu/attention_few_queries.h"
 #include "kernels/cpu/attention_internal.h"
 #include "tests/test_kernels_common.h"
 
@@ -161,6 +162,32 @@ TEST_CASE("kernels: attention over every row count of a query block (row groups 
     }
   for (int64_t Tq = 65; Tq <= 73; ++Tq) run_case(Case{Tq, Tq, 2, 1, 64, true, false, 2}, rng);
   MESSAGE("attention row groups: worst normwise relative error " << g_max_err);
+}
+
+TEST_CASE("kernels: attention for a few query rows (the head's 17: lanes, the 17th row, key tails, GQA)") {
+  // kernels/cpu/attention_few_queries.cpp takes Tq <= 17, Tk <= 512, non-causal, head_dim % 16
+  // == 0 on AVX-512 builds; elsewhere (and past those bounds) the general kernel runs the same
+  // cases, so they are checked on every build.
+  cpu::AttentionShape probe;
+  probe.head_dim = 48;
+  CHECK_FALSE(cpu::few_queries_applies(18, 256, probe));
+  CHECK_FALSE(cpu::few_queries_applies(17, 513, probe));
+  probe.causal = true;
+  CHECK_FALSE(cpu::few_queries_applies(17, 256, probe));
+  probe.causal = false;
+  probe.head_dim = 72;
+  CHECK_FALSE(cpu::few_queries_applies(17, 256, probe));
+  Rng rng(16);
+  int n = 0;
+  for (int64_t Tq : {1, 5, 8, 9, 16, 17})
+    for (int64_t Tk : {1, 7, 8, 9, 16, 23, 264, 512, 513}) {
+      const int hds[] = {16, 32, 48, 64, 80, 128};
+      const int hd = hds[n % 6];
+      const int kv = 1 + n % 2, r = 1 + (n / 2) % 2;
+      run_case(Case{Tq, Tk, kv * r, kv, hd, false, false, 1 + (n % 2)}, rng, n % 3 == 0 ? 3.f : 1.f);
+      ++n;
+    }
+  MESSAGE("attention few queries: worst normwise relative error " << g_max_err);
 }
 
 TEST_CASE("kernels: attention keeps an exact softmax with large logits and rows without keys") {

@@ -23,6 +23,34 @@ TEST_CASE("safety: a NaN hidden state makes rho non-finite; the step runs at ful
   test::check_nan_forces_full(*p);
 }
 
+TEST_CASE("safety: a full step whose layer-0 output is non-finite leaves the reuse cache as it was") {
+  // Level 1 reuses (u, h1_tau) from the last full step. A forced-full step that saw a NaN at
+  // layer 0 must not overwrite that pair: the next reuse step then computes exactly what it
+  // computes when the NaN step was an ordinary reuse step (the pair of step 0 in both runs).
+  // Before the fix the NaN went into h1_tau and step 4's hidden states were NaN.
+  std::vector<float> chunk4[2];
+  for (int run = 0; run < 2; ++run) {
+    auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
+    tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+    ActionChunk chunk = p->make_chunk();
+    test::Level1Policy reuse;
+    ComputeLadder ladder(p->model(), reuse);
+    test::NanInjector hooks(ladder);
+    p->set_hooks(&hooks);
+    ladder.begin_episode(3, 50);
+    for (int t = 0; t <= 4; ++t) {
+      hooks.inject = run == 1 && t == 3;
+      ladder.begin_step(obs.state);
+      p->step(obs.view(), chunk);
+      CHECK(ladder.record().forced_full == hooks.inject);
+    }
+    CHECK(ladder.record().decision.backbone == 1);
+    chunk4[run] = chunk.data;
+    p->set_hooks(nullptr);
+  }
+  CHECK(chunk4[1] == chunk4[0]);
+}
+
 TEST_CASE("safety: an Inf state is an error naming the state, and the next steps run normally") {
   auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
   tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");

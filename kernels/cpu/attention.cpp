@@ -23,6 +23,7 @@
 
 #include "kernels/cpu/activations_inl.h"
 #include "kernels/cpu/avx512_inl.h"
+#include "kernels/cpu/attention_few_queries.h"
 #include "kernels/cpu/attention_internal.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernels.h"
@@ -684,8 +685,20 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
           out.data, out.row_stride(), Tq, Tk, Tk - Tq, s.causal,
           s.scale != 0.f ? s.scale : 1.f / std::sqrt(static_cast<float>(s.head_dim)),
           s.head_dim};
-  const int64_t nqb = (Tq + kBQ - 1) / kBQ;
   const int group = s.heads / s.kv_heads;
+  if (!portable && few_queries_applies(Tq, Tk, s)) {  // the action head's 17 rows: one item per head
+    const double work = 4.0 * Tq * Tk * s.heads * s.head_dim;
+    pool.parallel_for(s.heads, [&](int64_t h0, int64_t h1) {
+      for (int64_t h = h0; h < h1; ++h) {
+        const int64_t g = h / group;
+        attend_few_queries(a.q + h * s.head_dim, a.ldq, a.k + g * s.head_dim, a.ldk,
+                           a.v + g * s.head_dim, a.ldv, a.o + h * s.head_dim, a.ldo,
+                           static_cast<int>(Tq), Tk, s.head_dim, a.scale);
+      }
+    }, work < kMinParallelFlops ? s.heads : 1);
+    return;
+  }
+  const int64_t nqb = (Tq + kBQ - 1) / kBQ;
   const BlockFn fn = pick(s.head_dim, portable);
   // Item i -> (head, query block). With causal masking the cost of a block grows with its index,
   // so blocks are visited in the order 0, n-1, 1, n-2, ...: any contiguous range of items then

@@ -1,0 +1,27 @@
+// Internal to kernels/cpu and its tests: attention for a few query rows (the action head's 17:
+// 16 action tokens and the state token, at every denoising step) against any number of keys,
+// without packing K or V. `attention` takes it where it applies (few_queries_applies).
+#pragma once
+#include <cstdint>
+
+#include "kernels/kernels.h"
+
+namespace evla::cpu {
+
+inline constexpr int64_t kFewQueriesMax = 17;
+// Past this many keys the general kernel's tiles (online softmax, K / V packed per tile, a
+// whole tile prefetched ahead) win: 17 x 1024 keys, 32 heads x 48, measured 1561-1587 us there
+// against 1622-1700 us here; at 256 keys 355-361 there, 321-325 here.
+inline constexpr int64_t kFewQueriesMaxKeys = 512;
+
+// AVX-512 builds, no causal mask, Tq <= 17, Tk <= 512, head_dim a multiple of 16 up to 128.
+bool few_queries_applies(int64_t Tq, int64_t Tk, const AttentionShape& s);
+
+// One head: q [nq, ldq], k / v [Tk, ldk / ldv], o [nq, ldo], rows contiguous; scale applied to q.
+// nq <= kFewQueriesMax; the caller checked few_queries_applies. Scratch is per thread and only
+// grows (no allocation once a shape has run).
+void attend_few_queries(const float* q, int64_t ldq, const float* k, int64_t ldk, const float* v,
+                        int64_t ldv, float* o, int64_t ldo, int nq, int64_t Tk, int hd,
+                        float scale);
+
+}  // namespace evla::cpu
