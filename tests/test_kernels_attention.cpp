@@ -190,6 +190,34 @@ TEST_CASE("kernels: attention for a few query rows (the head's 17: lanes, the 17
   MESSAGE("attention few queries: worst normwise relative error " << g_max_err);
 }
 
+TEST_CASE("kernels: a NaN key reaches every output row of its head, never silent zeros") {
+  Rng rng(17);
+  for (int64_t Tq : {17, 64})  // the few-query path and the general one
+    for (bool portable : {false, true}) {
+      ThreadPool pool(1);
+      cpu::AttentionShape s;
+      s.heads = s.kv_heads = 2;
+      s.head_dim = 48;
+      Mat q(Tq, 96, 1), k(40, 96, 2), v(40, 96, 3), o(Tq, 96, 4);
+      q.randn(rng);
+      k.randn(rng);
+      v.randn(rng);
+      Tensor qt = q.t(), kt = k.t(), vt = v.t(), ot = o.t();
+      kt.row(5)[48 + 7] = NAN;  // head 1, key 5
+      if (portable) cpu::attention_portable(pool, qt, kt, vt, ot, s);
+      else cpu::attention(pool, qt, kt, vt, ot, s);
+      INFO("Tq " << Tq << " portable " << portable);
+      bool head0_finite = true, head1_nan = true;
+      for (int64_t r = 0; r < Tq; ++r)
+        for (int c = 0; c < 48; ++c) {
+          head0_finite = head0_finite && std::isfinite(ot.row(r)[c]);
+          head1_nan = head1_nan && std::isnan(ot.row(r)[48 + c]);
+        }
+      CHECK(head0_finite);
+      CHECK(head1_nan);
+    }
+}
+
 TEST_CASE("kernels: attention keeps an exact softmax with large logits and rows without keys") {
   Rng rng(13);
   // Logits of order +-100: the online max must keep exp() in range.

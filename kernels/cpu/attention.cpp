@@ -155,7 +155,7 @@ void attend_block(const Views& a, const float* q, const float* k, const float* v
   for (int64_t i = 0; i < nq; ++i) {
     float* oi = o + (q0 + i) * a.ldo;
     const float* ai = acc + i * hd;
-    if (l[i] > 0.f) {
+    if (l[i] != 0.f) {  // 0: a row that saw no key; a NaN passes through (never silent zeros)
       const float inv = 1.f / l[i];
       for (int d = 0; d < hd; ++d) oi[d] = ai[d] * inv;
     } else {
@@ -592,7 +592,7 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
   for (int i = 0; i < nqi; ++i) {
     float* oi = o + (q0 + i) * a.ldo;
     const float* ai = acc + i * hd;
-    if (l[i] > 0.f) {
+    if (l[i] != 0.f) {  // 0: a row that saw no key; a NaN passes through (never silent zeros)
       const float inv = 1.f / l[i];
       for (int d = 0; d < hd; ++d) oi[d] = ai[d] * inv;
     } else {
