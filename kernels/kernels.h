@@ -73,9 +73,11 @@ void gated_residual(Tensor& x, const Tensor& y, const float* gate);
 void add(const float* a, const float* b, float* y, int64_t n);
 
 // Image HxWx3 uint8 -> normalised patches [Np, P*P*3] (docs/MODEL.md order), then
-// out = patches W^T + b + pos. scratch needs Np * P*P*3 floats.
+// out = patches W^T + b + pos. scratch needs Np * P*P*3 floats. panels: w packed at load
+// (kernels/cpu/panel_gemm.h), or nullptr.
 void patch_embed(ThreadPool& pool, const uint8_t* image, int height, int width, int patch,
-                 const Tensor& w, const float* b, const Tensor& pos, Tensor& out, float* scratch);
+                 const Tensor& w, const float* b, const Tensor& pos, Tensor& out, float* scratch,
+                 const float* panels = nullptr);
 
 // out[0..dim) = [cos(t f_j), sin(t f_j)], f_j = exp(-ln(10000) j / (dim/2)).
 void timestep_embedding(float t, int dim, float* out);

@@ -31,6 +31,7 @@ void PackedWeights::pack(ModelWeights& w, const ModelConfig& c, const SafeTensor
   std::vector<Job> jobs;
   auto add = [&](Linear& l, int64_t rows) { jobs.push_back({&l.w, rows, &l.panels}); };
   const int64_t Np = c.patches_per_camera(), T = c.max_tokens(), K = c.head.horizon, Nh = 1 + K;
+  add(w.vision.patch_embed, Np);
   for (auto& b : w.vision.blocks) {
     add(b.qkv, Np);
     add(b.out, Np);

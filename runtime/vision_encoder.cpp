@@ -18,7 +18,8 @@ void VlaModel::run_vision(Tensor& out) {
   Tensor q = vqkv_.col_slice(0, Dv), k = vqkv_.col_slice(Dv, Dv), v = vqkv_.col_slice(2 * Dv, Dv);
   for (int cam = 0; cam < c.image.cameras; ++cam) {
     cpu::patch_embed(pool_, images_[cam].data, c.image.height, c.image.width, c.vision.patch,
-                     vw.patch_embed.w, vw.patch_embed.b, vw.pos_embed, vx_, patches_.data);
+                     vw.patch_embed.w, vw.patch_embed.b, vw.pos_embed, vx_, patches_.data,
+                     vw.patch_embed.panels);
     for (const auto& b : vw.blocks) {
       cpu::layernorm(pool_, vx_, b.ln1_w, b.ln1_b, c.vision.eps, vtmp_);
       apply_linear(vtmp_, b.qkv, vqkv_);

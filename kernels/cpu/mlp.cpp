@@ -72,7 +72,8 @@ void gelu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w1, const float* 
 }
 
 void patch_embed(ThreadPool& pool, const uint8_t* image, int height, int width, int patch,
-                 const Tensor& w, const float* b, const Tensor& pos, Tensor& out, float* scratch) {
+                 const Tensor& w, const float* b, const Tensor& pos, Tensor& out, float* scratch,
+                 const float* panels) {
   if (patch <= 0 || height % patch != 0 || width % patch != 0)
     throw Error("patch_embed: image " + std::to_string(height) + "x" + std::to_string(width) +
                 " is not divisible by patch " + std::to_string(patch));
@@ -101,7 +102,7 @@ void patch_embed(ThreadPool& pool, const uint8_t* image, int height, int width, 
     }
   }, min_rows_for(K + D));
   Tensor patches(scratch, {Np, K});
-  linear(pool, patches, w, b, out, Epilogue::None, true);
+  linear(pool, patches, w, b, out, Epilogue::None, true, panels);
 }
 
 }  // namespace evla::cpu
