@@ -85,7 +85,8 @@ void PackedWeights::pack(ModelWeights& w, const ModelConfig& c, const SafeTensor
     const Tensor& t = *jobs[i].w;
     cpu::pack_panels(t.data, t.rows(), t.cols(), base + offset[i]);
     *jobs[i].panels = base + offset[i];
-    if (source) released_ += source->release_pages(t.data, static_cast<size_t>(t.numel()) * sizeof(float));
+    if (source)
+      released_ += source->release_pages(t.data, static_cast<size_t>(t.numel()) * sizeof(float));
   }
 }
 

@@ -130,6 +130,14 @@ MicroFn micro_packed_for(int rows) {
   }
 }
 
+// The store masks of a panel's 4 column registers when only `cols` (<= 64) features exist.
+void column_masks(int64_t cols, __mmask16* m) {
+  for (int j = 0; j < 4; ++j) {
+    const int64_t c = std::clamp<int64_t>(cols - 16 * j, 0, 16);
+    m[j] = static_cast<__mmask16>((1u << c) - 1u);
+  }
+}
+
 // x rows into groups of kMR, each [K][kMR] (group g at g * K * kMR); rows past `rows` are zero.
 void pack_row_groups(const float* x, int64_t ldx, int64_t rows, int64_t K, float* dst) {
   for (int64_t r0 = 0; r0 < rows; r0 += kMR, dst += K * kMR) {
@@ -150,12 +158,9 @@ void panel_gemm_many_rows(const float* x, int64_t ldx, const float* panels, int6
   pack_row_groups(x, ldx, rows, K, packed.data());
   const int64_t np = (n + kPanelWidth - 1) / kPanelWidth;
   for (int64_t pi = 0; pi < np; ++pi) {
-    const int64_t n0 = pi * kPanelWidth, cols = std::min(kPanelWidth, n - n0);
+    const int64_t n0 = pi * kPanelWidth;
     __mmask16 m[4];
-    for (int j = 0; j < 4; ++j) {
-      const int64_t c = std::clamp<int64_t>(cols - 16 * j, 0, 16);
-      m[j] = static_cast<__mmask16>((1u << c) - 1u);
-    }
+    column_masks(std::min(kPanelWidth, n - n0), m);
     const float* panel = panels + n0 * K;
     for (int64_t k0 = 0; k0 < K; k0 += kKC) {
       const int64_t kc = std::min(kKC, K - k0);
@@ -207,12 +212,8 @@ bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, flo
     return true;
   }
   for (int64_t n0 = 0; n0 < n; n0 += kPanelWidth) {
-    const int64_t cols = std::min(kPanelWidth, n - n0);
     __mmask16 m[4];
-    for (int j = 0; j < 4; ++j) {
-      const int64_t c = std::clamp<int64_t>(cols - 16 * j, 0, 16);
-      m[j] = static_cast<__mmask16>((1u << c) - 1u);
-    }
+    column_masks(std::min(kPanelWidth, n - n0), m);
     const float* panel = panels + n0 * K;
     for (int64_t k0 = 0; k0 < K; k0 += kKC) {
       const int64_t kc = std::min(kKC, K - k0);
