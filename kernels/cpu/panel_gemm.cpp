@@ -147,43 +147,6 @@ void pack_row_groups(const float* x, int64_t ldx, int64_t rows, int64_t K, float
   }
 }
 
-// The many-rows path (see the top of the file). The packed rows live in a per-thread buffer that
-// only grows: no allocation once a shape has run.
-void panel_gemm_many_rows(const float* x, int64_t ldx, const float* panels, int64_t K, float* y,
-                          int64_t ldy, int64_t rows, int64_t n, bool accumulate) {
-  thread_local std::vector<float> packed;
-  const int64_t groups = (rows + kMR - 1) / kMR;
-  const size_t need = static_cast<size_t>(groups * K * kMR);
-  if (packed.size() < need) packed.resize(need);
-  pack_row_groups(x, ldx, rows, K, packed.data());
-  const int64_t np = (n + kPanelWidth - 1) / kPanelWidth;
-  for (int64_t pi = 0; pi < np; ++pi) {
-    const int64_t n0 = pi * kPanelWidth;
-    __mmask16 m[4];
-    column_masks(std::min(kPanelWidth, n - n0), m);
-    const float* panel = panels + n0 * K;
-    for (int64_t k0 = 0; k0 < K; k0 += kKC) {
-      const int64_t kc = std::min(kKC, K - k0);
-      const bool add = accumulate || k0 > 0;
-      // The weight block after this one: the next K block of this panel, or the next panel's
-      // first (panels are contiguous, so it is the next kc x 64 floats either way).
-      const float* next = panel + (k0 + kc) * kPanelWidth;
-      const int64_t next_lines =
-          pi + 1 < np || k0 + kc < K ? std::min(kKC, k0 + kc < K ? K - k0 - kc : K) * 4 : 0;
-      const int64_t per_group = (next_lines + groups - 1) / groups;
-      for (int64_t g = 0; g < groups; ++g) {
-        const int64_t l1 = std::min(next_lines, (g + 1) * per_group);
-        for (int64_t l = g * per_group; l < l1; ++l)
-          _mm_prefetch(reinterpret_cast<const char*>(next + l * 16), _MM_HINT_T0);
-        const int64_t r0 = g * kMR;
-        micro_packed_for(static_cast<int>(std::min<int64_t>(kMR, rows - r0)))(
-            packed.data() + g * K * kMR + k0 * kMR, 1, panel + k0 * kPanelWidth, kc,
-            y + r0 * ldy + n0, ldy, add, m);
-      }
-    }
-  }
-}
-
 MicroFn micro_for(int rows) {
   switch (rows) {
     case 1: return micro<1>;
@@ -207,22 +170,46 @@ bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, flo
       for (int64_t r = 0; r < rows; ++r) std::fill(y + r * ldy, y + r * ldy + n, 0.f);
     return true;
   }
-  if (rows > kPanelMaxRows) {
-    panel_gemm_many_rows(x, ldx, panels, K, y, ldy, rows, n, accumulate);
-    return true;
+  // Many rows (see the top of the file): x copied into row groups, the next weight block
+  // prefetched. The copy lives in a per-thread buffer that only grows (no allocation once a
+  // shape has run).
+  const bool many = rows > kPanelMaxRows;
+  const int64_t groups = (rows + kMR - 1) / kMR;
+  thread_local std::vector<float> packed;
+  if (many) {
+    const size_t need = static_cast<size_t>(groups * K * kMR);
+    if (packed.size() < need) packed.resize(need);
+    pack_row_groups(x, ldx, rows, K, packed.data());
   }
-  for (int64_t n0 = 0; n0 < n; n0 += kPanelWidth) {
+  const int64_t np = (n + kPanelWidth - 1) / kPanelWidth;
+  for (int64_t pi = 0; pi < np; ++pi) {
+    const int64_t n0 = pi * kPanelWidth;
     __mmask16 m[4];
     column_masks(std::min(kPanelWidth, n - n0), m);
     const float* panel = panels + n0 * K;
     for (int64_t k0 = 0; k0 < K; k0 += kKC) {
       const int64_t kc = std::min(kKC, K - k0);
       const bool add = accumulate || k0 > 0;
-      for (int64_t r0 = 0; r0 < rows; r0 += kMR) {
+      // The weight block after this one: the next K block of this panel, or the next panel's
+      // first (panels are contiguous, so it is the next kc x 64 floats either way).
+      const float* next = panel + (k0 + kc) * kPanelWidth;
+      const int64_t next_lines =
+          many && (pi + 1 < np || k0 + kc < K) ? std::min(kKC, k0 + kc < K ? K - k0 - kc : K) * 4
+                                                : 0;
+      const int64_t per_group = (next_lines + groups - 1) / groups;
+      for (int64_t g = 0; g < groups; ++g) {
+        const int64_t l1 = std::min(next_lines, (g + 1) * per_group);
+        for (int64_t l = g * per_group; l < l1; ++l)
+          _mm_prefetch(reinterpret_cast<const char*>(next + l * 16), _MM_HINT_T0);
         // 17 rows = 6 + 6 + 5: leftover rows go in one smaller group.
+        const int64_t r0 = g * kMR;
         const int mr = static_cast<int>(std::min<int64_t>(kMR, rows - r0));
-        micro_for(mr)(x + r0 * ldx + k0, ldx, panel + k0 * kPanelWidth, kc,
-                      y + r0 * ldy + n0, ldy, add, m);
+        if (many)
+          micro_packed_for(mr)(packed.data() + g * K * kMR + k0 * kMR, 1,
+                               panel + k0 * kPanelWidth, kc, y + r0 * ldy + n0, ldy, add, m);
+        else
+          micro_for(mr)(x + r0 * ldx + k0, ldx, panel + k0 * kPanelWidth, kc,
+                        y + r0 * ldy + n0, ldy, add, m);
       }
     }
   }
