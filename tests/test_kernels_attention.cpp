@@ -120,15 +120,16 @@ TEST_CASE("kernels: attention matches a double reference over awkward shapes") {
 TEST_CASE("kernels: attention with head_dim % 16 == 8 (SigLIP-2's 72: the AVX-512 masked PV tail)") {
   Rng rng(14);
   int n = 0;
+  // Each way the masked last PV chunk is cut: 1 vector (8), 2 (24, 56), 3 (40, 72, 104).
   for (int64_t T : {1, 7, 33, 257})
-    for (int hd : {24, 40, 72})
+    for (int hd : {8, 24, 40, 56, 72, 104})
       for (int causal = 0; causal < 2; ++causal) {
         const int r = 1 << (n % 3);
         run_case(Case{T, T, 2 * r, 2, hd, causal == 1, rng.pick(0, 1) == 1, 1 + (n % 3)}, rng);
         ++n;
       }
   run_case(Case{17, 256, 4, 4, 72, false, false, 2}, rng);  // cross-attention shape
-  MESSAGE("attention head_dim 24/40/72: worst normwise relative error " << g_max_err);
+  MESSAGE("attention head_dim 8..104 (% 16 == 8): worst normwise relative error " << g_max_err);
 }
 
 TEST_CASE("kernels: attention cross-attention (Tq != Tk), causal offset rule, generic head dims") {

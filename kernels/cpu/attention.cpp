@@ -249,41 +249,43 @@ inline void transpose8x8(const float* src, int64_t ld, float* dst, int64_t ldd) 
 }
 #endif
 
-// acc rows a[0..R) (+)= sum_{j < nk} p[r][j] v[j][dc .. dc + NV*W), NV in {1, 2}.
-template <class S, int R, int NV>
+// acc rows a[0..R) (+)= sum_{j < nk} p[r][j] v[j][dc .. dc + NV*W), NV in {1, 2, 3}. Tail > 0
+// (AVX-512 only, head_dim % 16 == 8): the last vector covers just the first Tail columns, with
+// masked loads and stores, so SigLIP's 72 goes as 32 + 40 columns instead of 32 + 32 + 8 (a
+// separate 8-column pass is load-bound: 9 loads per 8 FMAs).
+template <class S, int R, int NV, int Tail = 0>
 inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t ldv, int nk,
                      int dc) {
   using V = typename S::V;
+  auto load = [](const float* x, int u) {
+    if constexpr (Tail > 0) {
+      if (u == NV - 1) return S::loadu_n(x, Tail);
+    }
+    return S::loadu(x);
+  };
   V c[R][NV];
   for (int r = 0; r < R; ++r)
-    for (int u = 0; u < NV; ++u) c[r][u] = S::loadu(a[r] + dc + u * S::W);  // rows: hd apart
+    for (int u = 0; u < NV; ++u) c[r][u] = load(a[r] + dc + u * S::W, u);  // rows: hd apart
   for (int j = 0; j < nk; ++j) {
     const float* vr = vt + j * ldv + dc;
     V vv[NV];
-    for (int u = 0; u < NV; ++u) vv[u] = S::loadu(vr + u * S::W);
+    for (int u = 0; u < NV; ++u) vv[u] = load(vr + u * S::W, u);
     for (int r = 0; r < R; ++r) {
       const V b = S::bcast(p + r * kBK + j);
       for (int u = 0; u < NV; ++u) c[r][u] = S::fma(b, vv[u], c[r][u]);
     }
   }
   for (int r = 0; r < R; ++r)
-    for (int u = 0; u < NV; ++u) S::storeu(a[r] + dc + u * S::W, c[r][u]);
+    for (int u = 0; u < NV; ++u) {
+      if constexpr (Tail > 0) {
+        if (u == NV - 1) {
+          S::storeu_n(a[r] + dc + u * S::W, c[r][u], Tail);
+          continue;
+        }
+      }
+      S::storeu(a[r] + dc + u * S::W, c[r][u]);
+    }
 }
-
-#ifdef __AVX512F__
-// pv_chunk for the last n < 16 columns dc .. dc + n, with masked loads and stores.
-template <int R>
-inline void pv_tail(float* const* a, const float* p, const float* vt, int64_t ldv, int nk, int dc, int n) {
-  using S = Avx512;
-  S::V c[R];
-  for (int r = 0; r < R; ++r) c[r] = S::loadu_n(a[r] + dc, n);
-  for (int j = 0; j < nk; ++j) {
-    const S::V vv = S::loadu_n(vt + j * ldv + dc, n);
-    for (int r = 0; r < R; ++r) c[r] = S::fma(S::bcast(p + r * kBK + j), vv, c[r]);
-  }
-  for (int r = 0; r < R; ++r) S::storeu_n(a[r] + dc, c[r], n);
-}
-#endif
 
 #ifdef __AVX512F__
 // The online-softmax update of one score row in zmm registers: n (a multiple of 16, <= kBK)
@@ -488,15 +490,20 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   float* ar[R];
   for (int r = 0; r < R; ++r) ar[r] = t.acc + (r0 + r) * hd;
   int dc = 0;
-  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc);
-  if (dc + W <= hd) {
-    pv_chunk<S, R, 1>(ar, s, t.vP, hd, maxlim, dc);
-    dc += W;
-  }
 #ifdef __AVX512F__
-  if constexpr (W == 16)
-    if (dc < hd) pv_tail<R>(ar, s, t.vP, hd, maxlim, dc, hd - dc);  // hd % 16 == 8
+  if constexpr (W == 16) {
+    if (hd % W == 8) {  // the last 8 columns ride in the last chunk's masked vector
+      const int rest = hd % (2 * W) == 8 ? (hd >= 40 ? 40 : 8) : 24;
+      for (; dc + rest < hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc);
+      if (rest == 40) pv_chunk<S, R, 3, 8>(ar, s, t.vP, hd, maxlim, dc);
+      else if (rest == 24) pv_chunk<S, R, 2, 8>(ar, s, t.vP, hd, maxlim, dc);
+      else pv_chunk<S, R, 1, 8>(ar, s, t.vP, hd, maxlim, dc);
+      return;
+    }
+  }
 #endif
+  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc);
+  if (dc + W <= hd) pv_chunk<S, R, 1>(ar, s, t.vP, hd, maxlim, dc);
 }
 
 // Rows r0 .. r0 + n (n < 2R) in groups of R, R/2, ..., 1: a block of 17 query rows (the DiT's
@@ -609,7 +616,7 @@ using BlockFn = void (*)(const Views&, const float*, const float*, const float*,
 BlockFn pick(int hd, bool portable) {
 #ifdef EVLA_ATTENTION_X86
 #ifdef __AVX512F__
-  // hd % 16 == 8 (SigLIP-2's 72, 24, 40, ...) too: the PV tail is masked (pv_tail).
+  // hd % 16 == 8 (SigLIP-2's 72, 24, 40, ...) too: the PV's last 8 columns are masked (pv_chunk Tail).
   if (!portable && hd % 8 == 0) {
     switch (hd) {
       case 32: return attend_block_simd<Avx512, 32>;

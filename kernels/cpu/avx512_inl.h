@@ -37,8 +37,9 @@ inline __m512 exp512(__m512 xin) {
   const __m512 e =
       _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.f));
   // e * 2^n in one instruction (n is integral, -126..127 after the clamp): the same product as
-  // exp_approx's multiply by the exponent bits, 3 integer ops fewer.
-  return _mm512_scalef_ps(e, n);
+  // exp_approx's multiply by the exponent bits, 3 integer ops fewer. The all-lanes masked form:
+  // GCC 12's plain _mm512_scalef_ps passes an undefined source and warns at every use.
+  return _mm512_mask_scalef_ps(e, static_cast<__mmask16>(0xffff), e, n);
 }
 
 // x[0..n) *= c (full registers, then one masked one).
