@@ -188,6 +188,11 @@ struct Plain {
   static V fma(V a, V b, V c) { return a * b + c; }
 };
 
+// Whether a path's row groups read the query rows where they are and scale q.k in the softmax
+// (AVX-512) instead of a scaled copy per block.
+template <class S>
+inline constexpr bool kQueriesInPlace = false;
+
 #if defined(__AVX2__) && defined(__FMA__)
 // Hand-written x86 micro-kernels, generic over the vector width: W = 8 (AVX2/FMA, ymm) or
 // W = 16 (AVX-512F, zmm); head_dim must be a multiple of 8 (AVX-512: the last 8 columns of P V
@@ -224,6 +229,8 @@ struct Avx512 {
   static V loadu_n(const float* p, int n) { return _mm512_maskz_loadu_ps(lanes(n), p); }
   static void storeu_n(float* p, V v, int n) { _mm512_mask_storeu_ps(p, lanes(n), v); }
 };
+template <>
+inline constexpr bool kQueriesInPlace<Avx512> = true;
 #endif
 #define EVLA_ATTENTION_X86 1
 
@@ -289,8 +296,11 @@ inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t l
 
 #ifdef __AVX512F__
 // The online-softmax update of one score row in zmm registers: n (a multiple of 16, <= kBK)
-// scores of which the first L (1 <= L <= n) are keys this row sees; the rest become 0.
-inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* acc_row, int hd) {
+// scores of which the first L (1 <= L <= n) are keys this row sees; the rest become 0. The
+// scores are unscaled q.k (the AVX-512 path reads the queries in place): p = exp(scale (s - m)),
+// one FMA like the subtraction it replaces; m stays the unscaled running max.
+inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* acc_row, int hd,
+                           float scale) {
   constexpr int NV = kBK / 16;
   __m512 x[NV];
   __mmask16 valid[NV];
@@ -305,12 +315,12 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
     mx = mx < xc ? xc : mx;
   }
   const float mnew = std::max(m, hmax512(reinterpret_cast<__m512>(mx)));
-  const float corr = exp_approx(m - mnew);
-  const __m512 vm = _mm512_set1_ps(mnew);
+  const float corr = exp_approx((m - mnew) * scale);
+  const __m512 vm = _mm512_set1_ps(mnew * scale), vs = _mm512_set1_ps(scale);
   __m512 sum = _mm512_setzero_ps();
   for (int c = 0; c < NV; ++c) {
     if (c >= nv) break;
-    const __m512 p = _mm512_maskz_mov_ps(valid[c], exp512(_mm512_sub_ps(x[c], vm)));
+    const __m512 p = _mm512_maskz_mov_ps(valid[c], exp512(_mm512_fmsub_ps(x[c], vs, vm)));
     _mm512_storeu_ps(sr + 16 * c, p);
     sum = _mm512_add_ps(sum, p);
   }
@@ -325,7 +335,7 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
 // (a causal row that sees no key of this tile): its scores become 0 and its m, l stay.
 template <bool Full>
 inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, float* l, float* acc,
-                                   int hd) {
+                                   int hd, float scale) {
   constexpr int NV = kBK / 16;
   const int nv = n / 16;
   const V16f ninf = V16f{} - INFINITY;
@@ -351,17 +361,18 @@ inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, fl
   const V16f mold = reinterpret_cast<V16f>(_mm512_maskz_loadu_ps(rows8, m));
   const V16f mnew = mold < mt ? mt : mold;
   // A row with no key here keeps its max: corr = exp(0) = 1 exactly (m - m would be NaN at -inf).
-  const V16f diff = mt == ninf ? V16f{} : mold - mnew;
+  const V16f diff = mt == ninf ? V16f{} : (mold - mnew) * scale;
   const V16f corr = reinterpret_cast<V16f>(exp512(reinterpret_cast<__m512>(diff)));
   alignas(64) float mrow[16];
-  _mm512_store_ps(mrow, reinterpret_cast<__m512>(mnew));
+  _mm512_store_ps(mrow, reinterpret_cast<__m512>(mnew * scale));
+  const __m512 vs = _mm512_set1_ps(scale);
   V16f sum[8];
   for (int r = 0; r < 8; ++r) {
     sum[r] = V16f{};
     const __m512 vm = _mm512_set1_ps(mrow[r]);
     for (int c = 0; c < nv; ++c) {
       float* sc = s + r * kBK + 16 * c;
-      __m512 p = exp512(_mm512_sub_ps(_mm512_loadu_ps(sc), vm));
+      __m512 p = exp512(_mm512_fmsub_ps(_mm512_loadu_ps(sc), vs, vm));
       if constexpr (!Full) p = _mm512_maskz_mov_ps(valid[r][c], p);
       _mm512_storeu_ps(sc, p);
       sum[r] += reinterpret_cast<V16f>(p);
@@ -377,11 +388,11 @@ inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, fl
 
 // Every row sees all n keys (no causal cut, a whole number of 32-key chunks): no masks.
 inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* l, float* acc,
-                              int hd) {
+                              int hd, float scale) {
   bool full = true;
   for (int r = 0; r < 8; ++r) full = full && lim[r] == n;
-  if (full) softmax_rows8_512_impl<true>(s, n, lim, m, l, acc, hd);
-  else softmax_rows8_512_impl<false>(s, n, lim, m, l, acc, hd);
+  if (full) softmax_rows8_512_impl<true>(s, n, lim, m, l, acc, hd, scale);
+  else softmax_rows8_512_impl<false>(s, n, lim, m, l, acc, hd, scale);
 }
 #endif
 
@@ -389,7 +400,9 @@ inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* 
 struct BlockState {
   const float* kT;  // [hd, kBK] this tile's keys, transposed
   const float* vP;  // [kBK, hd] this tile's values
-  const float* qs;  // [nq, hd] the scaled queries
+  const float* qs;  // [nq rows, ldqs apart] the queries
+  int64_t ldqs;
+  float qk_scale;   // applied to q.k in the softmax (1: qs is pre-scaled)
   float* acc;       // [nq, hd] unnormalised output rows
   float* m;         // running max per row
   float* l;         // running sum per row
@@ -419,7 +432,7 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   const bool half_last = kHalfChunks && maxlim - (nkc - 1) * KC <= W;
   float* s = t.s;
   const float* qr[R];
-  for (int r = 0; r < R; ++r) qr[r] = t.qs + (r0 + r) * hd;
+  for (int r = 0; r < R; ++r) qr[r] = t.qs + (r0 + r) * t.ldqs;
   if (half_last) {
     --nkc;
     V acc_s[R];
@@ -453,7 +466,7 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   int rr0 = 0;
 #ifdef __AVX512F__
   if constexpr (std::is_same_v<S, Avx512> && R >= 8) {
-    softmax_rows8_512(s, n, lim, t.m + r0, t.l + r0, t.acc + r0 * hd, hd);
+    softmax_rows8_512(s, n, lim, t.m + r0, t.l + r0, t.acc + r0 * hd, hd, t.qk_scale);
     rr0 = 8;
   }
 #endif
@@ -468,7 +481,7 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
     }
 #ifdef __AVX512F__
     if constexpr (std::is_same_v<S, Avx512>) {
-      softmax_row512(sr, n, L, m, l, t.acc + (r0 + rr) * hd, hd);
+      softmax_row512(sr, n, L, m, l, t.acc + (r0 + rr) * hd, hd, t.qk_scale);
       continue;
     }
 #endif
@@ -557,17 +570,25 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
   alignas(64) float s[(R + 1) * kBK];  // a last group may take R + 1 rows
   float m[kBQ], l[kBQ];
   const int nqi = static_cast<int>(nq);
+  int64_t kend = a.Tk;
+  if (a.causal) kend = std::min<int64_t>(a.Tk, q0 + nq + a.off);
+  // AVX-512 reads the query rows in place and scales q.k in the softmax: the scaled copy per
+  // block (rows a qkv row apart, from L3 at 256 tokens) was ~3% of causal attention at 256
+  // tokens (960-966 -> 937-945 us), the same at 1024.
+  constexpr bool in_place = kQueriesInPlace<S>;
   for (int r = 0; r < nqi; ++r) {
-    const float* src = q + (q0 + r) * a.ldq;
-    float* dst = qs + r * hd;
-    for (int d = 0; d < hd; ++d) dst[d] = src[d] * a.scale;
+    if constexpr (!in_place) {
+      const float* src = q + (q0 + r) * a.ldq;
+      float* dst = qs + r * hd;
+      for (int d = 0; d < hd; ++d) dst[d] = src[d] * a.scale;
+    }
     std::fill(acc + r * hd, acc + (r + 1) * hd, 0.f);
     m[r] = -INFINITY;
     l[r] = 0.f;
   }
-  const BlockState t0{kT, vP, qs, acc, m, l, s};
-  int64_t kend = a.Tk;
-  if (a.causal) kend = std::min<int64_t>(a.Tk, q0 + nq + a.off);
+  const BlockState t0 = in_place
+                            ? BlockState{kT, vP, q + q0 * a.ldq, a.ldq, a.scale, acc, m, l, s}
+                            : BlockState{kT, vP, qs, hd, 1.f, acc, m, l, s};
   if (cache && cache->k != k) {  // this thread's first block of this kv head: pack all of it
     for (int64_t p0 = 0; p0 < a.Tk; p0 += kBK)
       pack_tile<S>(a, k, v, p0, static_cast<int>(std::min<int64_t>(kBK, a.Tk - p0)), hd,
