@@ -325,8 +325,9 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
     sum = _mm512_add_ps(sum, p);
   }
   l = l * corr + hsum512(sum);
+  const bool first = m == -INFINITY;  // the row's first keys: its accumulator is still zero
   m = mnew;
-  if (corr != 1.f) scale512(acc_row, hd, corr);
+  if (corr != 1.f && !first) scale512(acc_row, hd, corr);
 }
 
 // softmax_row512 for the 8 rows of a full row group, with the per-row max and sum reduced
@@ -382,8 +383,8 @@ inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, fl
                     reduce_rows8(sum, [](V16f a, V16f b) { return a + b; });
   _mm512_mask_storeu_ps(m, rows8, reinterpret_cast<__m512>(mnew));
   _mm512_mask_storeu_ps(l, rows8, reinterpret_cast<__m512>(lnew));
-  for (int r = 0; r < 8; ++r)
-    if (corr[r] != 1.f) scale512(acc + r * hd, hd, corr[r]);
+  for (int r = 0; r < 8; ++r)  // a row's first keys (m was -inf): its accumulator is still zero
+    if (corr[r] != 1.f && mold[r] != -INFINITY) scale512(acc + r * hd, hd, corr[r]);
 }
 
 // Every row sees all n keys (no causal cut, a whole number of 32-key chunks): no masks.
