@@ -262,7 +262,7 @@ inline void transpose8x8(const float* src, int64_t ld, float* dst, int64_t ldd) 
 // separate 8-column pass is load-bound: 9 loads per 8 FMAs).
 template <class S, int R, int NV, int Tail = 0>
 inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t ldv, int nk,
-                     int dc) {
+                     int dc, bool fresh) {
   using V = typename S::V;
   auto load = [](const float* x, int u) {
     if constexpr (Tail > 0) {
@@ -271,8 +271,8 @@ inline void pv_chunk(float* const* a, const float* p, const float* vt, int64_t l
     return S::loadu(x);
   };
   V c[R][NV];
-  for (int r = 0; r < R; ++r)
-    for (int u = 0; u < NV; ++u) c[r][u] = load(a[r] + dc + u * S::W, u);  // rows: hd apart
+  for (int r = 0; r < R; ++r)  // rows: hd apart; fresh (the first key tile): not yet written
+    for (int u = 0; u < NV; ++u) c[r][u] = fresh ? S::zero() : load(a[r] + dc + u * S::W, u);
   for (int j = 0; j < nk; ++j) {
     const float* vr = vt + j * ldv + dc;
     V vv[NV];
@@ -325,7 +325,7 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
     sum = _mm512_add_ps(sum, p);
   }
   l = l * corr + hsum512(sum);
-  const bool first = m == -INFINITY;  // the row's first keys: its accumulator is still zero
+  const bool first = m == -INFINITY;  // the row's first keys: P V writes its accumulator fresh
   m = mnew;
   if (corr != 1.f && !first) scale512(acc_row, hd, corr);
 }
@@ -383,7 +383,7 @@ inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, fl
                     reduce_rows8(sum, [](V16f a, V16f b) { return a + b; });
   _mm512_mask_storeu_ps(m, rows8, reinterpret_cast<__m512>(mnew));
   _mm512_mask_storeu_ps(l, rows8, reinterpret_cast<__m512>(lnew));
-  for (int r = 0; r < 8; ++r)  // a row's first keys (m was -inf): its accumulator is still zero
+  for (int r = 0; r < 8; ++r)  // a row's first keys (m was -inf): P V writes its accumulator fresh
     if (corr[r] != 1.f && mold[r] != -INFINITY) scale512(acc + r * hd, hd, corr[r]);
 }
 
@@ -495,8 +495,9 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
       sr[j] = j < L ? p : 0.f;
     }
     l = l * corr + lane_sum(sr, n);
+    const bool first = m == -INFINITY;  // the row's first keys: P V writes its accumulator fresh
     m = mnew;
-    if (corr != 1.f) {
+    if (corr != 1.f && !first) {
       float* ai = t.acc + (r0 + rr) * hd;
       for (int d = 0; d < hd; ++d) ai[d] *= corr;
     }
@@ -508,16 +509,16 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   if constexpr (W == 16) {
     if (hd % W == 8) {  // the last 8 columns ride in the last chunk's masked vector
       const int rest = hd % (2 * W) == 8 ? (hd >= 40 ? 40 : 8) : 24;
-      for (; dc + rest < hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc);
-      if (rest == 40) pv_chunk<S, R, 3, 8>(ar, s, t.vP, hd, maxlim, dc);
-      else if (rest == 24) pv_chunk<S, R, 2, 8>(ar, s, t.vP, hd, maxlim, dc);
-      else pv_chunk<S, R, 1, 8>(ar, s, t.vP, hd, maxlim, dc);
+      for (; dc + rest < hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
+      if (rest == 40) pv_chunk<S, R, 3, 8>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
+      else if (rest == 24) pv_chunk<S, R, 2, 8>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
+      else pv_chunk<S, R, 1, 8>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
       return;
     }
   }
 #endif
-  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc);
-  if (dc + W <= hd) pv_chunk<S, R, 1>(ar, s, t.vP, hd, maxlim, dc);
+  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
+  if (dc + W <= hd) pv_chunk<S, R, 1>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
 }
 
 // Rows r0 .. r0 + n (n < 2R) in groups of R, R/2, ..., 1: a block of 17 query rows (the DiT's
@@ -583,7 +584,8 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
       float* dst = qs + r * hd;
       for (int d = 0; d < hd; ++d) dst[d] = src[d] * a.scale;
     }
-    std::fill(acc + r * hd, acc + (r + 1) * hd, 0.f);
+    // acc needs no zero fill: the first key tile's P V writes every row of a group it visits,
+    // and a row it skips sees no key at all (l stays 0: the output is zeros).
     m[r] = -INFINITY;
     l[r] = 0.f;
   }
