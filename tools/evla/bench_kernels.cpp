@@ -62,8 +62,6 @@ struct Buf {
   Buf& operator=(const Buf&) = delete;
   Tensor t(int64_t rows, int64_t cols) const { return Tensor(p, {rows, cols}); }
 };
-using BufP = std::unique_ptr<Buf>;
-BufP buf(int64_t n, uint64_t seed = 1, float scale = 1.f) { return std::make_unique<Buf>(n, seed, scale); }
 
 // ---- peaks ----------------------------------------------------------------------------------
 constexpr int kFmaChains = 12;
@@ -80,7 +78,11 @@ float fma_loop_512(int64_t iters) {
     for (int k = 0; k < kFmaChains; ++k) a[k] = _mm512_fmadd_ps(a[k], b, c);
   __m512 s = a[0];
   for (int k = 1; k < kFmaChains; ++k) s = _mm512_add_ps(s, a[k]);
-  return _mm512_reduce_add_ps(s);
+  alignas(64) float lanes[16];  // not _mm512_reduce_add_ps: GCC 12 warns inside its header
+  _mm512_store_ps(lanes, s);
+  float sum = 0.f;
+  for (float x : lanes) sum += x;
+  return sum;
 }
 #endif
 #if defined(__FMA__)
@@ -109,7 +111,7 @@ float fma_loop_neon(int64_t iters) {
   return vaddvq_f32(s);
 }
 #endif
-float fma_loop_scalar(int64_t iters) {
+[[maybe_unused]] float fma_loop_scalar(int64_t iters) {  // the fallback of widest_fma
   float a[kFmaChains];
   for (int k = 0; k < kFmaChains; ++k) a[k] = 1.f + 0.01f * k;
   for (int64_t i = 0; i < iters; ++i)
@@ -152,7 +154,10 @@ struct Case {
 
 std::string dims(std::initializer_list<int64_t> d, const char* sep = "x") {
   std::string s;
-  for (int64_t v : d) s += (s.empty() ? "" : sep) + std::to_string(v);
+  for (int64_t v : d) {
+    if (!s.empty()) s += sep;  // (a temporary "" + to_string trips GCC 12's -Wrestrict)
+    s += std::to_string(v);
+  }
   return s;
 }
 
