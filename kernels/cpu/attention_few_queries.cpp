@@ -36,11 +36,13 @@ constexpr int64_t kAhead = 2 * kKeys;  // keys prefetched ahead of use (4 and 8 
 
 // K and V rows are a whole fused row apart (several KiB, a page or more): the hardware
 // prefetchers do not follow them, and a call's K and V (3 MiB for GR00T's DiT) come from L3.
-// Fetching the rows kAhead keys ahead: 17 x 256 keys 338 -> 321-325 us.
+// Fetching the rows kAhead keys ahead, into L2 only: 17 x 256 keys 338 -> 321-325 us into L1,
+// 302-307 us into L2. Rows 6 KiB apart fall into 2 of L1's 64 sets per line, so 16 rows
+// fetched ahead into L1 evicted the 8 rows in use.
 inline void prefetch_rows(const float* base, int64_t ld, int64_t j0, int64_t Tk, int c0, int c1) {
   const int64_t j1 = std::min(Tk, j0 + kKeys);
   for (int64_t j = j0; j < j1; ++j)
-    for (int c = c0; c < c1; c += 16) _mm_prefetch(reinterpret_cast<const char*>(base + j * ld + c), _MM_HINT_T0);
+    for (int c = c0; c < c1; c += 16) _mm_prefetch(reinterpret_cast<const char*>(base + j * ld + c), _MM_HINT_T1);
 }
 
 // Lane-wise max through the vector extension (GCC 12's max intrinsics trip -Wuninitialized
