@@ -37,6 +37,7 @@ namespace {
 constexpr int kBK = 64;            // keys per tile
 constexpr int kBQ = 64;            // query rows per work item
 constexpr int kMaxHeadDim = 256;   // stack buffers are sized for this
+constexpr int64_t kVInPlaceMaxKeys = 128;  // P V reads V unpacked up to this many keys
 
 struct Views {
   const float* q; int64_t ldq;
@@ -400,7 +401,8 @@ inline void softmax_rows8_512(float* s, int n, const int* lim, float* m, float* 
 // The tile state one work item carries through its key tiles.
 struct BlockState {
   const float* kT;  // [hd, kBK] this tile's keys, transposed
-  const float* vP;  // [kBK, hd] this tile's values
+  const float* vP;  // [kBK rows, ldv apart] this tile's values (packed: ldv = hd)
+  int64_t ldv;
   const float* qs;  // [nq rows, ldqs apart] the queries
   int64_t ldqs;
   float qk_scale;   // applied to q.k in the softmax (1: qs is pre-scaled)
@@ -509,16 +511,16 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   if constexpr (W == 16) {
     if (hd % W == 8) {  // the last 8 columns ride in the last chunk's masked vector
       const int rest = hd % (2 * W) == 8 ? (hd >= 40 ? 40 : 8) : 24;
-      for (; dc + rest < hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
-      if (rest == 40) pv_chunk<S, R, 3, 8>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
-      else if (rest == 24) pv_chunk<S, R, 2, 8>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
-      else pv_chunk<S, R, 1, 8>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
+      for (; dc + rest < hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
+      if (rest == 40) pv_chunk<S, R, 3, 8>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
+      else if (rest == 24) pv_chunk<S, R, 2, 8>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
+      else pv_chunk<S, R, 1, 8>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
       return;
     }
   }
 #endif
-  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
-  if (dc + W <= hd) pv_chunk<S, R, 1>(ar, s, t.vP, hd, maxlim, dc, kt0 == 0);
+  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
+  if (dc + W <= hd) pv_chunk<S, R, 1>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
 }
 
 // Rows r0 .. r0 + n (n < 2R) in groups of R, R/2, ..., 1: a block of 17 query rows (the DiT's
@@ -536,12 +538,13 @@ void row_tail(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, i
   }
 }
 
-// Keys kt0 .. kt0 + bk into one tile: K transposed into kT [hd][kBK] (zero-padded past bk), V
-// rows into vP [bk][hd]. The V tile is read once per group of R rows: packed, its rows no longer
-// sit a whole qkv row apart (several KiB, a stride that maps them onto a few cache sets).
+// Keys kt0 .. kt0 + bk into one tile: K transposed into kT [hd][kBK] (zero-padded past bk) and,
+// when copy_v, V rows into vP [bk][hd]. The V tile is read once per group of R rows: packed, its
+// rows no longer sit a whole qkv row apart (several KiB, a stride that maps them onto a few cache
+// sets); up to kVInPlaceMaxKeys keys those few sets cost less than the copy.
 template <class S>
 void pack_tile(const Views& a, const float* k, const float* v, int64_t kt0, int bk, int hd,
-               float* kT, float* vP) {
+               float* kT, float* vP, bool copy_v) {
   int j0 = 0;
 #ifdef EVLA_ATTENTION_X86
   if constexpr (!std::is_same_v<S, Plain>)  // hd % 8 == 0 on these paths
@@ -556,7 +559,8 @@ void pack_tile(const Views& a, const float* k, const float* v, int64_t kt0, int 
   if (bk < kBK)
     for (int d = 0; d < hd; ++d)
       for (int j = bk; j < kBK; ++j) kT[d * kBK + j] = 0.f;
-  for (int j = 0; j < bk; ++j) std::copy_n(v + (kt0 + j) * a.ldv, hd, vP + j * hd);
+  if (copy_v)
+    for (int j = 0; j < bk; ++j) std::copy_n(v + (kt0 + j) * a.ldv, hd, vP + j * hd);
 }
 
 template <class S, int HD>
@@ -590,12 +594,16 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
     l[r] = 0.f;
   }
   const BlockState t0 = in_place
-                            ? BlockState{kT, vP, q + q0 * a.ldq, a.ldq, a.scale, acc, m, l, s}
-                            : BlockState{kT, vP, qs, hd, 1.f, acc, m, l, s};
+                            ? BlockState{kT, vP, hd, q + q0 * a.ldq, a.ldq, a.scale, acc, m, l, s}
+                            : BlockState{kT, vP, hd, qs, hd, 1.f, acc, m, l, s};
+  // Up to kVInPlaceMaxKeys keys P V reads V where it is (its rows a qkv row apart) instead of a
+  // packed copy: self / causal 64 107 / 74 -> 103 / 70 us, causal 128 249 -> 245 us; at 256
+  // keys the rows' few cache sets cost more than the copy (self 1600 -> 1660 us).
+  const bool v_in_place = a.Tk <= kVInPlaceMaxKeys;
   if (cache && cache->k != k) {  // this thread's first block of this kv head: pack all of it
     for (int64_t p0 = 0; p0 < a.Tk; p0 += kBK)
       pack_tile<S>(a, k, v, p0, static_cast<int>(std::min<int64_t>(kBK, a.Tk - p0)), hd,
-                   cache->kT + (p0 / kBK) * hd * kBK, cache->vP + p0 * hd);
+                   cache->kT + (p0 / kBK) * hd * kBK, cache->vP + p0 * hd, !v_in_place);
     cache->k = k;
   }
   for (int64_t kt0 = 0; kt0 < kend; kt0 += kBK) {
@@ -605,8 +613,12 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
       t.kT = cache->kT + (kt0 / kBK) * hd * kBK;
       t.vP = cache->vP + kt0 * hd;
     } else {
-      pack_tile<S>(a, k, v, kt0, bk, hd, kT, vP);
+      pack_tile<S>(a, k, v, kt0, bk, hd, kT, vP, !v_in_place);
       prefetch_tile(a, k, v, kt0 + kBK, kend, hd);
+    }
+    if (v_in_place) {
+      t.vP = v + kt0 * a.ldv;
+      t.ldv = a.ldv;
     }
     int r0 = 0;
     for (; r0 + R <= nqi; r0 += R) {
