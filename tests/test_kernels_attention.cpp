@@ -166,13 +166,14 @@ TEST_CASE("kernels: attention over every row count of a query block (row groups 
 }
 
 TEST_CASE("kernels: attention for a few query rows (the head's 17: lanes, the 17th row, key tails, GQA)") {
-  // kernels/cpu/attention_few_queries.cpp takes Tq <= 17, Tk <= 512, non-causal, head_dim % 16
+  // kernels/cpu/attention_few_queries.cpp takes Tq <= 17, Tk <= 1024, non-causal, head_dim % 16
   // == 0 on AVX-512 builds; elsewhere (and past those bounds) the general kernel runs the same
   // cases, so they are checked on every build.
   cpu::AttentionShape probe;
   probe.head_dim = 48;
   CHECK_FALSE(cpu::few_queries_applies(18, 256, probe));
-  CHECK_FALSE(cpu::few_queries_applies(17, 513, probe));
+  CHECK(cpu::few_queries_applies(17, 1024, probe) == cpu::few_queries_applies(17, 256, probe));
+  CHECK_FALSE(cpu::few_queries_applies(17, 1025, probe));
   probe.causal = true;
   CHECK_FALSE(cpu::few_queries_applies(17, 256, probe));
   probe.causal = false;
@@ -181,7 +182,7 @@ TEST_CASE("kernels: attention for a few query rows (the head's 17: lanes, the 17
   Rng rng(16);
   int n = 0;
   for (int64_t Tq : {1, 5, 8, 9, 16, 17})
-    for (int64_t Tk : {1, 7, 8, 9, 16, 23, 264, 512, 513}) {
+    for (int64_t Tk : {1, 7, 8, 9, 16, 23, 264, 513, 1024, 1025}) {
       const int hds[] = {16, 32, 48, 64, 80, 128};
       const int hd = hds[n % 6];
       const int kv = 1 + n % 2, r = 1 + (n / 2) % 2;

@@ -10,7 +10,7 @@
 // allocation once a shape has run) instead of once per block. GQA: query head h reads kv head
 // h / (heads / kv_heads).
 // Causal: query i sees keys 0 .. i + (Tk - Tq); a row that sees no key gets zeros.
-// A few query rows (the action head's 17) against up to 512 keys go to attention_few_queries.cpp
+// A few query rows (the action head's 17) against up to 1024 keys go to attention_few_queries.cpp
 // instead, which packs nothing.
 #include <algorithm>
 #include <cmath>

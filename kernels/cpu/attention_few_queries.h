@@ -9,12 +9,13 @@
 namespace evla::cpu {
 
 inline constexpr int64_t kFewQueriesMax = 17;
-// Past this many keys the general kernel's tiles (online softmax, K / V packed per tile, a
-// whole tile prefetched ahead) win: 17 x 1024 keys, 32 heads x 48, measured 1561-1587 us there
-// against 1622-1700 us here; at 256 keys 355-361 there, 321-325 here.
-inline constexpr int64_t kFewQueriesMaxKeys = 512;
+// Up to this many keys (the score block, Tk x 16 floats, stays within L2) this kernel beats the
+// general one's tiles: 17 x 1024 keys, 32 heads x 48, 1500-1541 us here against 1535-1594 us
+// there (session 16, K / V prefetched into L2; with the prefetch into L1 it was 1622-1700 us);
+// at 256 keys 302-307 here, 355-361 there.
+inline constexpr int64_t kFewQueriesMaxKeys = 1024;
 
-// AVX-512 builds, no causal mask, Tq <= 17, Tk <= 512, head_dim a multiple of 16 up to 128.
+// AVX-512 builds, no causal mask, Tq <= 17, Tk <= 1024, head_dim a multiple of 16 up to 128.
 bool few_queries_applies(int64_t Tq, int64_t Tk, const AttentionShape& s);
 
 // One head: q [nq, ldq], k / v [Tk, ldk / ldv], o [nq, ldo], rows contiguous; scale applied to q.
