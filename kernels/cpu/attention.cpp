@@ -507,20 +507,21 @@ void row_group(const Views& a, const BlockState& t, int hd, int64_t q0, int r0, 
   float* ar[R];
   for (int r = 0; r < R; ++r) ar[r] = t.acc + (r0 + r) * hd;
   int dc = 0;
+  const bool fresh = kt0 == 0;  // the first key tile writes the accumulator rows
 #ifdef __AVX512F__
   if constexpr (W == 16) {
     if (hd % W == 8) {  // the last 8 columns ride in the last chunk's masked vector
       const int rest = hd % (2 * W) == 8 ? (hd >= 40 ? 40 : 8) : 24;
-      for (; dc + rest < hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
-      if (rest == 40) pv_chunk<S, R, 3, 8>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
-      else if (rest == 24) pv_chunk<S, R, 2, 8>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
-      else pv_chunk<S, R, 1, 8>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
+      for (; dc + rest < hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, t.ldv, maxlim, dc, fresh);
+      if (rest == 40) pv_chunk<S, R, 3, 8>(ar, s, t.vP, t.ldv, maxlim, dc, fresh);
+      else if (rest == 24) pv_chunk<S, R, 2, 8>(ar, s, t.vP, t.ldv, maxlim, dc, fresh);
+      else pv_chunk<S, R, 1, 8>(ar, s, t.vP, t.ldv, maxlim, dc, fresh);
       return;
     }
   }
 #endif
-  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
-  if (dc + W <= hd) pv_chunk<S, R, 1>(ar, s, t.vP, t.ldv, maxlim, dc, kt0 == 0);
+  for (; dc + 2 * W <= hd; dc += 2 * W) pv_chunk<S, R, 2>(ar, s, t.vP, t.ldv, maxlim, dc, fresh);
+  if (dc + W <= hd) pv_chunk<S, R, 1>(ar, s, t.vP, t.ldv, maxlim, dc, fresh);
 }
 
 // Rows r0 .. r0 + n (n < 2R) in groups of R, R/2, ..., 1: a block of 17 query rows (the DiT's
@@ -652,7 +653,7 @@ using BlockFn = void (*)(const Views&, const float*, const float*, const float*,
 BlockFn pick(int hd, bool portable) {
 #ifdef EVLA_ATTENTION_X86
 #ifdef __AVX512F__
-  // hd % 16 == 8 (SigLIP-2's 72, 24, 40, ...) too: the PV's last 8 columns are masked (pv_chunk Tail).
+  // hd % 16 == 8 (SigLIP-2's 72, 24, 40, ...) too: P V's last 8 columns are masked (Tail).
   if (!portable && hd % 8 == 0) {
     switch (hd) {
       case 32: return attend_block_simd<Avx512, 32>;

@@ -32,7 +32,7 @@ namespace {
 constexpr int kLanesQ = 16;  // query rows per register
 constexpr int kKeys = 8;     // keys per score micro-tile
 
-constexpr int64_t kAhead = 2 * kKeys;  // keys prefetched ahead of use (4 and 8 blocks measured slower)  // keys prefetched ahead of use  // keys prefetched ahead of use  // keys prefetched ahead of use
+constexpr int64_t kAhead = 2 * kKeys;  // keys prefetched ahead (4 and 8 blocks measured slower)
 
 // K and V rows are a whole fused row apart (several KiB, a page or more): the hardware
 // prefetchers do not follow them, and a call's K and V (3 MiB for GR00T's DiT) come from L3.
@@ -42,7 +42,8 @@ constexpr int64_t kAhead = 2 * kKeys;  // keys prefetched ahead of use (4 and 8 
 inline void prefetch_rows(const float* base, int64_t ld, int64_t j0, int64_t Tk, int c0, int c1) {
   const int64_t j1 = std::min(Tk, j0 + kKeys);
   for (int64_t j = j0; j < j1; ++j)
-    for (int c = c0; c < c1; c += 16) _mm_prefetch(reinterpret_cast<const char*>(base + j * ld + c), _MM_HINT_T1);
+    for (int c = c0; c < c1; c += 16)
+      _mm_prefetch(reinterpret_cast<const char*>(base + j * ld + c), _MM_HINT_T1);
 }
 
 // Lane-wise max through the vector extension (GCC 12's max intrinsics trip -Wuninitialized
