@@ -612,14 +612,15 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
     BlockState t = t0;
     if (cache) {
       t.kT = cache->kT + (kt0 / kBK) * hd * kBK;
-      t.vP = cache->vP + kt0 * hd;
     } else {
       pack_tile<S>(a, k, v, kt0, bk, hd, kT, vP, !v_in_place);
       prefetch_tile(a, k, v, kt0 + kBK, kend, hd);
     }
-    if (v_in_place) {
+    if (v_in_place) {  // V's rows where they are; else the packed tile (t0's vP, or the cache's)
       t.vP = v + kt0 * a.ldv;
       t.ldv = a.ldv;
+    } else if (cache) {
+      t.vP = cache->vP + kt0 * hd;
     }
     int r0 = 0;
     for (; r0 + R <= nqi; r0 += R) {
