@@ -9,11 +9,12 @@
 // place, 8 or 9 query rows x up to 48 features per pass. A 17th row (the state token) gets its
 // scores as dot products (8 keys reduced across lanes at once) and rides along in the P V pass.
 // The whole score block is kept (Tk x 16 floats: 16 KiB at 256 keys), so the softmax is exact in
-// one pass, without online rescaling.
+// one pass, without online rescaling; its maxima come out of the scores pass.
 #include "kernels/cpu/attention_few_queries.h"
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <vector>
 
 #include "kernels/cpu/avx512_inl.h"
@@ -75,23 +76,32 @@ struct Scratch {
 };
 
 // st[j][lane] = sum_d qt[d][lane] k[j][d] for j < Tk (8 keys per pass; the last pass reads the
-// zero row for keys past Tk, and those rows of st are never read).
+// zero row for keys past Tk, and those rows of st are never read); returns the lanes' maxima.
+// The head_dim loop unrolled: every broadcast then addresses its key row by a constant offset,
+// and a multiply-add with a base + index operand costs an extra micro-op on Intel cores
+// (17 x 256 keys, 32 heads: 302 -> 298 us; the loop alone 56% -> 76% of the FMA peak in L1).
 template <int HD>
-void scores_lanes(const Scratch& sc, const float* k, int64_t ldk, int64_t Tk, int hd_rt) {
+__m512 scores_lanes(const Scratch& sc, const float* k, int64_t ldk, int64_t Tk, int hd_rt) {
   const int hd = HD ? HD : hd_rt;
+  __m512 mx = _mm512_set1_ps(-INFINITY);
   for (int64_t j0 = 0; j0 < Tk; j0 += kKeys) {
     const float* kr[kKeys];
     for (int u = 0; u < kKeys; ++u) kr[u] = j0 + u < Tk ? k + (j0 + u) * ldk : sc.zero;
     prefetch_rows(k, ldk, j0 + kAhead, Tk, 0, hd);
     __m512 acc[kKeys];
     for (int u = 0; u < kKeys; ++u) acc[u] = _mm512_setzero_ps();
+#pragma GCC unroll 128
     for (int d = 0; d < hd; ++d) {
       const __m512 qv = _mm512_load_ps(sc.qt + d * kLanesQ);
       for (int u = 0; u < kKeys; ++u)
         acc[u] = _mm512_fmadd_ps(_mm512_set1_ps(kr[u][d]), qv, acc[u]);
     }
     for (int u = 0; u < kKeys; ++u) _mm512_store_ps(sc.st + (j0 + u) * kLanesQ, acc[u]);
+    const int64_t valid = std::min<int64_t>(kKeys, Tk - j0);
+    for (int u = 0; u < kKeys; ++u)
+      if (u < valid) mx = max16(mx, acc[u]);
   }
+  return mx;
 }
 
 // s1[j] = q1 . k[j]: 8 keys' products in 8 registers, reduced across lanes together.
@@ -112,22 +122,28 @@ void scores_one(const Scratch& sc, const float* k, int64_t ldk, int64_t Tk, int 
   }
 }
 
-// Softmax down the keys, per lane: st becomes exp(s - max); returns the sums.
-__m512 softmax_lanes(float* st, int64_t Tk) {
-  __m512 m[4];
-  for (auto& x : m) x = _mm512_set1_ps(-INFINITY);
-  for (int64_t j = 0; j < Tk; ++j)
-    m[j % 4] = max16(m[j % 4], _mm512_load_ps(st + j * kLanesQ));
-  const __m512 mx = max16(max16(m[0], m[1]), max16(m[2], m[3]));
-  __m512 l[4];
-  for (auto& x : l) x = _mm512_setzero_ps();
-  for (int64_t j = 0; j < Tk; ++j) {
+// Softmax down the keys, per lane, given the lanes' maxima: st becomes exp(s - max); returns
+// the sums. Two named accumulators: an array indexed by j % 4 lived on the stack, every add a
+// store-forwarding round trip (the two passes took 16% of the kernel, this one pass 12%).
+__m512 softmax_lanes(float* st, int64_t Tk, __m512 mx) {
+  __m512 l0 = _mm512_setzero_ps(), l1 = _mm512_setzero_ps();
+  int64_t j = 0;
+  for (; j + 2 <= Tk; j += 2) {
     float* row = st + j * kLanesQ;
-    const __m512 p = exp512(_mm512_sub_ps(_mm512_load_ps(row), mx));
-    _mm512_store_ps(row, p);
-    l[j % 4] = _mm512_add_ps(l[j % 4], p);
+    const __m512 p0 = exp512(_mm512_sub_ps(_mm512_load_ps(row), mx));
+    const __m512 p1 = exp512(_mm512_sub_ps(_mm512_load_ps(row + kLanesQ), mx));
+    _mm512_store_ps(row, p0);
+    _mm512_store_ps(row + kLanesQ, p1);
+    l0 = _mm512_add_ps(l0, p0);
+    l1 = _mm512_add_ps(l1, p1);
   }
-  return _mm512_add_ps(_mm512_add_ps(l[0], l[1]), _mm512_add_ps(l[2], l[3]));
+  if (j < Tk) {
+    float* row = st + j * kLanesQ;
+    const __m512 p0 = exp512(_mm512_sub_ps(_mm512_load_ps(row), mx));
+    _mm512_store_ps(row, p0);
+    l0 = _mm512_add_ps(l0, p0);
+  }
+  return _mm512_add_ps(l0, l1);
 }
 
 // The same for the one row s1[0..Tk); returns its sum.
@@ -194,22 +210,42 @@ void pv_rows(const Scratch& sc, const float* v, int64_t ldv, int64_t Tk, int r0,
   }
 }
 
+// qt[d][r] = q[r][d] * scale for r < lanes, 0 above: one gather per column (the scalar copy
+// with its per-element select was ~6% of the kernel). Row offsets must fit the gather's 32-bit
+// indices; a wider stride takes the scalar copy.
+void transpose_queries(Scratch& sc, const float* q, int64_t ldq, int lanes, int hd, float scale) {
+  if (ldq > INT32_MAX / kLanesQ) {
+    for (int d = 0; d < hd; ++d)
+      for (int r = 0; r < kLanesQ; ++r)
+        sc.qt[d * kLanesQ + r] = r < lanes ? q[r * ldq + d] * scale : 0.f;
+    return;
+  }
+  const __m512i rows = _mm512_mullo_epi32(
+      _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+      _mm512_set1_epi32(static_cast<int32_t>(ldq)));
+  const __mmask16 live = static_cast<__mmask16>((1u << lanes) - 1u);
+  const __m512 vscale = _mm512_set1_ps(scale);
+  for (int d = 0; d < hd; ++d) {
+    const __m512 col = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), live, rows, q + d, 4);
+    _mm512_store_ps(sc.qt + d * kLanesQ, _mm512_mul_ps(col, vscale));
+  }
+}
+
 template <int HD>
 void head(const float* q, int64_t ldq, const float* k, int64_t ldk, const float* v, int64_t ldv,
           float* o, int64_t ldo, int nq, int64_t Tk, int hd, float scale) {
   thread_local Scratch sc;
   sc.reserve(Tk, hd);
   const int lanes = std::min(nq, kLanesQ);
-  for (int d = 0; d < hd; ++d)
-    for (int r = 0; r < kLanesQ; ++r) sc.qt[d * kLanesQ + r] = r < lanes ? q[r * ldq + d] * scale : 0.f;
+  transpose_queries(sc, q, ldq, lanes, hd, scale);
   const bool one = nq > kLanesQ;  // the 17th row
   if (Tk == 0) {  // no key: zeros, as the general kernel gives a row that sees none
     for (int r = 0; r < nq; ++r) std::fill(o + r * ldo, o + r * ldo + hd, 0.f);
     return;
   }
-  scores_lanes<HD>(sc, k, ldk, Tk, hd);
+  const __m512 mx = scores_lanes<HD>(sc, k, ldk, Tk, hd);
   alignas(64) float inv[kLanesQ];
-  _mm512_store_ps(inv, _mm512_div_ps(_mm512_set1_ps(1.f), softmax_lanes(sc.st, Tk)));
+  _mm512_store_ps(inv, _mm512_div_ps(_mm512_set1_ps(1.f), softmax_lanes(sc.st, Tk, mx)));
   float inv1 = 0.f;
   if (one) {
     for (int d = 0; d < hd; ++d) sc.q1[d] = q[kLanesQ * ldq + d] * scale;

@@ -19,10 +19,12 @@ typedef float V8f __attribute__((vector_size(32)));
 typedef float V4f __attribute__((vector_size(16)));
 
 inline __m512 exp512(__m512 xin) {
-  V16f xv = reinterpret_cast<V16f>(xin);
-  xv = xv < -87.3f ? V16f{} - 87.3f : xv;
-  xv = xv > 88.3f ? V16f{} + 88.3f : xv;
-  const __m512 x = reinterpret_cast<__m512>(xv);
+  // The clamp as vmaxps / vminps with x second: they return their second operand for a NaN
+  // (2 instructions; the compare-and-blend of the vector extension's selects took 4). The
+  // all-lanes masked forms, as for scalef below.
+  const __mmask16 all = static_cast<__mmask16>(0xffff);
+  const __m512 x = _mm512_mask_min_ps(
+      xin, all, _mm512_set1_ps(88.3f), _mm512_mask_max_ps(xin, all, _mm512_set1_ps(-87.3f), xin));
   const __m512 big = _mm512_set1_ps(12582912.f);  // 1.5*2^23: round to nearest
   const __m512 kf = _mm512_fmadd_ps(x, _mm512_set1_ps(1.44269504088896341f), big);
   const __m512 n = _mm512_sub_ps(kf, big);
@@ -34,12 +36,13 @@ inline __m512 exp512(__m512 xin) {
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894e-2f));
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459e-1f));
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
-  const __m512 e =
-      _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.f));
+  // p r^2 + r + 1 as (p r + 1) r + 1: two multiply-adds instead of a multiply and two.
+  const __m512 one = _mm512_set1_ps(1.f);
+  const __m512 e = _mm512_fmadd_ps(_mm512_fmadd_ps(p, r, one), r, one);
   // e * 2^n in one instruction (n is integral, -126..127 after the clamp): the same product as
   // exp_approx's multiply by the exponent bits, 3 integer ops fewer. The all-lanes masked form:
   // GCC 12's plain _mm512_scalef_ps passes an undefined source and warns at every use.
-  return _mm512_mask_scalef_ps(e, static_cast<__mmask16>(0xffff), e, n);
+  return _mm512_mask_scalef_ps(e, all, e, n);
 }
 
 // x[0..n) *= c (full registers, then one masked one).
