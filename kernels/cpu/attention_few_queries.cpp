@@ -80,7 +80,7 @@ struct Scratch {
 // The head_dim loop unrolled: every broadcast then addresses its key row by a constant offset,
 // and a multiply-add with a base + index operand costs an extra micro-op on Intel cores
 // (17 x 256 keys, 32 heads: 302 -> 298 us; the loop alone 56% -> 76% of the FMA peak in L1).
-template <int HD>
+template <int HD, bool ONE>
 __m512 scores_lanes(const Scratch& sc, const float* k, int64_t ldk, int64_t Tk, int hd_rt) {
   const int hd = HD ? HD : hd_rt;
   __m512 mx = _mm512_set1_ps(-INFINITY);
@@ -100,26 +100,20 @@ __m512 scores_lanes(const Scratch& sc, const float* k, int64_t ldk, int64_t Tk, 
     const int64_t valid = std::min<int64_t>(kKeys, Tk - j0);
     for (int u = 0; u < kKeys; ++u)
       if (u < valid) mx = max16(mx, acc[u]);
+    if (ONE) {  // s1[j] = q1 . k[j] while the 8 rows are in L1, reduced across lanes together
+      V16f part[kKeys];
+      for (int u = 0; u < kKeys; ++u) {
+        __m512 a = _mm512_setzero_ps();
+#pragma GCC unroll 8
+        for (int d = 0; d < hd; d += 16)
+          a = _mm512_fmadd_ps(_mm512_load_ps(sc.q1 + d), _mm512_loadu_ps(kr[u] + d), a);
+        part[u] = reinterpret_cast<V16f>(a);
+      }
+      const V16f r = reduce_rows8(part, [](V16f x, V16f y) { return x + y; });
+      _mm512_mask_storeu_ps(sc.s1 + j0, 0xff, reinterpret_cast<__m512>(r));
+    }
   }
   return mx;
-}
-
-// s1[j] = q1 . k[j]: 8 keys' products in 8 registers, reduced across lanes together.
-template <int HD>
-void scores_one(const Scratch& sc, const float* k, int64_t ldk, int64_t Tk, int hd_rt) {
-  const int hd = HD ? HD : hd_rt;
-  for (int64_t j0 = 0; j0 < Tk; j0 += kKeys) {
-    V16f part[kKeys];
-    for (int u = 0; u < kKeys; ++u) {
-      const float* kr = j0 + u < Tk ? k + (j0 + u) * ldk : sc.zero;
-      __m512 a = _mm512_setzero_ps();
-      for (int d = 0; d < hd; d += 16)
-        a = _mm512_fmadd_ps(_mm512_load_ps(sc.q1 + d), _mm512_loadu_ps(kr + d), a);
-      part[u] = reinterpret_cast<V16f>(a);
-    }
-    const V16f r = reduce_rows8(part, [](V16f a, V16f b) { return a + b; });
-    _mm512_mask_storeu_ps(sc.s1 + j0, 0xff, reinterpret_cast<__m512>(r));
-  }
 }
 
 // Softmax down the keys, per lane, given the lanes' maxima: st becomes exp(s - max); returns
@@ -237,21 +231,21 @@ void head(const float* q, int64_t ldq, const float* k, int64_t ldk, const float*
   thread_local Scratch sc;
   sc.reserve(Tk, hd);
   const int lanes = std::min(nq, kLanesQ);
+  for (int64_t j = 0; j < kAhead; j += kKeys) prefetch_rows(k, ldk, j, Tk, 0, hd);
   transpose_queries(sc, q, ldq, lanes, hd, scale);
   const bool one = nq > kLanesQ;  // the 17th row
   if (Tk == 0) {  // no key: zeros, as the general kernel gives a row that sees none
     for (int r = 0; r < nq; ++r) std::fill(o + r * ldo, o + r * ldo + hd, 0.f);
     return;
   }
-  const __m512 mx = scores_lanes<HD>(sc, k, ldk, Tk, hd);
+  if (one)
+    for (int d = 0; d < hd; ++d) sc.q1[d] = q[kLanesQ * ldq + d] * scale;
+  const __m512 mx = one ? scores_lanes<HD, true>(sc, k, ldk, Tk, hd)
+                        : scores_lanes<HD, false>(sc, k, ldk, Tk, hd);
+  for (int64_t j = 0; j < kAhead; j += kKeys) prefetch_rows(v, ldv, j, Tk, 0, hd);
   alignas(64) float inv[kLanesQ];
   _mm512_store_ps(inv, _mm512_div_ps(_mm512_set1_ps(1.f), softmax_lanes(sc.st, Tk, mx)));
-  float inv1 = 0.f;
-  if (one) {
-    for (int d = 0; d < hd; ++d) sc.q1[d] = q[kLanesQ * ldq + d] * scale;
-    scores_one<HD>(sc, k, ldk, Tk, hd);
-    inv1 = 1.f / softmax_one(sc.s1, Tk);
-  }
+  const float inv1 = one ? 1.f / softmax_one(sc.s1, Tk) : 0.f;
   pv_rows<false>(sc, v, ldv, Tk, 0, lanes, hd, inv, inv1, o, ldo);
   if (lanes > 8) {
     if (one) pv_rows<true>(sc, v, ldv, Tk, 8, nq, hd, inv, inv1, o, ldo);
