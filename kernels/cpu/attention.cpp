@@ -735,13 +735,10 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
   const int group = s.heads / s.kv_heads;
   if (!portable && few_queries_applies(Tq, Tk, s)) {  // the action head's 17 rows: one item per head
     const double work = 4.0 * Tq * Tk * s.heads * s.head_dim;
+    const FewQueries f{a.q, a.ldq, a.k, a.ldk, a.v, a.ldv, a.o, a.ldo, static_cast<int>(Tq),
+                       Tk, s.head_dim, group, a.scale};
     pool.parallel_for(s.heads, [&](int64_t h0, int64_t h1) {
-      for (int64_t h = h0; h < h1; ++h) {
-        const int64_t g = h / group;
-        attend_few_queries(a.q + h * s.head_dim, a.ldq, a.k + g * s.head_dim, a.ldk,
-                           a.v + g * s.head_dim, a.ldv, a.o + h * s.head_dim, a.ldo,
-                           static_cast<int>(Tq), Tk, s.head_dim, a.scale);
-      }
+      attend_few_queries(f, h0, h1);
     }, work < kMinParallelFlops ? s.heads : 1);
     return;
   }

@@ -32,20 +32,9 @@ namespace {
 
 constexpr int kLanesQ = 16;  // query rows per register
 constexpr int kKeys = 8;     // keys per score micro-tile
-
-constexpr int64_t kAhead = 2 * kKeys;  // keys prefetched ahead (4 and 8 blocks measured slower)
-
-// K and V rows are a whole fused row apart (several KiB, a page or more): the hardware
-// prefetchers do not follow them, and a call's K and V (3 MiB for GR00T's DiT) come from L3.
-// Fetching the rows kAhead keys ahead, into L2 only: 17 x 256 keys 338 -> 321-325 us into L1,
-// 302-307 us into L2. Rows 6 KiB apart fall into 2 of L1's 64 sets per line, so 16 rows
-// fetched ahead into L1 evicted the 8 rows in use.
-inline void prefetch_rows(const float* base, int64_t ld, int64_t j0, int64_t Tk, int c0, int c1) {
-  const int64_t j1 = std::min(Tk, j0 + kKeys);
-  for (int64_t j = j0; j < j1; ++j)
-    for (int c = c0; c < c1; c += 16)
-      _mm_prefetch(reinterpret_cast<const char*>(base + j * ld + c), _MM_HINT_T1);
-}
+constexpr int64_t kPvKeys = 32;  // keys per P V block: its V rows, for the whole group, in L2
+// Score blocks of one head group (Tk x 17 floats per head): 32 heads at 256 keys, 11 at 1024.
+constexpr int64_t kGroupScoreBytes = 768 * 1024;
 
 // Lane-wise max through the vector extension (GCC 12's max intrinsics trip -Wuninitialized
 // inside its own header, avx512_inl.h).
@@ -54,66 +43,79 @@ inline __m512 max16(__m512 a, __m512 b) {
   return reinterpret_cast<__m512>(x < y ? y : x);
 }
 
+// Per head i of a group: its slices of one buffer, each 64-byte aligned.
 struct Scratch {
   std::vector<float> buf;
-  float* qt = nullptr;    // [hd][16] scaled queries, transposed (rows >= nq are zero)
-  float* q1 = nullptr;    // [hd] the 17th query row, scaled
-  float* st = nullptr;    // [Tk8][16] scores, then probabilities, one key per row
-  float* s1 = nullptr;    // [Tk8] the 17th row's scores, then probabilities
+  int hd = 0;
+  int64_t tk16 = 0;       // Tk rounded up to 16
+  float* qt = nullptr;    // [G][hd][16] scaled queries, transposed (rows >= nq are zero)
+  float* q1 = nullptr;    // [G][hd] the 17th query row, scaled
+  float* st = nullptr;    // [G][tk16][16] scores, then probabilities, one key per row
+  float* s1 = nullptr;    // [G][tk16] the 17th row's scores, then probabilities
+  float* mx = nullptr;    // [G][16] the lanes' running maxima
+  float* inv = nullptr;   // [G][32] 1 / the rows' sums (lane 16: the 17th row)
   float* zero = nullptr;  // [hd] stands in for the keys past Tk of a last micro-tile
-  void reserve(int64_t Tk, int hd) {
-    const int64_t tk8 = (Tk + kKeys - 1) / kKeys * kKeys;
-    const size_t need = static_cast<size_t>(hd * kLanesQ + hd + tk8 * kLanesQ + tk8 + hd + 16);
+  void reserve(int G, int64_t Tk, int head_dim) {
+    hd = head_dim;
+    tk16 = (Tk + 15) / 16 * 16;
+    const int64_t per_head = hd * kLanesQ + hd + tk16 * kLanesQ + tk16 + 16 + 32;
+    const size_t need = static_cast<size_t>(G * per_head + hd + 16);
     if (buf.size() < need) buf.resize(need);
     const auto addr = reinterpret_cast<uintptr_t>(buf.data());
     qt = buf.data() + ((64 - addr % 64) % 64) / sizeof(float);
-    st = qt + hd * kLanesQ;  // 64-byte aligned: hd is a multiple of 16
-    q1 = st + tk8 * kLanesQ;
-    zero = q1 + hd;
-    s1 = zero + hd;
+    q1 = qt + G * hd * kLanesQ;  // every size here is a multiple of 16 floats
+    st = q1 + G * hd;
+    s1 = st + G * tk16 * kLanesQ;
+    mx = s1 + G * tk16;
+    inv = mx + G * 16;
+    zero = inv + G * 32;
     std::fill(zero, zero + hd, 0.f);
   }
+  float* qt_of(int i) const { return qt + i * hd * kLanesQ; }
+  float* q1_of(int i) const { return q1 + i * hd; }
+  float* st_of(int i) const { return st + i * tk16 * kLanesQ; }
+  float* s1_of(int i) const { return s1 + i * tk16; }
 };
 
-// st[j][lane] = sum_d qt[d][lane] k[j][d] for j < Tk (8 keys per pass; the last pass reads the
-// zero row for keys past Tk, and those rows of st are never read); returns the lanes' maxima.
-// The head_dim loop unrolled: every broadcast then addresses its key row by a constant offset,
-// and a multiply-add with a base + index operand costs an extra micro-op on Intel cores
-// (17 x 256 keys, 32 heads: 302 -> 298 us; the loop alone 56% -> 76% of the FMA peak in L1).
+// Head i, keys j0 .. j0 + 8: st[j][lane] = sum_d qt[d][lane] k[j][d] (keys past Tk read the
+// zero row; those rows of st are never read), the lanes' maxima updated, and when ONE the 17th
+// row's s1[j] = q1 . k[j] while the 8 rows are in L1 (8 dot products reduced across lanes at
+// once). The head_dim loop unrolled: every broadcast then addresses its key row by a constant
+// offset (a multiply-add with a base + index operand costs an extra micro-op on Intel cores:
+// the loop alone ran at 56% of the FMA peak in L1, unrolled at 76%).
 template <int HD, bool ONE>
-__m512 scores_lanes(const Scratch& sc, const float* k, int64_t ldk, int64_t Tk, int hd_rt) {
-  const int hd = HD ? HD : hd_rt;
-  __m512 mx = _mm512_set1_ps(-INFINITY);
-  for (int64_t j0 = 0; j0 < Tk; j0 += kKeys) {
-    const float* kr[kKeys];
-    for (int u = 0; u < kKeys; ++u) kr[u] = j0 + u < Tk ? k + (j0 + u) * ldk : sc.zero;
-    prefetch_rows(k, ldk, j0 + kAhead, Tk, 0, hd);
-    __m512 acc[kKeys];
-    for (int u = 0; u < kKeys; ++u) acc[u] = _mm512_setzero_ps();
+void scores_block(const Scratch& sc, int i, const float* k, int64_t ldk, int64_t j0, int64_t Tk) {
+  const int hd = HD ? HD : sc.hd;
+  const float* qt = sc.qt_of(i);
+  const float* kr[kKeys];
+  for (int u = 0; u < kKeys; ++u) kr[u] = j0 + u < Tk ? k + (j0 + u) * ldk : sc.zero;
+  __m512 acc[kKeys];
+  for (int u = 0; u < kKeys; ++u) acc[u] = _mm512_setzero_ps();
 #pragma GCC unroll 128
-    for (int d = 0; d < hd; ++d) {
-      const __m512 qv = _mm512_load_ps(sc.qt + d * kLanesQ);
-      for (int u = 0; u < kKeys; ++u)
-        acc[u] = _mm512_fmadd_ps(_mm512_set1_ps(kr[u][d]), qv, acc[u]);
-    }
-    for (int u = 0; u < kKeys; ++u) _mm512_store_ps(sc.st + (j0 + u) * kLanesQ, acc[u]);
-    const int64_t valid = std::min<int64_t>(kKeys, Tk - j0);
-    for (int u = 0; u < kKeys; ++u)
-      if (u < valid) mx = max16(mx, acc[u]);
-    if (ONE) {  // s1[j] = q1 . k[j] while the 8 rows are in L1, reduced across lanes together
-      V16f part[kKeys];
-      for (int u = 0; u < kKeys; ++u) {
-        __m512 a = _mm512_setzero_ps();
-#pragma GCC unroll 8
-        for (int d = 0; d < hd; d += 16)
-          a = _mm512_fmadd_ps(_mm512_load_ps(sc.q1 + d), _mm512_loadu_ps(kr[u] + d), a);
-        part[u] = reinterpret_cast<V16f>(a);
-      }
-      const V16f r = reduce_rows8(part, [](V16f x, V16f y) { return x + y; });
-      _mm512_mask_storeu_ps(sc.s1 + j0, 0xff, reinterpret_cast<__m512>(r));
-    }
+  for (int d = 0; d < hd; ++d) {
+    const __m512 qv = _mm512_load_ps(qt + d * kLanesQ);
+    for (int u = 0; u < kKeys; ++u) acc[u] = _mm512_fmadd_ps(_mm512_set1_ps(kr[u][d]), qv, acc[u]);
   }
-  return mx;
+  float* st = sc.st_of(i) + j0 * kLanesQ;
+  for (int u = 0; u < kKeys; ++u) _mm512_store_ps(st + u * kLanesQ, acc[u]);
+  const int64_t valid = std::min<int64_t>(kKeys, Tk - j0);
+  __m512 m = _mm512_load_ps(sc.mx + i * 16);
+  for (int u = 0; u < kKeys; ++u)
+    if (u < valid) m = max16(m, acc[u]);
+  _mm512_store_ps(sc.mx + i * 16, m);
+  if (ONE) {
+    const float* q1 = sc.q1_of(i);
+    V16f part[kKeys];
+    for (int u = 0; u < kKeys; ++u) {
+      __m512 a = _mm512_setzero_ps();
+#pragma GCC unroll 8
+      for (int d = 0; d < hd; d += 16)
+        a = _mm512_fmadd_ps(_mm512_load_ps(q1 + d), _mm512_loadu_ps(kr[u] + d), a);
+      part[u] = reinterpret_cast<V16f>(a);
+    }
+    const V16f r = reduce_rows8(part, [](V16f x, V16f y) { return x + y; });
+    _mm512_mask_storeu_ps(sc.s1_of(i) + j0, 0xff, reinterpret_cast<__m512>(r));
+  }
 }
 
 // Softmax down the keys, per lane, given the lanes' maxima: st becomes exp(s - max); returns
@@ -163,43 +165,50 @@ float softmax_one(float* s1, int64_t Tk) {
   return hsum512(l);
 }
 
-// Output rows r0 .. r0 + 8 (lanes of st) and, when ONE, the 17th row (s1), columns dc .. dc + 16 NV:
-// o = (sum_j p[j] v[j]) * inv. Rows >= nrows are computed but not stored.
+// Head i, output rows r0 .. r0 + 8 (lanes of st) and, when ONE, the 17th row (s1), columns
+// dc .. dc + 16 NV, keys j0 .. j1: o += sum_j p[j] v[j], o written fresh on the first block and
+// scaled by the rows' 1 / sum on the last. Rows >= nrows are computed but not loaded or stored.
 template <int NV, bool ONE>
-void pv_pass(const Scratch& sc, const float* v, int64_t ldv, int64_t Tk, int r0, int nrows,
-             int dc, const float* inv, float inv1, float* o, int64_t ldo) {
+void pv_pass(const Scratch& sc, int i, const float* v, int64_t ldv, int64_t j0, int64_t j1,
+             bool first, bool last, int r0, int nrows, int dc, float* o, int64_t ldo) {
   constexpr int R = ONE ? 9 : 8;
+  const float* inv = sc.inv + i * 32;
   __m512 acc[R][NV];
-  for (int r = 0; r < R; ++r)
-    for (int u = 0; u < NV; ++u) acc[r][u] = _mm512_setzero_ps();
-  for (int64_t j = 0; j < Tk; ++j) {
-    if (j % kKeys == 0) prefetch_rows(v, ldv, j + kAhead, Tk, dc, dc + 16 * NV);
+  for (int r = 0; r < R; ++r) {
+    const int row = ONE && r == 8 ? 16 : r0 + r;
+    for (int u = 0; u < NV; ++u)
+      acc[r][u] = first || row >= nrows ? _mm512_setzero_ps()
+                                        : _mm512_loadu_ps(o + row * ldo + dc + 16 * u);
+  }
+  const float* st = sc.st_of(i);
+  const float* s1 = sc.s1_of(i);
+  for (int64_t j = j0; j < j1; ++j) {
     const float* vr = v + j * ldv + dc;
     __m512 vv[NV];
     for (int u = 0; u < NV; ++u) vv[u] = _mm512_loadu_ps(vr + 16 * u);
-    const float* p = sc.st + j * kLanesQ + r0;
+    const float* p = st + j * kLanesQ + r0;
     for (int r = 0; r < R; ++r) {
-      const __m512 b = _mm512_set1_ps(ONE && r == 8 ? sc.s1[j] : p[r]);
+      const __m512 b = _mm512_set1_ps(ONE && r == 8 ? s1[j] : p[r]);
       for (int u = 0; u < NV; ++u) acc[r][u] = _mm512_fmadd_ps(b, vv[u], acc[r][u]);
     }
   }
   for (int r = 0; r < R; ++r) {
     const int row = ONE && r == 8 ? 16 : r0 + r;
     if (row >= nrows) continue;
-    const __m512 s = _mm512_set1_ps(ONE && r == 8 ? inv1 : inv[r0 + r]);
+    const __m512 s = _mm512_set1_ps(last ? inv[ONE && r == 8 ? 16 : r0 + r] : 1.f);
     for (int u = 0; u < NV; ++u)
       _mm512_storeu_ps(o + row * ldo + dc + 16 * u, _mm512_mul_ps(acc[r][u], s));
   }
 }
 
 template <bool ONE>
-void pv_rows(const Scratch& sc, const float* v, int64_t ldv, int64_t Tk, int r0, int nrows,
-             int hd, const float* inv, float inv1, float* o, int64_t ldo) {
-  for (int dc = 0; dc < hd; dc += 48) {
-    switch (std::min(3, (hd - dc) / 16)) {
-      case 3: pv_pass<3, ONE>(sc, v, ldv, Tk, r0, nrows, dc, inv, inv1, o, ldo); break;
-      case 2: pv_pass<2, ONE>(sc, v, ldv, Tk, r0, nrows, dc, inv, inv1, o, ldo); break;
-      default: pv_pass<1, ONE>(sc, v, ldv, Tk, r0, nrows, dc, inv, inv1, o, ldo); break;
+void pv_rows(const Scratch& sc, int i, const float* v, int64_t ldv, int64_t j0, int64_t j1,
+             bool first, bool last, int r0, int nrows, float* o, int64_t ldo) {
+  for (int dc = 0; dc < sc.hd; dc += 48) {
+    switch (std::min(3, (sc.hd - dc) / 16)) {
+      case 3: pv_pass<3, ONE>(sc, i, v, ldv, j0, j1, first, last, r0, nrows, dc, o, ldo); break;
+      case 2: pv_pass<2, ONE>(sc, i, v, ldv, j0, j1, first, last, r0, nrows, dc, o, ldo); break;
+      default: pv_pass<1, ONE>(sc, i, v, ldv, j0, j1, first, last, r0, nrows, dc, o, ldo); break;
     }
   }
 }
@@ -207,11 +216,11 @@ void pv_rows(const Scratch& sc, const float* v, int64_t ldv, int64_t Tk, int r0,
 // qt[d][r] = q[r][d] * scale for r < lanes, 0 above: one gather per column (the scalar copy
 // with its per-element select was ~6% of the kernel). Row offsets must fit the gather's 32-bit
 // indices; a wider stride takes the scalar copy.
-void transpose_queries(Scratch& sc, const float* q, int64_t ldq, int lanes, int hd, float scale) {
+void transpose_queries(float* qt, const float* q, int64_t ldq, int lanes, int hd, float scale) {
   if (ldq > INT32_MAX / kLanesQ) {
     for (int d = 0; d < hd; ++d)
       for (int r = 0; r < kLanesQ; ++r)
-        sc.qt[d * kLanesQ + r] = r < lanes ? q[r * ldq + d] * scale : 0.f;
+        qt[d * kLanesQ + r] = r < lanes ? q[r * ldq + d] * scale : 0.f;
     return;
   }
   const __m512i rows = _mm512_mullo_epi32(
@@ -221,57 +230,87 @@ void transpose_queries(Scratch& sc, const float* q, int64_t ldq, int lanes, int 
   const __m512 vscale = _mm512_set1_ps(scale);
   for (int d = 0; d < hd; ++d) {
     const __m512 col = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), live, rows, q + d, 4);
-    _mm512_store_ps(sc.qt + d * kLanesQ, _mm512_mul_ps(col, vscale));
+    _mm512_store_ps(qt + d * kLanesQ, _mm512_mul_ps(col, vscale));
   }
 }
 
+// Heads h0 .. h0 + G, every pass over the keys outermost and the heads inside it: each block
+// of key rows is then read across the group's columns in ascending order, a stream the
+// hardware prefetchers follow. One head at a time read its K and V columns alone, rows a fused
+// row (6 KiB for GR00T's DiT) apart, each in its own page: no prefetcher follows that, and the
+// call's K and V came from L3 line by line (17 x 256 keys, 32 heads x 48: 271 us strided
+// against 234 us for the same kernel on head-major copies).
 template <int HD>
-void head(const float* q, int64_t ldq, const float* k, int64_t ldk, const float* v, int64_t ldv,
-          float* o, int64_t ldo, int nq, int64_t Tk, int hd, float scale) {
-  thread_local Scratch sc;
-  sc.reserve(Tk, hd);
+void group(const FewQueries& a, int64_t h0, int G, Scratch& sc) {
+  const int hd = a.head_dim, nq = a.nq;
+  const int64_t Tk = a.Tk;
   const int lanes = std::min(nq, kLanesQ);
-  for (int64_t j = 0; j < kAhead; j += kKeys) prefetch_rows(k, ldk, j, Tk, 0, hd);
-  transpose_queries(sc, q, ldq, lanes, hd, scale);
   const bool one = nq > kLanesQ;  // the 17th row
-  if (Tk == 0) {  // no key: zeros, as the general kernel gives a row that sees none
-    for (int r = 0; r < nq; ++r) std::fill(o + r * ldo, o + r * ldo + hd, 0.f);
-    return;
+  auto kv_col = [&](int i) { return (h0 + i) / a.group * hd; };
+  for (int i = 0; i < G; ++i) {
+    const float* q = a.q + (h0 + i) * hd;
+    transpose_queries(sc.qt_of(i), q, a.ldq, lanes, hd, a.scale);
+    if (one)
+      for (int d = 0; d < hd; ++d) sc.q1_of(i)[d] = q[kLanesQ * a.ldq + d] * a.scale;
+    _mm512_store_ps(sc.mx + i * 16, _mm512_set1_ps(-INFINITY));
   }
-  if (one)
-    for (int d = 0; d < hd; ++d) sc.q1[d] = q[kLanesQ * ldq + d] * scale;
-  const __m512 mx = one ? scores_lanes<HD, true>(sc, k, ldk, Tk, hd)
-                        : scores_lanes<HD, false>(sc, k, ldk, Tk, hd);
-  for (int64_t j = 0; j < kAhead; j += kKeys) prefetch_rows(v, ldv, j, Tk, 0, hd);
-  alignas(64) float inv[kLanesQ];
-  _mm512_store_ps(inv, _mm512_div_ps(_mm512_set1_ps(1.f), softmax_lanes(sc.st, Tk, mx)));
-  const float inv1 = one ? 1.f / softmax_one(sc.s1, Tk) : 0.f;
-  pv_rows<false>(sc, v, ldv, Tk, 0, lanes, hd, inv, inv1, o, ldo);
-  if (lanes > 8) {
-    if (one) pv_rows<true>(sc, v, ldv, Tk, 8, nq, hd, inv, inv1, o, ldo);
-    else pv_rows<false>(sc, v, ldv, Tk, 8, lanes, hd, inv, inv1, o, ldo);
+  for (int64_t j0 = 0; j0 < Tk; j0 += kKeys)
+    for (int i = 0; i < G; ++i) {
+      if (one) scores_block<HD, true>(sc, i, a.k + kv_col(i), a.ldk, j0, Tk);
+      else scores_block<HD, false>(sc, i, a.k + kv_col(i), a.ldk, j0, Tk);
+    }
+  for (int i = 0; i < G; ++i) {
+    float* inv = sc.inv + i * 32;
+    const __m512 sums = softmax_lanes(sc.st_of(i), Tk, _mm512_load_ps(sc.mx + i * 16));
+    _mm512_store_ps(inv, _mm512_div_ps(_mm512_set1_ps(1.f), sums));
+    inv[16] = one ? 1.f / softmax_one(sc.s1_of(i), Tk) : 0.f;
+  }
+  for (int64_t j0 = 0; j0 < Tk; j0 += kPvKeys) {
+    const int64_t j1 = std::min(Tk, j0 + kPvKeys);
+    const bool first = j0 == 0, last = j1 == Tk;
+    for (int i = 0; i < G; ++i) {
+      const float* v = a.v + kv_col(i);
+      float* o = a.o + (h0 + i) * hd;
+      pv_rows<false>(sc, i, v, a.ldv, j0, j1, first, last, 0, lanes, o, a.ldo);
+      if (lanes > 8) {
+        if (one) pv_rows<true>(sc, i, v, a.ldv, j0, j1, first, last, 8, nq, o, a.ldo);
+        else pv_rows<false>(sc, i, v, a.ldv, j0, j1, first, last, 8, lanes, o, a.ldo);
+      }
+    }
   }
 }
 
 }  // namespace
 
-void attend_few_queries(const float* q, int64_t ldq, const float* k, int64_t ldk, const float* v,
-                        int64_t ldv, float* o, int64_t ldo, int nq, int64_t Tk, int hd,
-                        float scale) {
-  switch (hd) {
-    case 32: return head<32>(q, ldq, k, ldk, v, ldv, o, ldo, nq, Tk, hd, scale);
-    case 48: return head<48>(q, ldq, k, ldk, v, ldv, o, ldo, nq, Tk, hd, scale);
-    case 64: return head<64>(q, ldq, k, ldk, v, ldv, o, ldo, nq, Tk, hd, scale);
-    case 128: return head<128>(q, ldq, k, ldk, v, ldv, o, ldo, nq, Tk, hd, scale);
-    default: return head<0>(q, ldq, k, ldk, v, ldv, o, ldo, nq, Tk, hd, scale);
+void attend_few_queries(const FewQueries& a, int64_t h0, int64_t h1) {
+  if (h1 <= h0) return;
+  if (a.Tk == 0) {  // no key: zeros, as the general kernel gives a row that sees none
+    for (int r = 0; r < a.nq; ++r)
+      std::fill(a.o + r * a.ldo + h0 * a.head_dim, a.o + r * a.ldo + h1 * a.head_dim, 0.f);
+    return;
+  }
+  const int64_t per_head = ((a.Tk + 15) / 16 * 16) * (kLanesQ + 1) * int64_t{sizeof(float)};
+  const int64_t most = std::max<int64_t>(1, kGroupScoreBytes / per_head);
+  const int64_t groups = (h1 - h0 + most - 1) / most;
+  const int G = static_cast<int>((h1 - h0 + groups - 1) / groups);
+  thread_local Scratch sc;
+  sc.reserve(G, a.Tk, a.head_dim);
+  for (int64_t h = h0; h < h1; h += G) {
+    const int g = static_cast<int>(std::min<int64_t>(G, h1 - h));
+    switch (a.head_dim) {
+      case 32: group<32>(a, h, g, sc); break;
+      case 48: group<48>(a, h, g, sc); break;
+      case 64: group<64>(a, h, g, sc); break;
+      case 128: group<128>(a, h, g, sc); break;
+      default: group<0>(a, h, g, sc); break;
+    }
   }
 }
 
 #else
 
 bool few_queries_applies(int64_t, int64_t, const AttentionShape&) { return false; }
-void attend_few_queries(const float*, int64_t, const float*, int64_t, const float*, int64_t,
-                        float*, int64_t, int, int64_t, int, float) {}
+void attend_few_queries(const FewQueries&, int64_t, int64_t) {}
 
 #endif
 
