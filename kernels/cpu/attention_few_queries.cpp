@@ -33,8 +33,11 @@ namespace {
 constexpr int kLanesQ = 16;  // query rows per register
 constexpr int kKeys = 8;     // keys per score micro-tile
 constexpr int64_t kPvKeys = 32;  // keys per P V block: its V rows, for the whole group, in L2
-// Score blocks of one head group (Tk x 17 floats per head): 32 heads at 256 keys, 11 at 1024.
-constexpr int64_t kGroupScoreBytes = 768 * 1024;
+// Score blocks of one head group (Tk x 17 floats per head): up to 4 MiB, all of GR00T's 32 DiT
+// heads up to 1024 keys. Larger groups measured faster even past L2, where the score blocks
+// come back from L3 in sequence (17 x 1024 keys: groups of 11 heads 1141-1183 us, 16 heads
+// 1145-1150, all 32 heads 1063-1079).
+constexpr int64_t kGroupScoreBytes = 4 << 20;
 
 // Lane-wise max through the vector extension (GCC 12's max intrinsics trip -Wuninitialized
 // inside its own header, avx512_inl.h).
