@@ -189,6 +189,10 @@ TEST_CASE("kernels: attention for a few query rows (the head's 17: lanes, the 17
       run_case(Case{Tq, Tk, kv * r, kv, hd, false, false, 1 + (n % 2)}, rng, n % 3 == 0 ? 3.f : 1.f);
       ++n;
     }
+  // More heads than one group's 4 MiB of score blocks (~60 heads at 1000-1024 keys): the heads
+  // run in groups (2 x 33 with GQA, 2 x 31), each group's passes over the keys on their own.
+  run_case(Case{17, 1024, 66, 33, 16, false, false, 1}, rng);
+  run_case(Case{9, 1000, 62, 62, 16, false, false, 1}, rng);
   MESSAGE("attention few queries: worst normwise relative error " << g_max_err);
 }
 

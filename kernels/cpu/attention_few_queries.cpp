@@ -9,7 +9,8 @@
 // place, 8 or 9 query rows x up to 48 features per pass. A 17th row (the state token) gets its
 // scores as dot products (8 keys reduced across lanes at once) and rides along in the P V pass.
 // The whole score block is kept (Tk x 16 floats: 16 KiB at 256 keys), so the softmax is exact in
-// one pass, without online rescaling; its maxima come out of the scores pass.
+// one pass, without online rescaling; its maxima come out of the scores pass. Heads run in
+// groups, each pass over the keys outermost (see group()), so K and V stream row by row.
 #include "kernels/cpu/attention_few_queries.h"
 
 #include <algorithm>
