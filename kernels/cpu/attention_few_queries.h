@@ -9,10 +9,10 @@
 namespace evla::cpu {
 
 inline constexpr int64_t kFewQueriesMax = 17;
-// Up to this many keys (the score block, Tk x 16 floats, stays within L2) this kernel beats the
-// general one's tiles: 17 x 1024 keys, 32 heads x 48, 1500-1541 us here against 1535-1594 us
-// there (session 16, K / V prefetched into L2; with the prefetch into L1 it was 1622-1700 us);
-// at 256 keys 302-307 here, 355-361 there.
+// Up to this many keys this kernel is measured against the general one's tiles: 17 x 1024
+// keys, 32 heads x 48, 1063-1079 us here (session 17, heads in groups) against 1535-1594 us
+// there (session 16); at 256 keys 249-255 here, 355-361 there. It keeps every score (Tk x 17
+// floats per head), so past this bound the general kernel's online softmax takes over.
 inline constexpr int64_t kFewQueriesMaxKeys = 1024;
 
 // AVX-512 builds, no causal mask, Tq <= 17, Tk <= 1024, head_dim a multiple of 16 up to 128.
