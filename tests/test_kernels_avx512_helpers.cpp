@@ -36,6 +36,19 @@ TEST_CASE("kernels: avx512 helpers: exp512 follows exp_approx; 8-row reductions 
   for (float& v : nan_in) v = NAN;
   _mm512_store_ps(nan_out, exp512(_mm512_load_ps(nan_in)));
   CHECK(std::isnan(nan_out[5]));
+  _mm512_store_ps(nan_out, exp512_nonpositive(_mm512_load_ps(nan_in)));
+  CHECK(std::isnan(nan_out[5]));
+  // The softmax's variant: the same bits as exp512 wherever x <= 0, -inf included.
+  int differ = 0;
+  for (int it = 0; it < 2000; ++it) {
+    alignas(64) float x[16], a[16], b[16];
+    for (float& v : x) v = -std::fabs(wide(gen)) * ((it % 3) ? 1.f : 0.01f);
+    if (it == 0) x[0] = 0.f, x[1] = -INFINITY, x[2] = -87.3f, x[3] = -1e30f;
+    _mm512_store_ps(a, exp512(_mm512_load_ps(x)));
+    _mm512_store_ps(b, exp512_nonpositive(_mm512_load_ps(x)));
+    for (int j = 0; j < 16; ++j) differ += std::memcmp(&a[j], &b[j], sizeof(float)) != 0;
+  }
+  CHECK(differ == 0);
 
   for (int it = 0; it < 200; ++it) {
     alignas(64) float rows[8][16];

@@ -321,7 +321,8 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
   __m512 sum = _mm512_setzero_ps();
   for (int c = 0; c < NV; ++c) {
     if (c >= nv) break;
-    const __m512 p = _mm512_maskz_mov_ps(valid[c], exp512(_mm512_fmsub_ps(x[c], vs, vm)));
+    const __m512 p =
+        _mm512_maskz_mov_ps(valid[c], exp512_nonpositive(_mm512_fmsub_ps(x[c], vs, vm)));
     _mm512_storeu_ps(sr + 16 * c, p);
     sum = _mm512_add_ps(sum, p);
   }
@@ -364,7 +365,7 @@ inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, fl
   const V16f mnew = mold < mt ? mt : mold;
   // A row with no key here keeps its max: corr = exp(0) = 1 exactly (m - m would be NaN at -inf).
   const V16f diff = mt == ninf ? V16f{} : (mold - mnew) * scale;
-  const V16f corr = reinterpret_cast<V16f>(exp512(reinterpret_cast<__m512>(diff)));
+  const V16f corr = reinterpret_cast<V16f>(exp512_nonpositive(reinterpret_cast<__m512>(diff)));
   alignas(64) float mrow[16];
   _mm512_store_ps(mrow, reinterpret_cast<__m512>(mnew * scale));
   const __m512 vs = _mm512_set1_ps(scale);
@@ -374,7 +375,7 @@ inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, fl
     const __m512 vm = _mm512_set1_ps(mrow[r]);
     for (int c = 0; c < nv; ++c) {
       float* sc = s + r * kBK + 16 * c;
-      __m512 p = exp512(_mm512_fmsub_ps(_mm512_loadu_ps(sc), vs, vm));
+      __m512 p = exp512_nonpositive(_mm512_fmsub_ps(_mm512_loadu_ps(sc), vs, vm));
       if constexpr (!Full) p = _mm512_maskz_mov_ps(valid[r][c], p);
       _mm512_storeu_ps(sc, p);
       sum[r] += reinterpret_cast<V16f>(p);

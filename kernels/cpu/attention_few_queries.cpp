@@ -130,8 +130,8 @@ __m512 softmax_lanes(float* st, int64_t Tk, __m512 mx) {
   int64_t j = 0;
   for (; j + 2 <= Tk; j += 2) {
     float* row = st + j * kLanesQ;
-    const __m512 p0 = exp512(_mm512_sub_ps(_mm512_load_ps(row), mx));
-    const __m512 p1 = exp512(_mm512_sub_ps(_mm512_load_ps(row + kLanesQ), mx));
+    const __m512 p0 = exp512_nonpositive(_mm512_sub_ps(_mm512_load_ps(row), mx));
+    const __m512 p1 = exp512_nonpositive(_mm512_sub_ps(_mm512_load_ps(row + kLanesQ), mx));
     _mm512_store_ps(row, p0);
     _mm512_store_ps(row + kLanesQ, p1);
     l0 = _mm512_add_ps(l0, p0);
@@ -139,7 +139,7 @@ __m512 softmax_lanes(float* st, int64_t Tk, __m512 mx) {
   }
   if (j < Tk) {
     float* row = st + j * kLanesQ;
-    const __m512 p0 = exp512(_mm512_sub_ps(_mm512_load_ps(row), mx));
+    const __m512 p0 = exp512_nonpositive(_mm512_sub_ps(_mm512_load_ps(row), mx));
     _mm512_store_ps(row, p0);
     l0 = _mm512_add_ps(l0, p0);
   }
@@ -156,13 +156,13 @@ float softmax_one(float* s1, int64_t Tk) {
   const __m512 mx = _mm512_set1_ps(hmax512(mv));
   __m512 l = _mm512_setzero_ps();
   for (j = 0; j + 16 <= Tk; j += 16) {
-    const __m512 p = exp512(_mm512_sub_ps(_mm512_loadu_ps(s1 + j), mx));
+    const __m512 p = exp512_nonpositive(_mm512_sub_ps(_mm512_loadu_ps(s1 + j), mx));
     _mm512_storeu_ps(s1 + j, p);
     l = _mm512_add_ps(l, p);
   }
   if (j < Tk) {
     const __m512 p = _mm512_maskz_mov_ps(
-        tail, exp512(_mm512_sub_ps(_mm512_maskz_loadu_ps(tail, s1 + j), mx)));
+        tail, exp512_nonpositive(_mm512_sub_ps(_mm512_maskz_loadu_ps(tail, s1 + j), mx)));
     _mm512_mask_storeu_ps(s1 + j, tail, p);
     l = _mm512_add_ps(l, p);
   }

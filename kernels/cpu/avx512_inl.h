@@ -18,13 +18,8 @@ typedef int32_t V16i __attribute__((vector_size(64)));
 typedef float V8f __attribute__((vector_size(32)));
 typedef float V4f __attribute__((vector_size(16)));
 
-inline __m512 exp512(__m512 xin) {
-  // The clamp as vmaxps / vminps with x second: they return their second operand for a NaN
-  // (2 instructions; the compare-and-blend of the vector extension's selects took 4). The
-  // all-lanes masked forms, as for scalef below.
-  const __mmask16 all = static_cast<__mmask16>(0xffff);
-  const __m512 x = _mm512_mask_min_ps(
-      xin, all, _mm512_set1_ps(88.3f), _mm512_mask_max_ps(xin, all, _mm512_set1_ps(-87.3f), xin));
+// exp512 past its clamp: x in [-87.3, 88.3], or NaN (which stays NaN).
+inline __m512 exp512_clamped(__m512 x) {
   const __m512 big = _mm512_set1_ps(12582912.f);  // 1.5*2^23: round to nearest
   const __m512 kf = _mm512_fmadd_ps(x, _mm512_set1_ps(1.44269504088896341f), big);
   const __m512 n = _mm512_sub_ps(kf, big);
@@ -42,7 +37,23 @@ inline __m512 exp512(__m512 xin) {
   // e * 2^n in one instruction (n is integral, -126..127 after the clamp): the same product as
   // exp_approx's multiply by the exponent bits, 3 integer ops fewer. The all-lanes masked form:
   // GCC 12's plain _mm512_scalef_ps passes an undefined source and warns at every use.
-  return _mm512_mask_scalef_ps(e, all, e, n);
+  return _mm512_mask_scalef_ps(e, static_cast<__mmask16>(0xffff), e, n);
+}
+
+// The clamp as vmaxps / vminps with x second: they return their second operand for a NaN
+// (2 instructions; the compare-and-blend of the vector extension's selects took 4). The
+// all-lanes masked forms, as for scalef above.
+inline __m512 exp512(__m512 x) {
+  const __mmask16 all = static_cast<__mmask16>(0xffff);
+  return exp512_clamped(_mm512_mask_min_ps(
+      x, all, _mm512_set1_ps(88.3f), _mm512_mask_max_ps(x, all, _mm512_set1_ps(-87.3f), x)));
+}
+
+// exp512 for x <= 0 or NaN, a softmax's s - max: only the lower clamp (one instruction of ~14
+// fewer); the same bits as exp512 there.
+inline __m512 exp512_nonpositive(__m512 x) {
+  return exp512_clamped(
+      _mm512_mask_max_ps(x, static_cast<__mmask16>(0xffff), _mm512_set1_ps(-87.3f), x));
 }
 
 // x[0..n) *= c (full registers, then one masked one).
