@@ -6,6 +6,7 @@
 // Tolerance: normwise relative error 1e-5 (F32 dot products over head_dim and an F32 online
 // softmax over up to 257 keys with a ~2-ulp expf land around 1e-6).
 #include "kernels/cpu/attention_few_queries.h"
+#include "kernels/cpu/attention_lanes.h"
 #include "kernels/cpu/attention_internal.h"
 #include "tests/test_kernels_common.h"
 
@@ -196,9 +197,50 @@ TEST_CASE("kernels: attention for a few query rows (the head's 17: lanes, the 17
   MESSAGE("attention few queries: worst normwise relative error " << g_max_err);
 }
 
+TEST_CASE("kernels: attention with the query rows in lanes (32-row items, diagonals, key bound)") {
+  // kernels/cpu/attention_lanes.cpp takes bidirectional attention from 128 query rows, causal
+  // from 1024, head_dim % 8 == 4 from 18 rows, up to 2048 keys, on AVX-512 builds; elsewhere the
+  // tiled kernel runs the same cases, so they are checked on every build.
+  cpu::AttentionShape probe;
+  probe.head_dim = 64;
+  CHECK(cpu::lanes_applies(128, 128, probe) == cpu::lanes_applies(256, 2048, probe));
+  CHECK_FALSE(cpu::lanes_applies(256, 2049, probe));
+  CHECK_FALSE(cpu::lanes_applies(64, 64, probe));
+  CHECK_FALSE(cpu::lanes_applies(17, 256, probe));
+  probe.head_dim = 66;
+  CHECK_FALSE(cpu::lanes_applies(256, 256, probe));
+  Rng rng(18);
+  run_case(Case{128, 128, 2, 1, 64, false, true, 2}, rng);
+  run_case(Case{150, 150, 2, 2, 72, false, false, 1}, rng, 3.f);  // a 22-row last item
+  run_case(Case{1030, 1030, 2, 1, 16, true, false, 2}, rng, 3.f);  // causal diagonals
+  run_case(Case{1024, 1040, 1, 1, 32, true, false, 1}, rng);      // causal offset 16
+  run_case(Case{200, 2048, 2, 2, 16, false, false, 2}, rng);      // the key bound
+  run_case(Case{200, 2049, 2, 2, 16, false, false, 1}, rng);      // past it: the tiled kernel
+  for (int64_t Tq = 18; Tq <= 34; ++Tq)  // head_dim 20 / 36: every row count of one item
+    run_case(Case{Tq, Tq + 5, 2, 1, Tq % 2 ? 20 : 36, Tq % 3 == 0, false, 1}, rng);
+  run_case(Case{40, 30, 2, 2, 36, true, false, 1}, rng);  // causal, Tk < Tq: rows without keys
+  {  // Keys past the diagonal with logits far above the seen ones: kept out of each row's max
+    // (rows 992-999 share an item with keys 1000-1023, which they must not see)
+    ThreadPool pool(1);
+    cpu::AttentionShape s;
+    s.head_dim = 16;
+    s.causal = true;
+    Mat q(1030, 16, 1), k(1030, 16, 2), v(1030, 16, 3), out(1030, 16, 4);
+    q.randn(rng);
+    k.randn(rng);
+    v.randn(rng);
+    Tensor qt = q.t(), kt = k.t(), vt = v.t(), ot = out.t();
+    for (int64_t j = 0; j < 1030; ++j)
+      for (int c = 0; c < 16; ++c) kt.row(j)[c] *= j >= 1000 ? 60.f : 1.f;  // rows 992-999 too
+    cpu::attention(pool, qt, kt, vt, ot, s);
+    CHECK(rel_err(out.dense(), attention_ref(qt, kt, vt, s)) < kTol);
+  }
+  MESSAGE("attention lanes: worst normwise relative error " << g_max_err);
+}
+
 TEST_CASE("kernels: a NaN key reaches every output row of its head, never silent zeros") {
   Rng rng(17);
-  for (int64_t Tq : {17, 64})  // the few-query path and the general one
+  for (int64_t Tq : {17, 64, 130})  // the few-query path, the tiled one, the lanes one
     for (bool portable : {false, true}) {
       ThreadPool pool(1);
       cpu::AttentionShape s;

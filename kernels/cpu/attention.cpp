@@ -27,6 +27,7 @@
 #include "kernels/cpu/avx512_inl.h"
 #include "kernels/cpu/attention_few_queries.h"
 #include "kernels/cpu/attention_internal.h"
+#include "kernels/cpu/attention_lanes.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
@@ -741,6 +742,24 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
     pool.parallel_for(s.heads, [&](int64_t h0, int64_t h1) {
       attend_few_queries(f, h0, h1);
     }, work < kMinParallelFlops ? s.heads : 1);
+    return;
+  }
+  if (!portable && lanes_applies(Tq, Tk, s)) {  // query rows in lanes: attention_lanes.cpp
+    const LanesArgs la{a.q, a.ldq, a.k, a.ldk, a.v, a.ldv, a.o, a.ldo, Tq, Tk,
+                       s.head_dim, group, s.causal, a.scale};
+    const int64_t nb = (Tq + kLanesRows - 1) / kLanesRows;
+    const double work = 4.0 * Tq * Tk * s.heads * s.head_dim;
+    // Blocks in the order 0, n-1, 1, n-2, ... (see below), heads outermost so that a thread's
+    // consecutive items share a kv head in cache.
+    const bool per_head = nb * group >= 2;  // several items per kv head: copy it once
+    pool.parallel_for(int64_t{s.heads} * nb, [&](int64_t b, int64_t e) {
+      LanesHeadCache cache;
+      for (int64_t it = b; it < e; ++it) {
+        const int64_t j = it % nb;
+        const int64_t qb = (j % 2 == 0) ? j / 2 : nb - 1 - j / 2;
+        attend_lanes(la, static_cast<int>(it / nb), qb * kLanesRows, per_head ? &cache : nullptr);
+      }
+    }, work < kMinParallelFlops ? int64_t{s.heads} * nb : 1);
     return;
   }
   const int64_t nqb = (Tq + kBQ - 1) / kBQ;
