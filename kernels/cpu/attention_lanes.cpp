@@ -10,7 +10,8 @@
 //    lane-wise: maxima and sums are plain vector max / add down the keys;
 //  - P V accumulates O^T: 12 output columns x 32 rows from broadcasts of V's row-major elements
 //    and the 2 registers of P's row (24 accumulators), V row-major as it is;
-//  - O^T is transposed into the output by gathers, one per 16 columns of a row;
+//  - Q^T is transposed by 16 x 16 blocks in registers, O^T into the output by gathers (one
+//    per 16 columns of a row: transposes there measured no faster);
 //  - a thread copies a kv head's K and V rows once (LanesHeadCache), contiguous for the
 //    prefetchers, for all its items of that head.
 // Any head_dim that is a multiple of 4 fills the registers (no 16-wide column tail), so
@@ -74,28 +75,62 @@ struct Scratch {
   }
 };
 
-// qt[d][l] = q[l][d] * scale for l < nq, 0 above: gathers down the rows (32-bit offsets; a wider
-// row stride takes the scalar copy).
+// r[0..16) transposed in place: 64 shuffles (unpack pairs of floats, then of doubles, then two
+// rounds of 128-bit lane shuffles); 16 gathers did the same at ~23 cycles each.
+inline void transpose16(V16f r[16]) {
+  V16f t[16];
+  for (int i = 0; i < 16; i += 2) {
+    t[i] = __builtin_shufflevector(r[i], r[i + 1], 0, 16, 1, 17, 4, 20, 5, 21, 8, 24, 9, 25, 12,
+                                   28, 13, 29);
+    t[i + 1] = __builtin_shufflevector(r[i], r[i + 1], 2, 18, 3, 19, 6, 22, 7, 23, 10, 26, 11,
+                                       27, 14, 30, 15, 31);
+  }
+  V16f u[16];  // u[4g + c], 128-bit lane k: column 4k + c of rows 4g .. 4g + 3
+  for (int g = 0; g < 4; ++g)
+    for (int h = 0; h < 2; ++h) {
+      const V16f x = t[4 * g + h], y = t[4 * g + 2 + h];
+      u[4 * g + 2 * h] = __builtin_shufflevector(x, y, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25,
+                                                 12, 13, 28, 29);
+      u[4 * g + 2 * h + 1] = __builtin_shufflevector(x, y, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11,
+                                                     26, 27, 14, 15, 30, 31);
+    }
+  for (int c = 0; c < 4; ++c) {
+    // lanes (128-bit) of two registers: 0x88 takes lanes 0, 2 of each, 0xdd lanes 1, 3
+    const V16f v0 = __builtin_shufflevector(u[c], u[4 + c], 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18,
+                                            19, 24, 25, 26, 27);
+    const V16f w0 = __builtin_shufflevector(u[c], u[4 + c], 4, 5, 6, 7, 12, 13, 14, 15, 20, 21,
+                                            22, 23, 28, 29, 30, 31);
+    const V16f v1 = __builtin_shufflevector(u[8 + c], u[12 + c], 0, 1, 2, 3, 8, 9, 10, 11, 16, 17,
+                                            18, 19, 24, 25, 26, 27);
+    const V16f w1 = __builtin_shufflevector(u[8 + c], u[12 + c], 4, 5, 6, 7, 12, 13, 14, 15, 20,
+                                            21, 22, 23, 28, 29, 30, 31);
+    r[c] = __builtin_shufflevector(v0, v1, 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27);
+    r[4 + c] = __builtin_shufflevector(w0, w1, 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25,
+                                       26, 27);
+    r[8 + c] = __builtin_shufflevector(v0, v1, 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29,
+                                       30, 31);
+    r[12 + c] = __builtin_shufflevector(w0, w1, 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28,
+                                        29, 30, 31);
+  }
+}
+
+// qt[d][l] = q[l][d] * scale for l < nq, 0 above, by 16 x 16 blocks transposed in registers.
 void transpose_queries(float* qt, const float* q, int64_t ldq, int nq, int hd, float scale) {
-  if (ldq > INT32_MAX / kRows) {
-    for (int d = 0; d < hd; ++d)
-      for (int l = 0; l < kRows; ++l) qt[d * kRows + l] = l < nq ? q[l * ldq + d] * scale : 0.f;
-    return;
-  }
-  const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
-  const __m512i rows = _mm512_mullo_epi32(lane, _mm512_set1_epi32(static_cast<int32_t>(ldq)));
-  const __mmask16 live0 = static_cast<__mmask16>(nq >= 16 ? 0xffff : (1u << nq) - 1u);
-  const __mmask16 live1 =
-      static_cast<__mmask16>(nq >= 32 ? 0xffff : nq <= 16 ? 0 : (1u << (nq - 16)) - 1u);
-  const __m512 vs = _mm512_set1_ps(scale);
-  const float* q1 = q + 16 * ldq;
-  for (int d = 0; d < hd; ++d) {
-    const __m512 c0 = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), live0, rows, q + d, 4);
-    const __m512 c1 = live1 ? _mm512_mask_i32gather_ps(_mm512_setzero_ps(), live1, rows, q1 + d, 4)
-                            : _mm512_setzero_ps();
-    _mm512_store_ps(qt + d * kRows, _mm512_mul_ps(c0, vs));
-    _mm512_store_ps(qt + d * kRows + 16, _mm512_mul_ps(c1, vs));
-  }
+  for (int half = 0; half < 2; ++half)
+    for (int d0 = 0; d0 < hd; d0 += 16) {
+      const int nc = std::min(16, hd - d0);
+      const __mmask16 cols = static_cast<__mmask16>(nc >= 16 ? 0xffff : (1u << nc) - 1u);
+      V16f r[16];
+      for (int i = 0; i < 16; ++i) {
+        const int l = 16 * half + i;
+        r[i] = reinterpret_cast<V16f>(l < nq ? _mm512_maskz_loadu_ps(cols, q + l * ldq + d0)
+                                             : _mm512_setzero_ps());
+      }
+      transpose16(r);
+      for (int c = 0; c < nc; ++c)
+        _mm512_store_ps(qt + (d0 + c) * kRows + 16 * half,
+                        reinterpret_cast<__m512>(r[c] * scale));
+    }
 }
 
 // Keys j0 .. j0 + 8 against the 32 rows: st[j] = scores, keys past nk read the zero row (their
