@@ -14,7 +14,7 @@
 using namespace evla::cpu;
 
 #ifdef __AVX512F__
-TEST_CASE("kernels: avx512 helpers: exp512 follows exp_approx; 8-row reductions keep lane_tree_sum's order") {
+TEST_CASE("kernels: avx512 helpers: exp512 follows exp_approx; 8-row reductions keep lane_tree_sum's order; transpose16") {
   std::mt19937 gen(3);
   std::uniform_real_distribution<float> wide(-100.f, 100.f), unit(-1.f, 1.f);
   double worst_rel = 0;
@@ -71,5 +71,15 @@ TEST_CASE("kernels: avx512 helpers: exp512 follows exp_approx; 8-row reductions 
       CHECK(hmax512(reinterpret_cast<__m512>(v[r])) == mx);
     }
   }
+
+  // transpose16: element (i, j) to (j, i) for every pair.
+  V16f m[16];
+  for (int i = 0; i < 16; ++i)
+    for (int j = 0; j < 16; ++j) m[i][j] = static_cast<float>(16 * i + j);
+  transpose16(m);
+  int misplaced = 0;
+  for (int i = 0; i < 16; ++i)
+    for (int j = 0; j < 16; ++j) misplaced += m[i][j] != static_cast<float>(16 * j + i);
+  CHECK(misplaced == 0);
 }
 #endif

@@ -217,24 +217,17 @@ void pv_rows(const Scratch& sc, int i, const float* v, int64_t ldv, int64_t j0, 
   }
 }
 
-// qt[d][r] = q[r][d] * scale for r < lanes, 0 above: one gather per column (the scalar copy
-// with its per-element select was ~6% of the kernel). Row offsets must fit the gather's 32-bit
-// indices; a wider stride takes the scalar copy.
+// qt[d][r] = q[r][d] * scale for r < lanes, 0 above, by 16 x 16 blocks transposed in
+// registers (a gather per column was ~4% of the kernel, a scalar copy ~6%).
 void transpose_queries(float* qt, const float* q, int64_t ldq, int lanes, int hd, float scale) {
-  if (ldq > INT32_MAX / kLanesQ) {
-    for (int d = 0; d < hd; ++d)
-      for (int r = 0; r < kLanesQ; ++r)
-        qt[d * kLanesQ + r] = r < lanes ? q[r * ldq + d] * scale : 0.f;
-    return;
-  }
-  const __m512i rows = _mm512_mullo_epi32(
-      _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
-      _mm512_set1_epi32(static_cast<int32_t>(ldq)));
-  const __mmask16 live = static_cast<__mmask16>((1u << lanes) - 1u);
-  const __m512 vscale = _mm512_set1_ps(scale);
-  for (int d = 0; d < hd; ++d) {
-    const __m512 col = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), live, rows, q + d, 4);
-    _mm512_store_ps(qt + d * kLanesQ, _mm512_mul_ps(col, vscale));
+  for (int d0 = 0; d0 < hd; d0 += 16) {  // hd % 16 == 0
+    V16f r[16];
+    for (int i = 0; i < kLanesQ; ++i)
+      r[i] = reinterpret_cast<V16f>(i < lanes ? _mm512_loadu_ps(q + i * ldq + d0)
+                                              : _mm512_setzero_ps());
+    transpose16(r);
+    for (int c = 0; c < 16; ++c)
+      _mm512_store_ps(qt + (d0 + c) * kLanesQ, reinterpret_cast<__m512>(r[c] * scale));
   }
 }
 

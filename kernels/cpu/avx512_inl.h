@@ -112,5 +112,45 @@ inline V16f reduce_rows8(const V16f* v, Op op) {
             __builtin_shufflevector(r, r, 1, 5, 9, 13, 3, 7, 11, 15, 1, 5, 9, 13, 3, 7, 11, 15));
 }
 
+// r[0..16) (16 rows of 16 floats) transposed in place: 64 two-source shuffles (pairs of floats,
+// then of doubles, then two rounds of 128-bit lanes); 16 gathers did the same at ~23 cycles
+// each on the project's Xeon VM.
+inline void transpose16(V16f r[16]) {
+  V16f t[16];
+  for (int i = 0; i < 16; i += 2) {
+    t[i] = __builtin_shufflevector(r[i], r[i + 1], 0, 16, 1, 17, 4, 20, 5, 21, 8, 24, 9, 25, 12,
+                                   28, 13, 29);
+    t[i + 1] = __builtin_shufflevector(r[i], r[i + 1], 2, 18, 3, 19, 6, 22, 7, 23, 10, 26, 11,
+                                       27, 14, 30, 15, 31);
+  }
+  V16f u[16];  // u[4g + c], 128-bit lane k: column 4k + c of rows 4g .. 4g + 3
+  for (int g = 0; g < 4; ++g)
+    for (int h = 0; h < 2; ++h) {
+      const V16f x = t[4 * g + h], y = t[4 * g + 2 + h];
+      u[4 * g + 2 * h] = __builtin_shufflevector(x, y, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25,
+                                                 12, 13, 28, 29);
+      u[4 * g + 2 * h + 1] = __builtin_shufflevector(x, y, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11,
+                                                     26, 27, 14, 15, 30, 31);
+    }
+  for (int c = 0; c < 4; ++c) {
+    // lanes (128-bit) of two registers: 0x88 takes lanes 0, 2 of each, 0xdd lanes 1, 3
+    const V16f v0 = __builtin_shufflevector(u[c], u[4 + c], 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18,
+                                            19, 24, 25, 26, 27);
+    const V16f w0 = __builtin_shufflevector(u[c], u[4 + c], 4, 5, 6, 7, 12, 13, 14, 15, 20, 21,
+                                            22, 23, 28, 29, 30, 31);
+    const V16f v1 = __builtin_shufflevector(u[8 + c], u[12 + c], 0, 1, 2, 3, 8, 9, 10, 11, 16, 17,
+                                            18, 19, 24, 25, 26, 27);
+    const V16f w1 = __builtin_shufflevector(u[8 + c], u[12 + c], 4, 5, 6, 7, 12, 13, 14, 15, 20,
+                                            21, 22, 23, 28, 29, 30, 31);
+    r[c] = __builtin_shufflevector(v0, v1, 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27);
+    r[4 + c] = __builtin_shufflevector(w0, w1, 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25,
+                                       26, 27);
+    r[8 + c] = __builtin_shufflevector(v0, v1, 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29,
+                                       30, 31);
+    r[12 + c] = __builtin_shufflevector(w0, w1, 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28,
+                                        29, 30, 31);
+  }
+}
+
 }  // namespace evla::cpu
 #endif
