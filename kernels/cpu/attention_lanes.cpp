@@ -187,6 +187,8 @@ void pv_columns(const Scratch& sc, const float* v, int64_t ldv, int64_t j0, int6
   }
   const float* p = sc.st + j0 * kRows;
   const float* vr = v + j0 * ldv + d0;
+  // Unrolled by 4: the loop's counters otherwise share the FMA ports once per 16 FMAs.
+#pragma GCC unroll 4
   for (int64_t j = j0; j < j1; ++j, p += kRows, vr += ldv) {
     const __m512 p0 = _mm512_load_ps(p), p1 = _mm512_load_ps(p + 16);
     for (int c = 0; c < C; ++c) {
