@@ -735,18 +735,16 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
           s.scale != 0.f ? s.scale : 1.f / std::sqrt(static_cast<float>(s.head_dim)),
           s.head_dim};
   const int group = s.heads / s.kv_heads;
+  const AttentionHeads heads{a.q, a.ldq, a.k, a.ldk, a.v, a.ldv, a.o, a.ldo, Tq, Tk,
+                             s.head_dim, group, s.causal, a.scale};
   if (!portable && few_queries_applies(Tq, Tk, s)) {  // the action head's 17 rows: one item per head
     const double work = 4.0 * Tq * Tk * s.heads * s.head_dim;
-    const FewQueries f{a.q, a.ldq, a.k, a.ldk, a.v, a.ldv, a.o, a.ldo, static_cast<int>(Tq),
-                       Tk, s.head_dim, group, a.scale};
     pool.parallel_for(s.heads, [&](int64_t h0, int64_t h1) {
-      attend_few_queries(f, h0, h1);
+      attend_few_queries(heads, h0, h1);
     }, work < kMinParallelFlops ? s.heads : 1);
     return;
   }
   if (!portable && lanes_applies(Tq, Tk, s)) {  // query rows in lanes: attention_lanes.cpp
-    const LanesArgs la{a.q, a.ldq, a.k, a.ldk, a.v, a.ldv, a.o, a.ldo, Tq, Tk,
-                       s.head_dim, group, s.causal, a.scale};
     const int64_t nb = (Tq + kLanesRows - 1) / kLanesRows;
     const double work = 4.0 * Tq * Tk * s.heads * s.head_dim;
     // Blocks in the order 0, n-1, 1, n-2, ... (see below), heads outermost so that a thread's
@@ -757,7 +755,8 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
       for (int64_t it = b; it < e; ++it) {
         const int64_t j = it % nb;
         const int64_t qb = (j % 2 == 0) ? j / 2 : nb - 1 - j / 2;
-        attend_lanes(la, static_cast<int>(it / nb), qb * kLanesRows, per_head ? &cache : nullptr);
+        attend_lanes(heads, static_cast<int>(it / nb), qb * kLanesRows,
+                     per_head ? &cache : nullptr);
       }
     }, work < kMinParallelFlops ? int64_t{s.heads} * nb : 1);
     return;

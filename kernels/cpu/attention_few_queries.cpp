@@ -238,8 +238,8 @@ void transpose_queries(float* qt, const float* q, int64_t ldq, int lanes, int hd
 // call's K and V came from L3 line by line (17 x 256 keys, 32 heads x 48: 271 us strided
 // against 234 us for the same kernel on head-major copies).
 template <int HD>
-void group(const FewQueries& a, int64_t h0, int G, Scratch& sc) {
-  const int hd = a.head_dim, nq = a.nq;
+void group(const AttentionHeads& a, int64_t h0, int G, Scratch& sc) {
+  const int hd = a.head_dim, nq = static_cast<int>(a.Tq);
   const int64_t Tk = a.Tk;
   const int lanes = std::min(nq, kLanesQ);
   const bool one = nq > kLanesQ;  // the 17th row
@@ -279,10 +279,10 @@ void group(const FewQueries& a, int64_t h0, int G, Scratch& sc) {
 
 }  // namespace
 
-void attend_few_queries(const FewQueries& a, int64_t h0, int64_t h1) {
+void attend_few_queries(const AttentionHeads& a, int64_t h0, int64_t h1) {
   if (h1 <= h0) return;
   if (a.Tk == 0) {  // no key: zeros, as the general kernel gives a row that sees none
-    for (int r = 0; r < a.nq; ++r)
+    for (int r = 0; r < a.Tq; ++r)
       std::fill(a.o + r * a.ldo + h0 * a.head_dim, a.o + r * a.ldo + h1 * a.head_dim, 0.f);
     return;
   }
@@ -307,7 +307,7 @@ void attend_few_queries(const FewQueries& a, int64_t h0, int64_t h1) {
 #else
 
 bool few_queries_applies(int64_t, int64_t, const AttentionShape&) { return false; }
-void attend_few_queries(const FewQueries&, int64_t, int64_t) {}
+void attend_few_queries(const AttentionHeads&, int64_t, int64_t) {}
 
 #endif
 

@@ -4,6 +4,7 @@
 #pragma once
 #include <cstdint>
 
+#include "kernels/cpu/attention_heads.h"
 #include "kernels/kernels.h"
 
 namespace evla::cpu {
@@ -18,26 +19,8 @@ inline constexpr int64_t kFewQueriesMaxKeys = 1024;
 // AVX-512 builds, no causal mask, Tq <= 17, Tk <= 1024, head_dim a multiple of 16 up to 128.
 bool few_queries_applies(int64_t Tq, int64_t Tk, const AttentionShape& s);
 
-// q [nq, ldq], k / v [Tk, ldk / ldv], o [nq, ldo], rows contiguous, each holding its heads side
-// by side (head h: columns h * head_dim ..; its kv head h / group). scale multiplies q.
-struct FewQueries {
-  const float* q;
-  int64_t ldq;
-  const float* k;
-  int64_t ldk;
-  const float* v;
-  int64_t ldv;
-  float* o;
-  int64_t ldo;
-  int nq;
-  int64_t Tk;
-  int head_dim;
-  int group;
-  float scale;
-};
-
-// Heads h0 .. h1. nq <= kFewQueriesMax; the caller checked few_queries_applies. Scratch is per
-// thread and only grows (no allocation once a shape has run).
-void attend_few_queries(const FewQueries& a, int64_t h0, int64_t h1);
+// Heads h0 .. h1 (not causal). Tq <= kFewQueriesMax; the caller checked few_queries_applies.
+// Scratch is per thread and only grows (no allocation once a shape has run).
+void attend_few_queries(const AttentionHeads& a, int64_t h0, int64_t h1);
 
 }  // namespace evla::cpu

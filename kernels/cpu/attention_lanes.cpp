@@ -250,7 +250,7 @@ void copy_rows(float* dst, const float* src, int64_t ld, int64_t n, int hd) {
 }
 
 template <int HD>
-void item(const LanesArgs& a, int h, int64_t q0, LanesHeadCache* cache) {
+void item(const AttentionHeads& a, int h, int64_t q0, LanesHeadCache* cache) {
   const int hd = HD ? HD : a.head_dim;
   const int nq = static_cast<int>(std::min<int64_t>(kRows, a.Tq - q0));
   // Causal: row l (query q0 + l) sees keys j <= q0 + l + (Tk - Tq) = diag + l.
@@ -307,7 +307,7 @@ void item(const LanesArgs& a, int h, int64_t q0, LanesHeadCache* cache) {
 
 }  // namespace
 
-void attend_lanes(const LanesArgs& a, int h, int64_t q0, LanesHeadCache* cache) {
+void attend_lanes(const AttentionHeads& a, int h, int64_t q0, LanesHeadCache* cache) {
   switch (a.head_dim) {
     case 64: return item<64>(a, h, q0, cache);
     case 72: return item<72>(a, h, q0, cache);
@@ -319,7 +319,7 @@ void attend_lanes(const LanesArgs& a, int h, int64_t q0, LanesHeadCache* cache) 
 #else
 
 bool lanes_applies(int64_t, int64_t, const AttentionShape&) { return false; }
-void attend_lanes(const LanesArgs&, int, int64_t, LanesHeadCache*) {}
+void attend_lanes(const AttentionHeads&, int, int64_t, LanesHeadCache*) {}
 
 #endif
 

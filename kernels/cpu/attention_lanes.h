@@ -4,6 +4,7 @@
 #pragma once
 #include <cstdint>
 
+#include "kernels/cpu/attention_heads.h"
 #include "kernels/kernels.h"
 
 namespace evla::cpu {
@@ -17,25 +18,6 @@ inline constexpr int64_t kLanesMaxKeys = 2048;
 // up to 256, and where it measured faster than the tiled kernel (attention_lanes.cpp).
 bool lanes_applies(int64_t Tq, int64_t Tk, const AttentionShape& s);
 
-// q [Tq, ldq], k / v [Tk, ldk / ldv], o [Tq, ldo], rows contiguous, heads side by side (head h:
-// columns h * head_dim ..; its kv head h / group). scale multiplies q. Causal: query i sees keys
-// 0 .. i + (Tk - Tq); a row that sees no key gets zeros.
-struct LanesArgs {
-  const float* q;
-  int64_t ldq;
-  const float* k;
-  int64_t ldk;
-  const float* v;
-  int64_t ldv;
-  float* o;
-  int64_t ldo;
-  int64_t Tq, Tk;
-  int head_dim;
-  int group;
-  bool causal;
-  float scale;
-};
-
 // The kv head a thread last copied into contiguous rows ([Tk][head_dim] for K and for V): a
 // thread that runs several items of one kv head (every query block of a sequence, GQA) reads
 // the copy, whose rows the hardware prefetchers follow. One per parallel_for chunk: it lives
@@ -47,6 +29,6 @@ struct LanesHeadCache {
 // One work item: head h, query rows q0 .. q0 + min(kLanesRows, Tq - q0); cache may be null (no
 // copy). Scratch and the copies are per thread and only grow (no allocation once a shape has
 // run).
-void attend_lanes(const LanesArgs& a, int h, int64_t q0, LanesHeadCache* cache);
+void attend_lanes(const AttentionHeads& a, int h, int64_t q0, LanesHeadCache* cache);
 
 }  // namespace evla::cpu

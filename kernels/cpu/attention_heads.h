@@ -1,0 +1,27 @@
+// Internal to kernels/cpu: one attention call's operands as the AVX-512 attention paths
+// (attention_few_queries.cpp, attention_lanes.cpp) take them.
+#pragma once
+#include <cstdint>
+
+namespace evla::cpu {
+
+// q [Tq, ldq], k / v [Tk, ldk / ldv], o [Tq, ldo], rows contiguous, heads side by side (head h:
+// columns h * head_dim ..; its kv head h / group). scale multiplies q. Causal: query i sees keys
+// 0 .. i + (Tk - Tq); a row that sees no key gets zeros.
+struct AttentionHeads {
+  const float* q;
+  int64_t ldq;
+  const float* k;
+  int64_t ldk;
+  const float* v;
+  int64_t ldv;
+  float* o;
+  int64_t ldo;
+  int64_t Tq, Tk;
+  int head_dim;
+  int group;
+  bool causal;
+  float scale;
+};
+
+}  // namespace evla::cpu
