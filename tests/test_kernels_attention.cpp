@@ -199,7 +199,7 @@ TEST_CASE("kernels: attention for a few query rows (the head's 17: lanes, the 17
 
 TEST_CASE("kernels: attention with the query rows in lanes (32-row items, diagonals, key bound)") {
   // kernels/cpu/attention_lanes.cpp takes bidirectional attention from 128 query rows, causal
-  // from 1024, head_dim % 8 == 4 from 18 rows, up to 2048 keys, on AVX-512 builds; elsewhere the
+  // from 256, head_dim % 8 == 4 from 18 rows, up to 2048 keys, on AVX-512 builds; elsewhere the
   // tiled kernel runs the same cases, so they are checked on every build.
   cpu::AttentionShape probe;
   probe.head_dim = 64;
@@ -207,6 +207,11 @@ TEST_CASE("kernels: attention with the query rows in lanes (32-row items, diagon
   CHECK_FALSE(cpu::lanes_applies(256, 2049, probe));
   CHECK_FALSE(cpu::lanes_applies(64, 64, probe));
   CHECK_FALSE(cpu::lanes_applies(17, 256, probe));
+  const bool avx512 = cpu::lanes_applies(128, 128, probe);
+  probe.causal = true;
+  CHECK_FALSE(cpu::lanes_applies(255, 255, probe));
+  CHECK(cpu::lanes_applies(256, 256, probe) == avx512);
+  probe.causal = false;
   probe.head_dim = 66;
   CHECK_FALSE(cpu::lanes_applies(256, 256, probe));
   Rng rng(18);

@@ -755,8 +755,7 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
       for (int64_t it = b; it < e; ++it) {
         const int64_t j = it % nb;
         const int64_t qb = (j % 2 == 0) ? j / 2 : nb - 1 - j / 2;
-        attend_lanes(heads, static_cast<int>(it / nb), qb * kLanesRows,
-                     per_head ? &cache : nullptr);
+        attend_lanes(heads, static_cast<int>(it / nb), qb, per_head ? &cache : nullptr);
       }
     }, work < kMinParallelFlops ? int64_t{s.heads} * nb : 1);
     return;

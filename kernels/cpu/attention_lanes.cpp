@@ -35,10 +35,11 @@ bool lanes_applies(int64_t Tq, int64_t Tk, const AttentionShape& s) {
     return false;
   if (s.head_dim % 8 != 0) return true;  // the tiled kernel has no vector path for these
   // Where this kernel measured faster than the tiled one (session 17, one thread, `evla bench
-  // kernels`): bidirectional from 128 tokens (64: 112 vs 101 us; 256: 1485 vs 1521; 1024:
-  // 23.1 vs 23.6 ms; SigLIP's 256 x 72: 2222 vs 2517), causal from 1024 (256: 923 vs 917;
-  // GR00T's LLM, 264 x GQA 128: 2892 vs 2436; 1024: 13.0 vs 13.3 ms, GQA 31.8 vs 35.4 ms).
-  return s.causal ? Tq >= 1024 : Tq >= 128;
+  // kernels`): bidirectional from 128 tokens (64: 112 vs 101 us; 256: 1428 vs 1521; 1024:
+  // 22.5 vs 23.6 ms; SigLIP's 256 x 72: 2150 vs 2517), causal from 256 (128: 236-259 vs 231;
+  // 256: 868-892 vs 908-914; 512: 3098 vs 3364; GR00T's LLM, 264 x GQA 128: 2358 vs 2435; GQA
+  // 512: 7861 vs 8807 us).
+  return s.causal ? Tq >= 256 : Tq >= 128;
 }
 
 namespace {
@@ -250,9 +251,12 @@ void copy_rows(float* dst, const float* src, int64_t ld, int64_t n, int hd) {
 }
 
 template <int HD>
-void item(const AttentionHeads& a, int h, int64_t q0, LanesHeadCache* cache) {
+void item(const AttentionHeads& a, int h, int64_t qb, LanesHeadCache* cache) {
   const int hd = HD ? HD : a.head_dim;
-  const int nq = static_cast<int>(std::min<int64_t>(kRows, a.Tq - q0));
+  // Blocks counted from the last row: a partial block holds the first rows, which (causal)
+  // see the fewest keys; a partial last block would run 32 lanes over every key.
+  const int64_t q1 = a.Tq - qb * kRows, q0 = std::max<int64_t>(0, q1 - kRows);
+  const int nq = static_cast<int>(q1 - q0);
   // Causal: row l (query q0 + l) sees keys j <= q0 + l + (Tk - Tq) = diag + l.
   const int64_t diag = a.causal ? q0 + (a.Tk - a.Tq) : a.Tk;
   const int64_t nk = std::min<int64_t>(a.Tk, std::max<int64_t>(0, diag + nq));
@@ -307,12 +311,12 @@ void item(const AttentionHeads& a, int h, int64_t q0, LanesHeadCache* cache) {
 
 }  // namespace
 
-void attend_lanes(const AttentionHeads& a, int h, int64_t q0, LanesHeadCache* cache) {
+void attend_lanes(const AttentionHeads& a, int h, int64_t qb, LanesHeadCache* cache) {
   switch (a.head_dim) {
-    case 64: return item<64>(a, h, q0, cache);
-    case 72: return item<72>(a, h, q0, cache);
-    case 128: return item<128>(a, h, q0, cache);
-    default: return item<0>(a, h, q0, cache);
+    case 64: return item<64>(a, h, qb, cache);
+    case 72: return item<72>(a, h, qb, cache);
+    case 128: return item<128>(a, h, qb, cache);
+    default: return item<0>(a, h, qb, cache);
   }
 }
 

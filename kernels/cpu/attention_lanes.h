@@ -26,9 +26,10 @@ struct LanesHeadCache {
   int64_t kv_head = -1;  // the kv head now copied (-1: none)
 };
 
-// One work item: head h, query rows q0 .. q0 + min(kLanesRows, Tq - q0); cache may be null (no
-// copy). Scratch and the copies are per thread and only grow (no allocation once a shape has
-// run).
-void attend_lanes(const AttentionHeads& a, int h, int64_t q0, LanesHeadCache* cache);
+// One work item: head h, query block qb of ceil(Tq / kLanesRows), counted from the last row
+// (block 0: rows Tq - kLanesRows .. Tq; the last block may be partial and holds row 0); cache
+// may be null (no copy). Scratch and the copies are per thread and only grow (no allocation
+// once a shape has run).
+void attend_lanes(const AttentionHeads& a, int h, int64_t qb, LanesHeadCache* cache);
 
 }  // namespace evla::cpu
