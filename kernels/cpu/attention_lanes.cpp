@@ -178,8 +178,8 @@ void softmax(float* st, int64_t nk, int64_t diag, __m512 m0, __m512 m1, __m512& 
 // ot[d][l] (+)= sum_j p[j][l] v[j][d] for columns d0 .. d0 + C, keys j0 .. j1: written fresh on
 // the first key block, scaled by inv[l] on the last.
 template <int C>
-void pv_columns(const Scratch& sc, const float* v, int64_t ldv, int64_t j0, int64_t j1, int64_t nk,
-                int d0, bool first, bool last, __m512 inv0, __m512 inv1) {
+void pv_columns(const Scratch& sc, const float* v, int64_t ldv, int64_t j0, int64_t j1, int d0,
+                bool first, bool last, __m512 inv0, __m512 inv1) {
   float* ot = sc.ot + d0 * kRows;
   __m512 a0[C], a1[C];
   for (int c = 0; c < C; ++c) {
@@ -297,12 +297,12 @@ void item(const AttentionHeads& a, int h, int64_t qb, LanesHeadCache* cache) {
     // (self-attention at 256 tokens 1563 -> 1534 us); 128 = 10 x 12 + 8 keeps the 12s.
     if (hd % kCols == 4 && hd % 8 == 0)
       for (; d0 + 8 <= hd; d0 += 8)
-        pv_columns<8>(sc, v, ldv, j0, j1, nk, d0, first, last, inv0, inv1);
+        pv_columns<8>(sc, v, ldv, j0, j1, d0, first, last, inv0, inv1);
     for (; d0 + kCols <= hd; d0 += kCols)
-      pv_columns<kCols>(sc, v, ldv, j0, j1, nk, d0, first, last, inv0, inv1);
+      pv_columns<kCols>(sc, v, ldv, j0, j1, d0, first, last, inv0, inv1);
     switch (hd - d0) {  // hd % 4 == 0: a tail of 8 or 4 columns
-      case 8: pv_columns<8>(sc, v, ldv, j0, j1, nk, d0, first, last, inv0, inv1); break;
-      case 4: pv_columns<4>(sc, v, ldv, j0, j1, nk, d0, first, last, inv0, inv1); break;
+      case 8: pv_columns<8>(sc, v, ldv, j0, j1, d0, first, last, inv0, inv1); break;
+      case 4: pv_columns<4>(sc, v, ldv, j0, j1, d0, first, last, inv0, inv1); break;
       default: break;
     }
   }
