@@ -26,6 +26,7 @@
 #include "kernels/cpu/activations_inl.h"
 #include "kernels/cpu/avx512_inl.h"
 #include "kernels/cpu/attention_few_queries.h"
+#include "kernels/cpu/attention_heads.h"
 #include "kernels/cpu/attention_internal.h"
 #include "kernels/cpu/attention_lanes.h"
 #include "kernels/cpu/parallel_inl.h"
@@ -772,14 +773,12 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
   // (HeadCache). The buffer is per thread and grow-only: no allocation once a shape has run.
   const bool per_head = nqb * group >= 2;
   const int64_t tiles = (Tk + kBK - 1) / kBK;
-  const size_t cache_floats = static_cast<size_t>((tiles * kBK + Tk) * s.head_dim + 16);
+  const size_t cache_floats = static_cast<size_t>((tiles * kBK + Tk) * s.head_dim);
   pool.parallel_for(items, [&](int64_t b, int64_t e) {
     HeadCache cache;
     if (per_head) {
       thread_local std::vector<float> head_buf;
-      if (head_buf.size() < cache_floats) head_buf.resize(cache_floats);
-      const auto addr = reinterpret_cast<uintptr_t>(head_buf.data());
-      cache.kT = head_buf.data() + ((64 - addr % 64) % 64) / sizeof(float);
+      cache.kT = grow_aligned64(head_buf, cache_floats);
       cache.vP = cache.kT + tiles * kBK * s.head_dim;
     }
     for (int64_t it = b; it < e; ++it) {

@@ -40,13 +40,6 @@ constexpr int64_t kPvKeys = 32;  // keys per P V block: its V rows, for the whol
 // 1145-1150, all 32 heads 1063-1079).
 constexpr int64_t kGroupScoreBytes = 4 << 20;
 
-// Lane-wise max through the vector extension (GCC 12's max intrinsics trip -Wuninitialized
-// inside its own header, avx512_inl.h).
-inline __m512 max16(__m512 a, __m512 b) {
-  const V16f x = reinterpret_cast<V16f>(a), y = reinterpret_cast<V16f>(b);
-  return reinterpret_cast<__m512>(x < y ? y : x);
-}
-
 // Per head i of a group: its slices of one buffer, each 64-byte aligned.
 struct Scratch {
   std::vector<float> buf;
@@ -63,10 +56,7 @@ struct Scratch {
     hd = head_dim;
     tk16 = (Tk + 15) / 16 * 16;
     const int64_t per_head = hd * kLanesQ + hd + tk16 * kLanesQ + tk16 + 16 + 32;
-    const size_t need = static_cast<size_t>(G * per_head + hd + 16);
-    if (buf.size() < need) buf.resize(need);
-    const auto addr = reinterpret_cast<uintptr_t>(buf.data());
-    qt = buf.data() + ((64 - addr % 64) % 64) / sizeof(float);
+    qt = grow_aligned64(buf, static_cast<size_t>(G * per_head + hd));
     q1 = qt + G * hd * kLanesQ;  // every size here is a multiple of 16 floats
     st = q1 + G * hd;
     s1 = st + G * tk16 * kLanesQ;

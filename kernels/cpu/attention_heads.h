@@ -1,7 +1,10 @@
 // Internal to kernels/cpu: one attention call's operands as the AVX-512 attention paths
-// (attention_few_queries.cpp, attention_lanes.cpp) take them.
+// (attention_few_queries.cpp, attention_lanes.cpp) take them, and the per-thread scratch that
+// every attention path grows.
 #pragma once
+#include <cstddef>
 #include <cstdint>
+#include <vector>
 
 namespace evla::cpu {
 
@@ -23,5 +26,13 @@ struct AttentionHeads {
   bool causal;
   float scale;
 };
+
+// A per-thread scratch buffer of at least `floats` floats from a 64-byte boundary: buf only
+// grows (no allocation once a shape has run); returns the aligned start.
+inline float* grow_aligned64(std::vector<float>& buf, std::size_t floats) {
+  if (buf.size() < floats + 16) buf.resize(floats + 16);
+  const auto addr = reinterpret_cast<uintptr_t>(buf.data());
+  return buf.data() + ((64 - addr % 64) % 64) / sizeof(float);
+}
 
 }  // namespace evla::cpu

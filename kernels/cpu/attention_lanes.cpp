@@ -49,11 +49,11 @@ constexpr int kKeys = 8;                             // keys per score micro-til
 constexpr int kCols = 12;                            // output columns per P V pass
 constexpr int64_t kPvKeys = 64;                      // keys per P V block
 
-// Lane-wise max through the vector extension (GCC 12's max intrinsics trip -Wuninitialized
-// inside its own header, avx512_inl.h).
-inline __m512 max16(__m512 a, __m512 b) {
-  const V16f x = reinterpret_cast<V16f>(a), y = reinterpret_cast<V16f>(b);
-  return reinterpret_cast<__m512>(x < y ? y : x);
+// The lanes that see key j under the causal diagonal (row l sees keys <= diag + l): bit l set
+// for l >= j - diag (j > diag).
+inline uint32_t seen_lanes(int64_t j, int64_t diag) {
+  const int64_t cut = std::min<int64_t>(kRows, j - diag);
+  return cut >= 32 ? 0u : ~((1u << cut) - 1u);
 }
 
 struct Scratch {
@@ -65,10 +65,7 @@ struct Scratch {
   void reserve(int64_t Tk, int hd) {
     const int64_t tk8 = (Tk + kKeys - 1) / kKeys * kKeys;
     const int64_t hd16 = (hd + 15) / 16 * 16;
-    const size_t need = static_cast<size_t>(2 * hd16 * kRows + tk8 * kRows + hd16 + 16);
-    if (buf.size() < need) buf.resize(need);
-    const auto addr = reinterpret_cast<uintptr_t>(buf.data());
-    qt = buf.data() + ((64 - addr % 64) % 64) / sizeof(float);
+    qt = grow_aligned64(buf, static_cast<size_t>(2 * hd16 * kRows + tk8 * kRows + hd16));
     ot = qt + hd16 * kRows;
     st = ot + hd16 * kRows;
     zero = st + tk8 * kRows;
@@ -123,8 +120,7 @@ inline void scores_block(const Scratch& sc, const float* k, int64_t ldk, int64_t
     const int64_t j = j0 + u;
     if (j >= nk) break;
     if (j > diag) {  // lanes l < j - diag do not see key j
-      const int64_t cut = std::min<int64_t>(kRows, j - diag);
-      const uint32_t seen = cut >= 32 ? 0u : ~((1u << cut) - 1u);
+      const uint32_t seen = seen_lanes(j, diag);
       a0[u] = _mm512_mask_mov_ps(ninf, static_cast<__mmask16>(seen & 0xffff), a0[u]);
       a1[u] = _mm512_mask_mov_ps(ninf, static_cast<__mmask16>(seen >> 16), a1[u]);
     }
@@ -156,8 +152,7 @@ void softmax(float* st, int64_t nk, int64_t diag, __m512 m0, __m512 m1, __m512& 
   }
   for (int64_t j = open; j < nk; ++j) {
     float* row = st + j * kRows;
-    const int64_t cut = std::min<int64_t>(kRows, j - diag);
-    const uint32_t seen = cut >= 32 ? 0u : ~((1u << cut) - 1u);
+    const uint32_t seen = seen_lanes(j, diag);
     const __m512 p0 = _mm512_maskz_mov_ps(
         static_cast<__mmask16>(seen & 0xffff),
         exp512_nonpositive(_mm512_sub_ps(_mm512_load_ps(row), m0)));

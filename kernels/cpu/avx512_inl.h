@@ -18,6 +18,13 @@ typedef int32_t V16i __attribute__((vector_size(64)));
 typedef float V8f __attribute__((vector_size(32)));
 typedef float V4f __attribute__((vector_size(16)));
 
+// Lane-wise max through the vector extension (GCC 12's max intrinsics trip -Wuninitialized
+// inside its own header): b where a < b, else a, so a NaN in b is skipped.
+inline __m512 max16(__m512 a, __m512 b) {
+  const V16f x = reinterpret_cast<V16f>(a), y = reinterpret_cast<V16f>(b);
+  return reinterpret_cast<__m512>(x < y ? y : x);
+}
+
 // exp512 past its clamp: x in [-87.3, 88.3], or NaN (which stays NaN).
 inline __m512 exp512_clamped(__m512 x) {
   const __m512 big = _mm512_set1_ps(12582912.f);  // 1.5*2^23: round to nearest
