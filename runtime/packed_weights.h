@@ -2,10 +2,10 @@
 // that run against few rows (the tiny models everywhere; any model's small head weights) and
 // those that run against many (> 96: the 256-264-token vision encoder and LLM of GR00T-sized
 // models). The copies live here; each packed Linear's `panels` points into them. Which weights:
-// those panel_packing_pays says so for, at the rows the model runs them with. Weights of
-// >= 2 MiB at <= 32 rows (the skinny GEMM's case, e.g. GR00T's DiT) are left alone: they stream
-// from DRAM at the same rate either way. Given the weights file, the original pages of each
-// packed weight go back to the kernel once copied, so packing does not double the memory.
+// those panel_packing_pays says so for, at the rows the model runs them with (GR00T's DiT
+// weights too: 17 rows against 9-38 MB, which the panel kernel's streaming path reads ~1.9x
+// faster than skinny_gemm reads them in place). Given the weights file, the original pages of
+// each packed weight go back to the kernel once copied, so packing does not double the memory.
 #pragma once
 #include <cstddef>
 #include <memory>

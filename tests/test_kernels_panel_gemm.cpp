@@ -2,7 +2,7 @@
 // double reference: every row-group size (1-6) and their combinations, partial last panels, K
 // blocks and K tails, strided x and y, accumulate; `linear` / `gelu_mlp` / `swiglu_mlp` with
 // panels on 1 and 2 threads (a thread's panel range starts mid-weight) against the same calls
-// without; and the model loader packing the tiny models but not a GR00T-sized head weight.
+// without; the streaming path (few rows, weights past L2); and the model loader packing.
 // Tolerance: normwise relative error 1e-5, as the linear tests.
 #include <cstdlib>
 #include <memory>
@@ -52,6 +52,35 @@ TEST_CASE("kernels: panel_gemm matches a double reference (row groups, partial p
   MESSAGE("panel_gemm: " << cases << " cases, worst normwise relative error " << worst);
 }
 
+TEST_CASE("kernels: panel_gemm's streaming path (few rows, weights past L2) matches a double reference") {
+  if (!cpu::panel_gemm_available()) return;
+  Rng rng(23);
+  int cases = 0;
+  double worst = 0;
+  // n * K >= 2^18 floats: partial last panels (N % 64), K blocks with tails (K % 64), the 1-row
+  // group's paired-k loop with an odd K, and 17 rows = 6 + 6 + 5 as GR00T's DiT runs them.
+  const int64_t shapes[][2] = {{1030, 257}, {2048, 128}, {700, 401}, {4096, 64}};
+  for (const auto& nk : shapes)
+    for (int64_t M : {1, 5, 7, 13, 17, 32, 96}) {
+      const int64_t N = nk[0], K = nk[1];
+      INFO("M " << M << " N " << N << " K " << K);
+      REQUIRE(cpu::panel_gemm_streams(M, N, K));
+      const int64_t padx = rng.pick(0, 1) * 5, pady = rng.pick(0, 1) * 3;
+      const double err = gemm_case(rng, M, N, K, padx, pady, [&](Mat& x, Mat& w, Mat& y, bool acc) {
+        Panels pw(w);
+        return cpu::panel_gemm(x.buf.data(), x.ld, pw.p.get(), K, y.buf.data(), y.ld, M, N, acc);
+      });
+      worst = std::max(worst, err);
+      CHECK(err < kTol);
+      ++cases;
+    }
+  // The tiny models' weights (at most 512 x 192) and many rows stay on the in-cache paths.
+  CHECK_FALSE(cpu::panel_gemm_streams(17, 512, 192));
+  CHECK_FALSE(cpu::panel_gemm_streams(72, 512, 192));
+  CHECK_FALSE(cpu::panel_gemm_streams(97, 2048, 128));
+  MESSAGE("panel_gemm streaming: " << cases << " cases, worst normwise relative error " << worst);
+}
+
 TEST_CASE("kernels: linear and the MLPs with packed panels agree with the unpacked calls") {
   if (!cpu::panel_gemm_available()) return;
   Rng rng(22);
@@ -93,7 +122,7 @@ TEST_CASE("kernels: linear and the MLPs with packed panels agree with the unpack
 
 #include "runtime/packed_weights.h"
 
-TEST_CASE("packed weights: few-row head weights and many-row vision weights are packed, a skinny-GEMM-sized one is not") {
+TEST_CASE("packed weights: few-row head weights (small and GR00T-sized) and many-row vision weights are packed") {
   ModelConfig c;
   c.head.horizon = 16;  // 17 head rows
   c.image.height = c.image.width = 224;
@@ -102,7 +131,7 @@ TEST_CASE("packed weights: few-row head weights and many-row vision weights are 
   std::vector<float> wb(static_cast<size_t>(big * big), 0.5f), ws(static_cast<size_t>(small_n * small_k), 0.25f);
   ModelWeights w;
   DitBlockWeights blk;
-  blk.q.w = Tensor(wb.data(), {big, big});           // 9 MiB at 17 rows: skinny_gemm's case
+  blk.q.w = Tensor(wb.data(), {big, big});           // 9 MiB at 17 rows: the streaming path
   blk.fc1.w = Tensor(ws.data(), {small_n, small_k});  // 256 KiB: panels
   w.head.blocks.push_back(blk);
   VitBlockWeights vit;
@@ -116,12 +145,13 @@ TEST_CASE("packed weights: few-row head weights and many-row vision weights are 
     CHECK(b.fc1.panels == nullptr);
     return;
   }
-  CHECK(b.q.panels == nullptr);
+  REQUIRE(b.q.panels != nullptr);
+  CHECK(b.q.panels[9 * cpu::kPanelWidth + 2] == 0.5f);
   REQUIRE(b.fc1.panels != nullptr);
   REQUIRE(w.vision.blocks[0].fc1.panels != nullptr);
   CHECK(w.vision.blocks[0].fc1.panels[7 * cpu::kPanelWidth + 1] == 0.5f);
   CHECK(pw.bytes() == static_cast<size_t>(cpu::panel_floats(small_n, small_k) +
-                                          cpu::panel_floats(big, big)) * sizeof(float));
+                                          2 * cpu::panel_floats(big, big)) * sizeof(float));
   CHECK(pw.released_bytes() == 0);  // heap weights, no file given
   CHECK(reinterpret_cast<uintptr_t>(b.fc1.panels) % 64 == 0);
   // Feature 3, k 5 sits at panel 0, row 5, column 3.

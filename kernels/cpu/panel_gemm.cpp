@@ -15,12 +15,21 @@
 // hardware prefetchers do not run 32 KiB ahead. GR00T's 256-264-row shapes, one thread, this VM:
 // 59-72% of the FMA peak without either, 73-81% with both; sgemm 66-70% (`evla bench kernels`,
 // linear/packed rows: 1.09-1.15x sgemm).
+//
+// Few rows against a weight that streams (>= kStreamFloats: GR00T's DiT at batch 1, 17 rows
+// against 9-38 MB matrices, 1.66 GB per denoising step): the row groups' passes over a block
+// run from L1, and while they do the hardware prefetchers stop, so DRAM idles for two of the
+// three passes. There the K block is kStreamKC and each group's pass prefetches its share of the
+// next block into L1, kPrefetchPerK lines per k from its first k on (two blocks of 16 KiB fit
+// L1). AMD EPYC (Zen 5) VM, one thread, 17 rows x 6144 x 1536 over 1.66 GB of weights: 17.6
+// GB/s (150 GFLOP/s) -> 21.5-22.0 GB/s (183-187 GFLOP/s), against 11.5 GB/s for skinny_gemm and
+// a 38 GB/s plain read; bursts of prefetches before each group, 32 KiB blocks, L2 hints and
+// prefetching further ahead measured slower (docs/PERFORMANCE.md, session 18).
 #include "kernels/cpu/panel_gemm.h"
 
 #include <algorithm>
 #include <vector>
 
-#include "kernels/cpu/skinny_gemm.h"
 
 #ifdef __AVX512F__
 #include <immintrin.h>
@@ -31,7 +40,7 @@ namespace evla::cpu {
 bool panel_packing_pays(int64_t rows, int64_t n, int64_t K) {
   if (!panel_gemm_available() || rows < 1) return false;
   if (rows > kPanelMaxRows) return n * K > 0;  // the many-rows path: 1.03-1.4x sgemm measured
-  return !skinny_gemm_applies(rows, n, K) && (rows > 1 || n * K <= 256 * 1024);
+  return rows > 1 || n * K <= 256 * 1024;
 }
 
 int64_t panel_floats(int64_t n, int64_t K) {
@@ -58,15 +67,29 @@ namespace {
 
 constexpr int kMR = 6;          // rows per micro-tile: 6 x 4 zmm accumulators
 constexpr int64_t kKC = 128;    // K block: 128 x 64 floats = 32 KiB of panel in L1
+constexpr int64_t kStreamKC = 64;                 // K block of a streaming weight: 16 KiB
+constexpr int64_t kStreamFloats = int64_t{1} << 18;  // 1 MiB of weight: past this VM's L2
+constexpr int64_t kPrefetchPerK = 3;              // lines of the next block per k of a pass
+
+// This k's share of the prefetch of the next weight block: lines k * kPrefetchPerK onwards of
+// the pf_lines starting at pf.
+inline void prefetch_share(const float* pf, int64_t pf_lines, int64_t k) {
+  const int64_t l0 = k * kPrefetchPerK;
+  if (l0 >= pf_lines) return;
+  const int64_t l1 = std::min(pf_lines, l0 + kPrefetchPerK);
+  for (int64_t l = l0; l < l1; ++l)
+    _mm_prefetch(reinterpret_cast<const char*>(pf + l * 16), _MM_HINT_T0);
+}
 
 // acc[R rows][64 features] over kc values of k; x points at column k0 of row 0, p at k0 of the
 // panel, y at the tile's first output. The block's sum starts from zero and is then added to y
 // (add: a later K block, or accumulate): one rounding chain of kKC terms per block instead of
 // one of K (sgemm's accuracy at K = 512-6144, where a single chain measured 1.4x its error).
 // SK: x's stride along k. 1: row-major x, rows ldx apart; kMR: a packed group ([k][kMR], ldx 1).
-template <int R, int SK = 1>
+// PF: prefetch pf_lines lines from pf while k runs (the streaming case above).
+template <int R, int SK = 1, bool PF = false>
 void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, int64_t ldy,
-           bool add, const __mmask16* m) {
+           bool add, const __mmask16* m, const float* pf, int64_t pf_lines) {
   // The accumulators must live in registers: unrolled at -O2 as well (GCC keeps acc[][] on the
   // stack otherwise, at a quarter of the speed).
   __m512 acc[R][4];
@@ -83,6 +106,7 @@ void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, in
                      _mm512_setzero_ps()};
     for (; k + 2 <= kc; k += 2) {
       const float* pk = p + k * kPanelWidth;
+      if constexpr (PF) prefetch_share(pf, pf_lines, k / 2);
       const __m512 b0 = _mm512_set1_ps(x[k]), b1 = _mm512_set1_ps(x[k + 1]);
 #pragma GCC unroll 4
       for (int j = 0; j < 4; ++j) {
@@ -95,6 +119,7 @@ void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, in
   }
   for (; k < kc; ++k) {
     const float* pk = p + k * kPanelWidth;
+    if constexpr (PF) prefetch_share(pf, pf_lines, k);
     const __m512 w0 = _mm512_load_ps(pk), w1 = _mm512_load_ps(pk + 16),
                  w2 = _mm512_load_ps(pk + 32), w3 = _mm512_load_ps(pk + 48);
 #pragma GCC unroll 8
@@ -117,7 +142,7 @@ void micro(const float* x, int64_t ldx, const float* p, int64_t kc, float* y, in
 }
 
 using MicroFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, bool,
-                         const __mmask16*);
+                         const __mmask16*, const float*, int64_t);
 
 MicroFn micro_packed_for(int rows) {
   switch (rows) {
@@ -147,20 +172,25 @@ void pack_row_groups(const float* x, int64_t ldx, int64_t rows, int64_t K, float
   }
 }
 
+template <bool PF>
 MicroFn micro_for(int rows) {
   switch (rows) {
-    case 1: return micro<1>;
-    case 2: return micro<2>;
-    case 3: return micro<3>;
-    case 4: return micro<4>;
-    case 5: return micro<5>;
-    default: return micro<6>;
+    case 1: return micro<1, 1, PF>;
+    case 2: return micro<2, 1, PF>;
+    case 3: return micro<3, 1, PF>;
+    case 4: return micro<4, 1, PF>;
+    case 5: return micro<5, 1, PF>;
+    default: return micro<6, 1, PF>;
   }
 }
 
 }  // namespace
 
 bool panel_gemm_available() { return true; }
+
+bool panel_gemm_streams(int64_t rows, int64_t n, int64_t K) {
+  return rows <= kPanelMaxRows && n * K >= kStreamFloats;
+}
 
 bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, float* y,
                 int64_t ldy, int64_t rows, int64_t n, bool accumulate) {
@@ -181,35 +211,44 @@ bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, flo
     if (packed.size() < need) packed.resize(need);
     pack_row_groups(x, ldx, rows, K, packed.data());
   }
+  const bool stream = panel_gemm_streams(rows, n, K);
+  const int64_t block = stream ? kStreamKC : kKC;
   const int64_t np = (n + kPanelWidth - 1) / kPanelWidth;
   for (int64_t pi = 0; pi < np; ++pi) {
     const int64_t n0 = pi * kPanelWidth;
     __mmask16 m[4];
     column_masks(std::min(kPanelWidth, n - n0), m);
     const float* panel = panels + n0 * K;
-    for (int64_t k0 = 0; k0 < K; k0 += kKC) {
-      const int64_t kc = std::min(kKC, K - k0);
+    for (int64_t k0 = 0; k0 < K; k0 += block) {
+      const int64_t kc = std::min(block, K - k0);
       const bool add = accumulate || k0 > 0;
       // The weight block after this one: the next K block of this panel, or the next panel's
       // first (panels are contiguous, so it is the next kc x 64 floats either way).
       const float* next = panel + (k0 + kc) * kPanelWidth;
       const int64_t next_lines =
-          many && (pi + 1 < np || k0 + kc < K) ? std::min(kKC, k0 + kc < K ? K - k0 - kc : K) * 4
-                                                : 0;
+          (many || stream) && (pi + 1 < np || k0 + kc < K)
+              ? std::min(block, k0 + kc < K ? K - k0 - kc : K) * 4
+              : 0;
       const int64_t per_group = (next_lines + groups - 1) / groups;
       for (int64_t g = 0; g < groups; ++g) {
-        const int64_t l1 = std::min(next_lines, (g + 1) * per_group);
-        for (int64_t l = g * per_group; l < l1; ++l)
-          _mm_prefetch(reinterpret_cast<const char*>(next + l * 16), _MM_HINT_T0);
+        const int64_t l0 = std::min(next_lines, g * per_group),
+                      l1 = std::min(next_lines, (g + 1) * per_group);
+        if (many)
+          for (int64_t l = l0; l < l1; ++l)
+            _mm_prefetch(reinterpret_cast<const char*>(next + l * 16), _MM_HINT_T0);
         // 17 rows = 6 + 6 + 5: leftover rows go in one smaller group.
         const int64_t r0 = g * kMR;
         const int mr = static_cast<int>(std::min<int64_t>(kMR, rows - r0));
         if (many)
           micro_packed_for(mr)(packed.data() + g * K * kMR + k0 * kMR, 1,
-                               panel + k0 * kPanelWidth, kc, y + r0 * ldy + n0, ldy, add, m);
+                               panel + k0 * kPanelWidth, kc, y + r0 * ldy + n0, ldy, add, m,
+                               nullptr, 0);
+        else if (stream)
+          micro_for<true>(mr)(x + r0 * ldx + k0, ldx, panel + k0 * kPanelWidth, kc,
+                              y + r0 * ldy + n0, ldy, add, m, next + l0 * 16, l1 - l0);
         else
-          micro_for(mr)(x + r0 * ldx + k0, ldx, panel + k0 * kPanelWidth, kc,
-                        y + r0 * ldy + n0, ldy, add, m);
+          micro_for<false>(mr)(x + r0 * ldx + k0, ldx, panel + k0 * kPanelWidth, kc,
+                               y + r0 * ldy + n0, ldy, add, m, nullptr, 0);
       }
     }
   }
@@ -219,6 +258,8 @@ bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, flo
 #else
 
 bool panel_gemm_available() { return false; }
+
+bool panel_gemm_streams(int64_t, int64_t, int64_t) { return false; }
 
 bool panel_gemm(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t, int64_t,
                 bool) {

@@ -22,10 +22,15 @@ bool panel_gemm_available();
 
 // Whether keeping a [n, K] weight packed pays for calls of `rows` rows: always past
 // kPanelMaxRows rows (the many-rows path measured 1.03-1.4x sgemm from 97 x 64 x 64 to
-// 4096 x 128 x 128 and GR00T's 264 x 2048 x 6144); up to it too, except where the skinny GEMM streams a large weight at the same rate without a copy (>= 2 MiB
-// at 2-32 rows) and one-row calls against > 1 MiB, where sgemv reads faster (the kernel
-// benchmark's packed rows: 1x4320x720 at 30 GB/s).
+// 4096 x 128 x 128 and GR00T's 264 x 2048 x 6144); up to it too, large weights at a few rows
+// included (the streaming path: 17 x 6144 x 1536 from DRAM at 21.5 GB/s against skinny_gemm's
+// 11.5 on the Zen 5 VM), except one-row calls against > 1 MiB, where sgemv reads faster (the
+// kernel benchmark's packed rows: 1x4320x720 at 30 GB/s).
 bool panel_packing_pays(int64_t rows, int64_t n, int64_t K);
+
+// Whether a call of `rows` rows against n x K of panels takes the streaming path (few rows, a
+// weight slice past L2: smaller K blocks, the next block prefetched; panel_gemm.cpp).
+bool panel_gemm_streams(int64_t rows, int64_t n, int64_t K);
 
 // Floats of the packed form of a [n, K] weight.
 int64_t panel_floats(int64_t n, int64_t K);
