@@ -84,40 +84,48 @@ TEST_CASE("kernels: panel_gemm's streaming path (few rows, weights past L2) matc
 TEST_CASE("kernels: linear and the MLPs with packed panels agree with the unpacked calls") {
   if (!cpu::panel_gemm_available()) return;
   Rng rng(22);
-  for (int threads : {1, 2})
-    for (int64_t M : {1, 17, 72, 97, 131}) {  // 97, 131: the many-rows path
-      ThreadPool pool(threads);
-      const int64_t K = 192, N = 640, F = 384;  // 10 panels: a thread's range starts mid-weight
-      Mat x(M, K), w(N, K), y(M, N), y0(M, N);
-      x.randn(rng);
-      w.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
-      std::vector<float> b = rng.normals(static_cast<size_t>(N));
-      Panels pw(w);
-      Tensor xt = x.t(), wt = w.t(), yt = y.t(), y0t = y0.t();
-      INFO("threads " << threads << " rows " << M);
-      for (cpu::Epilogue ep : {cpu::Epilogue::None, cpu::Epilogue::Gelu, cpu::Epilogue::Silu}) {
-        cpu::linear(pool, xt, wt, b.data(), y0t, ep);
-        cpu::linear(pool, xt, wt, b.data(), yt, ep, false, pw.p.get());
+  // 10 panels: a thread's range starts mid-weight. The second shape streams (panel_gemm_streams)
+  // at 2-96 rows, on one thread and on each of two.
+  const int64_t shapes[][3] = {{192, 640, 384}, {512, 1280, 1024}};
+  for (const auto& knf : shapes)
+    for (int threads : {1, 2})
+      for (int64_t M : {1, 17, 72, 97, 131}) {  // 97, 131: the many-rows path
+        ThreadPool pool(threads);
+        const int64_t K = knf[0], N = knf[1], F = knf[2];
+        if (K == 512 && M > 1 && M <= cpu::kPanelMaxRows) {
+          CHECK(cpu::panel_gemm_streams(M, N / threads, K));
+          CHECK(cpu::panel_gemm_streams(M, F / threads, K));
+        }
+        Mat x(M, K), w(N, K), y(M, N), y0(M, N);
+        x.randn(rng);
+        w.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+        std::vector<float> b = rng.normals(static_cast<size_t>(N));
+        Panels pw(w);
+        Tensor xt = x.t(), wt = w.t(), yt = y.t(), y0t = y0.t();
+        INFO("threads " << threads << " rows " << M << " K " << K);
+        for (cpu::Epilogue ep : {cpu::Epilogue::None, cpu::Epilogue::Gelu, cpu::Epilogue::Silu}) {
+          cpu::linear(pool, xt, wt, b.data(), y0t, ep);
+          cpu::linear(pool, xt, wt, b.data(), yt, ep, false, pw.p.get());
+          CHECK(rel_err(y.dense(), y0.dense()) < kTol);
+        }
+        // gelu_mlp: fc1 [F, K], fc2 [N, F]; swiglu_mlp: gate/up [F, K], down [N, F].
+        Mat w1(F, K), w2(N, F), wu(F, K);
+        w1.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+        wu.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
+        w2.randn(rng, 1.f / std::sqrt(static_cast<float>(F)));
+        std::vector<float> b1 = rng.normals(static_cast<size_t>(F));
+        Panels p1(w1), p2(w2), pu(wu);
+        std::vector<float> scratch(static_cast<size_t>(2 * M * F));
+        Tensor w1t = w1.t(), w2t = w2.t(), wut = wu.t();
+        cpu::gelu_mlp(pool, xt, w1t, b1.data(), w2t, b.data(), y0t, scratch.data());
+        cpu::gelu_mlp(pool, xt, w1t, b1.data(), w2t, b.data(), yt, scratch.data(), false,
+                      {p1.p.get(), nullptr, p2.p.get()});
+        CHECK(rel_err(y.dense(), y0.dense()) < kTol);
+        cpu::swiglu_mlp(pool, xt, w1t, wut, w2t, y0t, scratch.data());
+        cpu::swiglu_mlp(pool, xt, w1t, wut, w2t, yt, scratch.data(), false,
+                        {p1.p.get(), pu.p.get(), p2.p.get()});
         CHECK(rel_err(y.dense(), y0.dense()) < kTol);
       }
-      // gelu_mlp: fc1 [F, K], fc2 [N, F]; swiglu_mlp: gate/up [F, K], down [N, F].
-      Mat w1(F, K), w2(N, F), wu(F, K);
-      w1.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
-      wu.randn(rng, 1.f / std::sqrt(static_cast<float>(K)));
-      w2.randn(rng, 1.f / std::sqrt(static_cast<float>(F)));
-      std::vector<float> b1 = rng.normals(static_cast<size_t>(F));
-      Panels p1(w1), p2(w2), pu(wu);
-      std::vector<float> scratch(static_cast<size_t>(2 * M * F));
-      Tensor w1t = w1.t(), w2t = w2.t(), wut = wu.t();
-      cpu::gelu_mlp(pool, xt, w1t, b1.data(), w2t, b.data(), y0t, scratch.data());
-      cpu::gelu_mlp(pool, xt, w1t, b1.data(), w2t, b.data(), yt, scratch.data(), false,
-                    {p1.p.get(), nullptr, p2.p.get()});
-      CHECK(rel_err(y.dense(), y0.dense()) < kTol);
-      cpu::swiglu_mlp(pool, xt, w1t, wut, w2t, y0t, scratch.data());
-      cpu::swiglu_mlp(pool, xt, w1t, wut, w2t, yt, scratch.data(), false,
-                      {p1.p.get(), pu.p.get(), p2.p.get()});
-      CHECK(rel_err(y.dense(), y0.dense()) < kTol);
-    }
 }
 
 #include "runtime/packed_weights.h"
