@@ -26,6 +26,16 @@ struct Panels {
     cpu::pack_panels(wf.data(), n, K, p.get());
   }
 };
+
+// panel_gemm on one random M x N x K case (x and y strides padded at random) against the double
+// reference: its normwise relative error.
+double panel_case(Rng& rng, int64_t M, int64_t N, int64_t K) {
+  const int64_t padx = rng.pick(0, 1) * 5, pady = rng.pick(0, 1) * 3;
+  return gemm_case(rng, M, N, K, padx, pady, [&](Mat& x, Mat& w, Mat& y, bool acc) {
+    Panels pw(w);
+    return cpu::panel_gemm(x.buf.data(), x.ld, pw.p.get(), K, y.buf.data(), y.ld, M, N, acc);
+  });
+}
 }  // namespace
 
 TEST_CASE("kernels: panel_gemm matches a double reference (row groups, partial panels, K blocks, strides, accumulate)") {
@@ -39,12 +49,8 @@ TEST_CASE("kernels: panel_gemm matches a double reference (row groups, partial p
   for (int64_t M : {1, 2, 3, 4, 5, 6, 7, 11, 17, 32, 96, 97, 102, 131})  // > 96: many-rows path
     for (int64_t N : {1, 15, 64, 65, 130})
       for (int64_t K : {1, 2, 7, 128, 129, 300}) {
-        const int64_t padx = rng.pick(0, 1) * 5, pady = rng.pick(0, 1) * 3;
         INFO("M " << M << " N " << N << " K " << K);
-        const double err = gemm_case(rng, M, N, K, padx, pady, [&](Mat& x, Mat& w, Mat& y, bool acc) {
-          Panels pw(w);
-          return cpu::panel_gemm(x.buf.data(), x.ld, pw.p.get(), K, y.buf.data(), y.ld, M, N, acc);
-        });
+        const double err = panel_case(rng, M, N, K);
         worst = std::max(worst, err);
         CHECK(err < kTol);
         ++cases;
@@ -65,11 +71,7 @@ TEST_CASE("kernels: panel_gemm's streaming path (few rows, weights past L2) matc
       const int64_t N = nk[0], K = nk[1];
       INFO("M " << M << " N " << N << " K " << K);
       REQUIRE(cpu::panel_gemm_streams(M, N, K));
-      const int64_t padx = rng.pick(0, 1) * 5, pady = rng.pick(0, 1) * 3;
-      const double err = gemm_case(rng, M, N, K, padx, pady, [&](Mat& x, Mat& w, Mat& y, bool acc) {
-        Panels pw(w);
-        return cpu::panel_gemm(x.buf.data(), x.ld, pw.p.get(), K, y.buf.data(), y.ld, M, N, acc);
-      });
+      const double err = panel_case(rng, M, N, K);
       worst = std::max(worst, err);
       CHECK(err < kTol);
       ++cases;
