@@ -5,6 +5,7 @@
 #include <set>
 
 #include "test_helpers.h"
+#include "kernels/cpu/panel_gemm.h"
 #include "tools/evla/bench_kernels.h"
 
 using namespace evla;
@@ -59,4 +60,33 @@ TEST_CASE("bench kernels: selected kernels, their baselines, peaks and ratios") 
 
 TEST_CASE("bench kernels: a bad filter is an error naming it") {
   test::check_error_mentions([] { tool::run_kernel_bench(quick_options("([")); }, {"--filter", "(["});
+}
+
+TEST_CASE("bench kernels: GR00T's DiT weights streaming from DRAM (panels, in place, sgemm baseline)") {
+  auto o = quick_options("_dram/");
+  o.quick = false;  // the DRAM cases are left out of quick runs (>= 256 MiB each)
+  o.configs = {test::source_dir() + "/models/shapes/gr00t-n1.5.json"};
+  o.filter = "_dram/.*/17x1536x1536$";
+  auto rep = tool::run_kernel_bench(o);
+  int panels = 0, in_place = 0, sgemm = 0;
+  for (const auto& r : rep.rows) {
+    INFO(r.kernel << "/" << r.variant << "/" << r.shape);
+    CHECK(r.shape == "17x1536x1536");
+    CHECK(r.seconds > 0);
+    CHECK(r.flops == doctest::Approx(2.0 * 17 * 1536 * 1536));
+    CHECK(r.bytes >= 4.0 * 1536 * 1536);
+    if (r.kernel == "linear_dram") {
+      CHECK(r.baseline == "sgemm_dram/openblas/17x1536x1536");
+      CHECK(r.speed_vs_baseline > 0);
+      panels += r.variant == "panels";
+      in_place += r.variant == "in_place";
+    }
+    if (r.kernel == "sgemm_dram") {
+      CHECK(r.is_baseline);
+      ++sgemm;
+    }
+  }
+  CHECK(panels == (cpu::panel_gemm_available() ? 1 : 0));
+  CHECK(in_place == 1);
+  CHECK(sgemm == 1);
 }

@@ -240,6 +240,70 @@ struct Builder {
     add(std::move(base), src);
   }
 
+  // The same y = x W^T with W streaming from DRAM, as a step reads GR00T's DiT weights (17 rows
+  // against 1.66 GB per denoising step): >= 256 MiB of weight copies, the next copy at every call.
+  // `linear_dram/panels`: packed as the loader keeps them; `linear_dram/in_place`: unpacked (the
+  // skinny GEMM); `sgemm_dram/openblas`: bare sgemm, the baseline.
+  void linear_dram(int64_t M, int64_t N, int64_t K, const std::string& src) {
+    const std::string shape = dims({M, N, K});
+    const int64_t per = N * K, copies = std::max<int64_t>(2, ((int64_t{64} << 20) + per - 1) / per);
+    Case base;
+    base.kernel = "sgemm_dram";
+    base.variant = "openblas";
+    base.shape = shape;
+    base.is_baseline = true;
+    base.flops = 2.0 * M * N * K;
+    base.bytes = 4.0 * (M * K + N * K + M * N);
+    const int th = threads;
+    base.setup = [=] {
+      auto x = std::make_shared<Buf>(M * K, 1), w = std::make_shared<Buf>(copies * per, 2, 0.05f),
+           y = std::make_shared<Buf>(M * N, 3);
+      auto next = std::make_shared<int64_t>(0);
+      return std::function<void()>([=] {
+        const float* wc = w->p + (*next)++ % copies * per;
+        if (th > 1) openblas_set_num_threads(th);
+        cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, int(M), int(N), int(K), 1.f, x->p, int(K), wc,
+                    int(K), 0.f, y->p, int(N));
+        if (th > 1) openblas_set_num_threads(1);
+      });
+    };
+    ThreadPool* p = &pool;
+    Case c;
+    c.kernel = "linear_dram";
+    c.variant = "in_place";
+    c.shape = shape;
+    c.flops = base.flops;
+    c.bytes = base.bytes;
+    c.baseline = base.name();
+    c.setup = [=] {
+      auto x = std::make_shared<Buf>(M * K, 1), w = std::make_shared<Buf>(copies * per, 2, 0.05f),
+           y = std::make_shared<Buf>(M * N, 3);
+      auto next = std::make_shared<int64_t>(0);
+      return std::function<void()>([=] {
+        Tensor xt = x->t(M, K), wt(w->p + (*next)++ % copies * per, {N, K}), yt = y->t(M, N);
+        cpu::linear(*p, xt, wt, nullptr, yt);
+      });
+    };
+    if (cpu::panel_gemm_available()) {
+      Case pk = c;
+      pk.variant = "panels";
+      pk.setup = [=] {
+        const int64_t pf = cpu::panel_floats(N, K);
+        auto x = std::make_shared<Buf>(M * K, 1), w = std::make_shared<Buf>(per, 2, 0.05f),
+             y = std::make_shared<Buf>(M * N, 3), panels = std::make_shared<Buf>(copies * pf, 5);
+        for (int64_t i = 0; i < copies; ++i) cpu::pack_panels(w->p, N, K, panels->p + i * pf);
+        auto next = std::make_shared<int64_t>(0);
+        return std::function<void()>([=] {
+          Tensor xt = x->t(M, K), wt = w->t(N, K), yt = y->t(M, N);
+          cpu::linear(*p, xt, wt, nullptr, yt, cpu::Epilogue::None, false, panels->p + (*next)++ % copies * pf);
+        });
+      };
+      add(std::move(pk), src);
+    }
+    add(std::move(c), src);
+    add(std::move(base), src);
+  }
+
   void attention(const std::string& variant, int64_t Tq, int64_t Tk, int H, int KV, int hd, bool causal,
                  const std::string& src) {
     cpu::AttentionShape s;
@@ -369,6 +433,10 @@ void add_config_cases(Builder& b, const ModelConfig& c, bool quick) {
   b.linear(1, 6 * Dh, Dh, "head.ada", src);
   if (c.head.type == HeadType::FlowDit) b.linear(T, Dh, Dl, "head.cross_kv", src);
   if (quick) return;
+
+  // The head's weights of >= 2 MiB (GR00T's DiT) as a step reads them: from DRAM.
+  for (const auto& nk : {std::pair{Dh, Dh}, std::pair{Mh, Dh}, std::pair{Dh, Mh}})
+    if (S <= 32 && nk.first * nk.second >= (int64_t{1} << 19)) b.linear_dram(S, nk.first, nk.second, src);
 
   // MLPs.
   b.compute_case("swiglu_mlp", "llm", dims({T, Dl, Ml}), 6.0 * T * Dl * Ml, 4.0 * (3 * Dl * Ml + 2 * T * Dl), src, [=] {
@@ -724,7 +792,7 @@ void print_kernel_bench(FILE* out, const KernelBenchReport& r) {
     char ratio[96] = "";
     if (!x.baseline.empty() && x.speed_vs_baseline > 0)
       std::snprintf(ratio, sizeof ratio, "%.3fx vs %s", x.speed_vs_baseline,
-                    x.kernel == "linear" ? "sgemm" : "naive GEMM+softmax+GEMM");
+                    x.kernel.rfind("linear", 0) == 0 ? "sgemm" : "naive GEMM+softmax+GEMM");
     char gf[16] = "-", gb[16] = "-", pk[16] = "-";
     if (x.flops > 0) std::snprintf(gf, sizeof gf, "%.2f", x.gflops);
     if (x.bytes > 0) std::snprintf(gb, sizeof gb, "%.2f", x.gbps);
