@@ -30,7 +30,6 @@
 #include <algorithm>
 #include <vector>
 
-
 #ifdef __AVX512F__
 #include <immintrin.h>
 #endif
