@@ -161,6 +161,18 @@ std::string dims(std::initializer_list<int64_t> d, const char* sep = "x") {
   return s;
 }
 
+// The bare-sgemm baseline case of an M x N x K linear (its setup is the caller's).
+Case sgemm_baseline(const std::string& kernel, int64_t M, int64_t N, int64_t K) {
+  Case base;
+  base.kernel = kernel;
+  base.variant = "openblas";
+  base.shape = dims({M, N, K});
+  base.is_baseline = true;
+  base.flops = 2.0 * M * N * K;
+  base.bytes = 4.0 * (M * K + N * K + M * N);
+  return base;
+}
+
 struct Builder {
   ThreadPool& pool;
   int threads;
@@ -183,13 +195,7 @@ struct Builder {
   // y[M, N] = x[M, K] W[N, K]^T + b, ours and bare sgemm.
   void linear(int64_t M, int64_t N, int64_t K, const std::string& what, const std::string& src) {
     const std::string shape = dims({M, N, K});
-    Case base;
-    base.kernel = "sgemm";
-    base.variant = "openblas";
-    base.shape = shape;
-    base.is_baseline = true;
-    base.flops = 2.0 * M * N * K;
-    base.bytes = 4.0 * (M * K + N * K + M * N);
+    Case base = sgemm_baseline("sgemm", M, N, K);
     const int th = threads;
     base.setup = [M, N, K, th] {
       auto x = std::make_shared<Buf>(M * K, 1), w = std::make_shared<Buf>(N * K, 2, 0.05f),
@@ -247,13 +253,7 @@ struct Builder {
   void linear_dram(int64_t M, int64_t N, int64_t K, const std::string& src) {
     const std::string shape = dims({M, N, K});
     const int64_t per = N * K, copies = std::max<int64_t>(2, ((int64_t{64} << 20) + per - 1) / per);
-    Case base;
-    base.kernel = "sgemm_dram";
-    base.variant = "openblas";
-    base.shape = shape;
-    base.is_baseline = true;
-    base.flops = 2.0 * M * N * K;
-    base.bytes = 4.0 * (M * K + N * K + M * N);
+    Case base = sgemm_baseline("sgemm_dram", M, N, K);
     const int th = threads;
     base.setup = [=] {
       auto x = std::make_shared<Buf>(M * K, 1), w = std::make_shared<Buf>(copies * per, 2, 0.05f),
