@@ -63,10 +63,9 @@ TEST_CASE("bench kernels: a bad filter is an error naming it") {
 }
 
 TEST_CASE("bench kernels: GR00T's DiT weights streaming from DRAM (panels, in place, sgemm baseline)") {
-  auto o = quick_options("_dram/");
+  auto o = quick_options("_dram/.*/17x1536x1536$");
   o.quick = false;  // the DRAM cases are left out of quick runs (>= 256 MiB each)
   o.configs = {test::source_dir() + "/models/shapes/gr00t-n1.5.json"};
-  o.filter = "_dram/.*/17x1536x1536$";
   auto rep = tool::run_kernel_bench(o);
   int panels = 0, in_place = 0, sgemm = 0;
   for (const auto& r : rep.rows) {
