@@ -1,6 +1,7 @@
 // Execution hooks: the model runs as an explicit plan of segments (docs/MODEL.md, "Segments and
 // hooks"); a hook is called before and after each one. The scheduler is written only against this.
 #pragma once
+#include <chrono>
 #include <cstdint>
 
 #include "runtime/tensor.h"
@@ -41,6 +42,7 @@ struct SegmentStats {
   double flops = 0;    // analytic FLOPs executed (0 when skipped)
   double seconds = 0;  // wall time, hooks excluded
   bool skipped = false;
+  std::chrono::steady_clock::time_point start{};  // when it began (skipped: when it was skipped)
 };
 
 }  // namespace evla

@@ -209,11 +209,11 @@ void VlaModel::run(ExecutionHooks* hooks) {
     st.skipped = hooks && hooks->before(s, io);
     st.flops = 0;
     st.seconds = 0;
+    st.start = clock::now();
     if (!st.skipped) {
-      auto t0 = clock::now();
       run_segment(s, io);
       if (s.kind == SegmentKind::LlmLayer && s.index == cfg_.llm.layers - 1) ++z_version_;
-      st.seconds = std::chrono::duration<double>(clock::now() - t0).count();
+      st.seconds = std::chrono::duration<double>(clock::now() - st.start).count();
       st.flops = segment_flops(s, s.kind != SegmentKind::HeadPrepare || prepare_ran_kv_);
     }
     if (hooks) hooks->after(s, io, st.skipped);

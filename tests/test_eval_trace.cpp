@@ -1,11 +1,12 @@
-// `evla eval --trace` lines (tools/evla/eval_trace.h) and the per-call records PolicyAgent hands
-// to on_record, with and without a scheduler.
+// `evla eval --calls` lines (tools/evla/eval_trace.h), the per-call records PolicyAgent hands to
+// on_record, with and without a scheduler, and `evla eval --trace`'s Chrome trace of the calls.
 #include <doctest/doctest.h>
 
 #include <cmath>
 #include <filesystem>
 #include <fstream>
 #include <limits>
+#include <map>
 #include <nlohmann/json.hpp>
 
 #include "runtime/policy.h"
@@ -15,6 +16,7 @@
 #include "test_helpers.h"
 #include "tools/evla/eval_trace.h"
 #include "tools/evla/policy_agent.h"
+#include "tools/evla/trace.h"
 
 using namespace evla;
 
@@ -99,4 +101,71 @@ TEST_CASE("eval trace: PolicyAgent reports every call to on_record, scheduled or
     CHECK(calls == 3);
     CHECK(agent.stats().calls == 3);
   }
+}
+
+TEST_CASE("eval trace: --trace's Chrome trace has every call with its segments and kernels inside it") {
+  const std::string model = test::source_dir() + "/models/tiny-gr00t";
+  if (!std::filesystem::exists(model + "/model.safetensors")) {
+    MESSAGE("SKIPPED: no models/tiny-gr00t");
+    return;
+  }
+  PolicyOptions opt;
+  opt.threads = 1;
+  auto p = Policy::load(model, opt);
+  sim::EnvConfig ec;
+  ec.task = sim::TaskId::PickPlace;
+  ec.image_size = p->model().config().image.height;
+  sim::Env env(ec);
+  sim::RunnerOptions ro;
+  ro.max_ticks = 8;
+  ro.execute_actions = 2;  // four calls
+  auto threshold = sched::make_scheduling_policy("threshold");
+  test::TempDir dir("chrome");
+  const std::string path = dir.str("eval.json");
+  int calls = 0;
+  {
+    tool::TraceWriter trace(path, "test eval");
+    tool::PolicyAgent agent(*p, threshold.get(), {}, 8);
+    ScopedKernelProfile profile(&trace.kernels());
+    agent.on_record = [&](const sched::StepRecord& r) {
+      tool::add_policy_call(trace, calls, agent, p->model(),
+                            tool::call_trace_json("pick_place", 3, calls, r, agent.last_wall_s()), true);
+      ++calls;
+    };
+    sim::run_episode(env, agent, 3, ro);
+    trace.close();
+  }
+  REQUIRE(calls == 4);
+  std::ifstream f(path);
+  const nlohmann::json j = nlohmann::json::parse(f);
+  std::map<int, std::pair<double, double>> call_span;
+  int decisions = 0, kernels = 0, segments = 0;
+  for (const auto& e : j["traceEvents"])
+    if (e["ph"] == "X" && e["name"] == "step") {
+      const int s = e["args"]["step"];
+      call_span[s] = {e["ts"].get<double>(), e["ts"].get<double>() + e["dur"].get<double>()};
+      CHECK(e["args"]["task"] == "pick_place");  // the --calls line's keys
+      CHECK(e["args"]["episode_step"] == s);       // one episode: its index is the trace's
+      CHECK(e["args"].contains("lB"));
+      CHECK(e["args"].contains("rho"));
+      CHECK(e["args"]["kernels"].get<int>() > 0);
+    }
+  REQUIRE(call_span.size() == 4);
+  for (const auto& e : j["traceEvents"]) {
+    if (e["ph"] == "i") {
+      CHECK(e["name"] == "decision");
+      ++decisions;
+      continue;
+    }
+    if (e["ph"] != "X" || e["name"] == "step") continue;
+    const int s = e["args"]["step"];
+    const double t0 = e["ts"], t1 = t0 + e["dur"].get<double>();
+    CHECK(t0 >= call_span[s].first - 0.01);
+    CHECK(t1 <= call_span[s].second + 1.0);
+    if (e["cat"] == "kernel") ++kernels;
+    else ++segments;
+  }
+  CHECK(decisions == 4);
+  CHECK(segments == 4 * static_cast<int>(p->model().plan().size()));
+  CHECK(kernels > 4 * 10);
 }

@@ -4,6 +4,7 @@
 #include <cstdlib>
 #include <new>
 
+#include "kernels/kernel_profile.h"
 #include "tools/evla/alloc_counter.h"
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
@@ -94,4 +95,26 @@ TEST_CASE("scheduler: aligned head reuse allocates nothing per step either (delt
     CHECK(reused >= 20);
     CHECK(diag::alloc_count() - before == 0);
   }
+}
+
+TEST_CASE("policy: a step recorded by an installed kernel profile (--trace) allocates nothing either") {
+  if (!diag::alloc_counting_available()) return;
+  auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = p->make_chunk();
+  KernelProfile profile(4096);
+  ScopedKernelProfile installed(&profile);
+  p->step(obs.view(), chunk);
+  p->step(obs.view(), chunk);
+  const uint64_t before = diag::alloc_count();
+  size_t recorded = 0;
+  for (int i = 0; i < 20; ++i) {
+    profile.clear();
+    obs.state[0] += 0.01f;
+    p->step(obs.view(), chunk);
+    recorded += profile.events().size();
+  }
+  CHECK(diag::alloc_count() - before == 0);
+  CHECK(recorded >= 20 * 10);  // the kernels were recorded, not skipped
+  CHECK(profile.dropped() == 0);
 }

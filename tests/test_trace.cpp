@@ -1,10 +1,13 @@
 // evla step --trace (tools/evla/trace.h): the file is valid Chrome trace JSON with a complete
-// event per step and per segment (laid out back to back in plan order) and an instant event per
+// event per step, per segment (at its measured start, in plan order, inside the step) and per
+// kernel (inside its step; the model's kernels inside a run segment), and an instant event per
 // scheduler decision carrying lB, lH and rho.
 #include <doctest/doctest.h>
 
 #include <fstream>
 #include <map>
+#include <string>
+#include <vector>
 #include <nlohmann/json.hpp>
 
 #include "runtime/policy.h"
@@ -23,14 +26,15 @@ TEST_CASE("trace: Chrome trace JSON with steps, segments and scheduler decisions
   auto sp = sched::make_scheduling_policy("stride-2");
   sched::ScheduledPolicy scheduled(*p, *sp);
   scheduled.reset(3, 10);
-  tool::TraceWriter tw("test");
+  test::TempDir dir("trace");
+  const std::string path = dir.str("trace.json");
+  tool::TraceWriter tw(path, "test");
   const int steps = 4;
   auto t = tool::time_steps_traced(*p, &scheduled, obs, steps, 1, &tw);
   CHECK(t.steps == steps);
   CHECK(t.mean_ms > 0);
-  test::TempDir dir("trace");
-  const std::string path = dir.str("trace.json");
-  tw.write(path);
+  CHECK(KernelProfile::installed() == nullptr);  // only during the timed steps
+  tw.close();
 
   std::ifstream f(path);
   nlohmann::json j = nlohmann::json::parse(f);  // throws on invalid JSON
@@ -41,6 +45,10 @@ TEST_CASE("trace: Chrome trace JSON with steps, segments and scheduler decisions
   int step_events = 0, seg_events = 0, decisions = 0, skipped = 0;
   std::map<int, double> step_ts, step_end;
   std::map<int, double> last_seg_end;
+  struct Span { double t0, t1; bool skipped; };
+  std::map<int, std::vector<Span>> segs;
+  std::vector<nlohmann::json> kernels;
+  std::map<int, int> step_kernel_count;
   for (const auto& e : ev) {
     REQUIRE(e.contains("ph"));
     REQUIRE(e.contains("pid"));
@@ -59,12 +67,19 @@ TEST_CASE("trace: Chrome trace JSON with steps, segments and scheduler decisions
         step_end[s] = e["ts"].get<double>() + e["dur"].get<double>();
         CHECK(e["args"].contains("lB"));
         CHECK(e["args"].contains("lH"));
+        step_kernel_count[s] = e["args"]["kernels"];
+      } else if (e["cat"] == "kernel") {
+        CHECK(e["tid"] == tool::TraceWriter::kKernelTid);
+        kernels.push_back(e);
       } else {
         ++seg_events;
-        if (e["args"].value("skipped", false)) ++skipped;
-        // Back to back in plan order: each starts where the previous one of its step ended.
-        if (last_seg_end.count(s)) CHECK(e["ts"].get<double>() == doctest::Approx(last_seg_end[s]));
-        last_seg_end[s] = e["ts"].get<double>() + e["dur"].get<double>();
+        const bool skip = e["args"].value("skipped", false);
+        if (skip) ++skipped;
+        // In plan order at their measured starts: none begins before the previous one ended.
+        const double t0 = e["ts"], t1 = t0 + e["dur"].get<double>();
+        if (last_seg_end.count(s)) CHECK(t0 >= last_seg_end[s] - 0.01);
+        last_seg_end[s] = t1;
+        segs[s].push_back({t0, t1, skip});
       }
     } else if (ph == "i") {
       CHECK(e["name"] == "decision");
@@ -79,6 +94,32 @@ TEST_CASE("trace: Chrome trace JSON with steps, segments and scheduler decisions
   CHECK(decisions == steps);
   CHECK(skipped > 0);  // stride-2 reuses something on every other step
   for (const auto& [s, end] : last_seg_end) CHECK(end <= step_end[s] + 1.0);
+  for (const auto& [s, v] : segs) CHECK(v.front().t0 >= step_ts[s] - 0.01);
+  // Kernels: inside their step; the model's (linear, attention) inside a segment that ran.
+  REQUIRE(!kernels.empty());
+  std::map<std::string, int> by_name;
+  std::map<int, int> per_step;
+  for (const auto& e : kernels) {
+    const int s = e["args"]["step"];
+    const double t0 = e["ts"], t1 = t0 + e["dur"].get<double>();
+    CHECK(t0 >= step_ts[s] - 0.01);
+    CHECK(t1 <= step_end[s] + 1.0);
+    const std::string name = e["name"];
+    by_name[name]++;
+    per_step[s]++;
+    if (name == "linear" || name == "attention") {
+      bool inside = false;
+      for (const Span& g : segs[s]) inside |= !g.skipped && t0 >= g.t0 - 0.01 && t1 <= g.t1 + 0.01;
+      CHECK_MESSAGE(inside, name << " at " << t0 << " us of step " << s << " lies in no run segment");
+      CHECK(e["args"]["mflop"].get<double>() > 0);
+      CHECK(e["args"]["shape"].get<std::string>().find('x') != std::string::npos);
+    }
+  }
+  CHECK(by_name["linear"] > 0);
+  CHECK(by_name["attention"] > 0);
+  CHECK(by_name["centred_gram"] > 0);  // the scheduler's CKA probe, between segments
+  for (const auto& [s, n] : per_step) CHECK(step_kernel_count[s] == n);
+  CHECK(per_step.size() == static_cast<size_t>(steps));
   // Segment names follow the plan.
   bool vision = false, layer0 = false, head0 = false;
   for (const auto& e : ev) {

@@ -30,6 +30,7 @@
 #include "kernels/cpu/attention_internal.h"
 #include "kernels/cpu/attention_lanes.h"
 #include "kernels/cpu/parallel_inl.h"
+#include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
@@ -798,6 +799,12 @@ void attention_impl(ThreadPool& pool, const Tensor& q, const Tensor& k, const Te
 
 void attention(ThreadPool& pool, const Tensor& q, const Tensor& k, const Tensor& v, Tensor& out,
                const AttentionShape& s) {
+  // FLOPs of the (query, key) pairs computed: 4 head_dim per pair and head (QK^T and PV).
+  const int64_t Tq = q.rows(), Tk = k.rows();
+  double pairs = double(Tq) * double(Tk);
+  if (s.causal) pairs = Tq <= Tk ? double(Tq) * double(Tk - Tq) + 0.5 * double(Tq) * double(Tq + 1)
+                                 : 0.5 * double(Tk) * double(Tk + 1);
+  KernelScope scope("attention", 4.0 * pairs * s.head_dim * s.heads, Tq, Tk, s.heads, s.head_dim);
   attention_impl(pool, q, k, v, out, s, false);
 }
 

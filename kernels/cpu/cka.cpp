@@ -14,6 +14,7 @@
 
 #include "kernels/cpu/activations_inl.h"
 #include "kernels/cpu/parallel_inl.h"
+#include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
@@ -91,6 +92,7 @@ double linear_cka(ThreadPool& pool, const Tensor& x, const Tensor& y, float* scr
                 "] and Y [" + std::to_string(y.rows()) + ", " + std::to_string(y.cols()) +
                 "] differ");
   const int64_t T = x.rows(), D = x.cols();
+  KernelScope scope("linear_cka", 4.0 * T * D * std::min(T, D) + (T < D ? 0 : 2.0 * T * D * D), T, D);
   if (T == 0 || D == 0) return 0.0;
   double* means = reinterpret_cast<double*>(scratch);
   float* xc = scratch + 2 * D;
@@ -118,6 +120,7 @@ void centred_gram(ThreadPool& pool, const Tensor& x, float* gram_out, double* no
                   float* scratch) {
   check_2d(x, "centred_gram");
   const int64_t T = x.rows(), D = x.cols();
+  KernelScope scope("centred_gram", 2.0 * T * T * D, T, D);
   double* means = reinterpret_cast<double*>(scratch);
   float* xc = scratch + 2 * D;
   centre(pool, x, means, xc);
@@ -129,6 +132,7 @@ double cka_with_anchor(ThreadPool& pool, const Tensor& x, const float* anchor_gr
                        double anchor_norm, float* scratch) {
   check_2d(x, "cka_with_anchor");
   const int64_t T = x.rows(), D = x.cols();
+  KernelScope scope("cka_with_anchor", 2.0 * T * T * D, T, D);
   double* means = reinterpret_cast<double*>(scratch);
   float* xc = scratch + 2 * D;
   float* g = xc + T * D;

@@ -5,15 +5,23 @@
 #include <string>
 
 #include "kernels/cpu/activations_inl.h"
+#include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
 namespace evla::cpu {
 
-void gelu_tanh(float* x, int64_t n) { gelu_tanh_inplace(x, n); }
-void silu(float* x, int64_t n) { silu_inplace(x, n); }
+void gelu_tanh(float* x, int64_t n) {
+  KernelScope scope("gelu_tanh", 0, n);
+  gelu_tanh_inplace(x, n);
+}
+void silu(float* x, int64_t n) {
+  KernelScope scope("silu", 0, n);
+  silu_inplace(x, n);
+}
 
 void gated_residual(Tensor& x, const Tensor& y, const float* gate) {
+  KernelScope scope("gated_residual", 0, x.rows(), x.cols());
   if (x.rows() != y.rows() || x.cols() != y.cols())
     throw Error("gated_residual: x [" + std::to_string(x.rows()) + ", " +
                 std::to_string(x.cols()) + "] and y [" + std::to_string(y.rows()) + ", " +
@@ -27,15 +35,18 @@ void gated_residual(Tensor& x, const Tensor& y, const float* gate) {
 }
 
 void add(const float* a, const float* b, float* y, int64_t n) {
+  KernelScope scope("add", 0, n);
   for (int64_t i = 0; i < n; ++i) y[i] = a[i] + b[i];
 }
 
 void euler_step(float* x, const float* v, float dt, int64_t n) {
+  KernelScope scope("euler_step", 0, n);
   for (int64_t i = 0; i < n; ++i) x[i] += dt * v[i];
 }
 
 void ddim_step(float* x, const float* eps, float alpha_bar, float alpha_bar_prev, float clip,
                int64_t n) {
+  KernelScope scope("ddim_step", 0, n);
   if (!(alpha_bar > 0.f) || alpha_bar > 1.f || !(alpha_bar_prev > 0.f) || alpha_bar_prev > 1.f)
     throw Error("ddim_step: alpha_bar " + std::to_string(alpha_bar) + " and alpha_bar_prev " +
                 std::to_string(alpha_bar_prev) + " must be in (0, 1]");
@@ -60,6 +71,7 @@ void ddim_step(float* x, const float* eps, float alpha_bar, float alpha_bar_prev
 }
 
 void timestep_embedding(float t, int dim, float* out) {
+  KernelScope scope("timestep_embedding", 0, dim);
   if (dim <= 0 || dim % 2 != 0)
     throw Error("timestep_embedding: dim " + std::to_string(dim) + " must be even and positive");
   const int half = dim / 2;

@@ -12,6 +12,7 @@
 #include "kernels/cpu/panel_gemm.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/cpu/skinny_gemm.h"
+#include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
@@ -81,6 +82,7 @@ void gemm_block(const float* x, int64_t ldx, const float* w, int64_t K, float* y
 void linear(ThreadPool& pool, const Tensor& x, const Tensor& w, const float* bias, Tensor& y,
             Epilogue ep, bool accumulate, const float* panels) {
   const int64_t M = x.rows(), K = x.cols(), N = w.rows();
+  KernelScope scope("linear", 2.0 * M * N * K, M, N, K);
   if (w.cols() != K || y.rows() != M || y.cols() != N)
     throw Error("linear: shape mismatch: x [" + std::to_string(M) + ", " + std::to_string(K) +
                 "], w [" + std::to_string(N) + ", " + std::to_string(w.cols()) + "], y [" +

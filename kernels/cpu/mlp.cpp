@@ -8,6 +8,7 @@
 #include "kernels/cpu/activations_inl.h"
 #include "kernels/cpu/panel_gemm.h"
 #include "kernels/cpu/parallel_inl.h"
+#include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
@@ -17,6 +18,7 @@ void swiglu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w_gate, const T
                 const Tensor& w_down, Tensor& y, float* scratch, bool accumulate,
                 const MlpPanels& panels) {
   const int64_t M = x.rows(), D = x.cols(), F = w_gate.rows();
+  KernelScope scope("swiglu_mlp", 6.0 * M * D * F, M, D, F);
   if (w_gate.cols() != D || w_up.rows() != F || w_up.cols() != D || w_down.rows() != y.cols() ||
       w_down.cols() != F || y.rows() != M || w_gate.row_stride() != D || w_up.row_stride() != D)
     throw Error("swiglu_mlp: shape mismatch: x [" + std::to_string(M) + ", " + std::to_string(D) +
@@ -63,6 +65,7 @@ void gelu_mlp(ThreadPool& pool, const Tensor& x, const Tensor& w1, const float* 
               const Tensor& w2, const float* b2, Tensor& y, float* scratch, bool accumulate,
               const MlpPanels& panels) {
   const int64_t M = x.rows(), F = w1.rows();
+  KernelScope scope("gelu_mlp", 4.0 * M * x.cols() * F, M, x.cols(), F);
   if (w2.cols() != F)
     throw Error("gelu_mlp: fc1 has " + std::to_string(F) + " outputs but fc2 takes " +
                 std::to_string(w2.cols()));
@@ -87,6 +90,7 @@ void patch_embed(ThreadPool& pool, const uint8_t* image, int height, int width, 
                 std::to_string(pos.cols()) + "], out [" + std::to_string(out.rows()) + ", " +
                 std::to_string(out.cols()) + "]");
   const int64_t D = w.rows();
+  KernelScope scope("patch_embed", 2.0 * Np * K * D, Np, K, D);
   // im2col + normalisation p/127.5 - 1, and out = pos (the GEMM then accumulates onto it).
   pool.parallel_for(Np, [&](int64_t p0, int64_t p1) {
     for (int64_t p = p0; p < p1; ++p) {

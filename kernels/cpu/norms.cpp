@@ -7,6 +7,7 @@
 
 #include "kernels/cpu/activations_inl.h"
 #include "kernels/cpu/parallel_inl.h"
+#include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
@@ -24,6 +25,7 @@ void check_same(const Tensor& x, const Tensor& y, const char* op) {
 }  // namespace
 
 void rmsnorm(ThreadPool& pool, const Tensor& x, const float* w, float eps, Tensor& y) {
+  KernelScope scope("rmsnorm", 0, x.rows(), x.cols());
   check_same(x, y, "rmsnorm");
   const int64_t n = x.cols();
   pool.parallel_for(x.rows(), [&](int64_t r0, int64_t r1) {
@@ -39,6 +41,7 @@ void rmsnorm(ThreadPool& pool, const Tensor& x, const float* w, float eps, Tenso
 
 void layernorm(ThreadPool& pool, const Tensor& x, const float* w, const float* b, float eps,
                Tensor& y) {
+  KernelScope scope("layernorm", 0, x.rows(), x.cols());
   check_same(x, y, "layernorm");
   const int64_t n = x.cols();
   pool.parallel_for(x.rows(), [&](int64_t r0, int64_t r1) {
@@ -63,6 +66,7 @@ void layernorm(ThreadPool& pool, const Tensor& x, const float* w, const float* b
 
 void adaln_modulate(ThreadPool& pool, const Tensor& x, const float* shift, const float* scale,
                     float eps, Tensor& y) {
+  KernelScope scope("adaln_modulate", 0, x.rows(), x.cols());
   check_same(x, y, "adaln_modulate");
   const int64_t n = x.cols();
   pool.parallel_for(x.rows(), [&](int64_t r0, int64_t r1) {

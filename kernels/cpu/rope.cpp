@@ -7,6 +7,7 @@
 #include <string>
 
 #include "kernels/cpu/parallel_inl.h"
+#include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
 #include "runtime/error.h"
 
@@ -17,6 +18,7 @@ constexpr int kReanchor = 32;
 }  // namespace
 
 void rope(ThreadPool& pool, Tensor& x, int heads, int head_dim, float theta, int pos0) {
+  KernelScope scope("rope", 0, x.rows(), heads, head_dim);
   if (head_dim <= 0 || head_dim % 2 != 0 || head_dim / 2 > kMaxHalf)
     throw Error("rope: head_dim " + std::to_string(head_dim) + " must be even and <= " +
                 std::to_string(2 * kMaxHalf));

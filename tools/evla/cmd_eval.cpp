@@ -16,6 +16,7 @@
 #include "tools/evla/backend_args.h"
 #include "tools/evla/command.h"
 #include "tools/evla/eval_trace.h"
+#include "tools/evla/trace.h"
 #include "tools/evla/labeling_agent.h"
 #include "tools/evla/policy_agent.h"
 #include "tools/evla/schedule_plot.h"
@@ -26,7 +27,7 @@ namespace {
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
   std::string probe = "probe-first", level1 = "residual", head_reuse = "fixed", latency = "none", profile = "robot-72ms";
-  std::string json, markdown, trace, plot, record_expert;
+  std::string json, markdown, trace, calls, plot, record_expert;
   BackendArgs backend;
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
@@ -96,9 +97,17 @@ int run_eval() {
                   std::to_string(args.seed));
     sim::ensure_writable_dir(args.record_expert);
   }
-  std::unique_ptr<CallTraceFile> trace;
-  if (!args.trace.empty()) trace = std::make_unique<CallTraceFile>(args.trace);
-  int64_t trace_lines = 0;
+  std::unique_ptr<CallTraceFile> calls;
+  if (!args.calls.empty()) calls = std::make_unique<CallTraceFile>(args.calls);
+  int64_t call_lines = 0;
+  std::unique_ptr<TraceWriter> trace;
+  if (!args.trace.empty()) {
+    trace = std::make_unique<TraceWriter>(args.trace, "evla eval");
+    trace->thread_name(TraceWriter::kEpisodeTid, "episodes");
+  }
+  // Kernels of this thread record into the trace's profile; each call takes those inside it.
+  ScopedKernelProfile kernel_profile(trace ? &trace->kernels() : KernelProfile::installed());
+  int trace_calls = 0;
   int plots = 0;
   const std::vector<sim::TaskId> tasks = sim::parse_task_list(args.tasks);
   PolicyOptions popt;
@@ -143,11 +152,15 @@ int run_eval() {
     r.task = sim::task_name(task);
     r.full_flops = full;
     uint64_t episode_seed = 0;
-    if (trace)
+    if (calls || trace)
       agent.on_record = [&](const sched::StepRecord& rec) {
-        trace->write(call_trace_json(r.task, episode_seed, static_cast<int>(agent.episode_records().size()) - 1, rec,
-                                     agent.last_wall_s()));
-        trace_lines++;
+        const nlohmann::ordered_json line = call_trace_json(
+            r.task, episode_seed, static_cast<int>(agent.episode_records().size()) - 1, rec, agent.last_wall_s());
+        if (calls) {
+          calls->write(line);
+          call_lines++;
+        }
+        if (trace) add_policy_call(*trace, trace_calls++, agent, policy->model(), line, scheduler != nullptr);
       };
     std::unique_ptr<LabelingAgent> labeler;
     sim::RecordInfo rinfo;
@@ -166,8 +179,14 @@ int run_eval() {
       episode_seed = static_cast<uint64_t>(args.seed + e);
       const bool plot = !args.plot.empty() && e < args.plot_episodes;
       ro.record_steps = ro.record_images = plot || labeler;  // frames: plotted or recorded episodes
+      const double episode_ts = trace ? trace->now_us() : 0.0;
       sim::EpisodeResult er = labeler ? sim::run_episode(env, *labeler, episode_seed, ro)
                                       : sim::run_episode(env, agent, episode_seed, ro);
+      if (trace)
+        trace->complete(r.task + " ep " + std::to_string(episode_seed), "episode", episode_ts,
+                        trace->now_us() - episode_ts, TraceWriter::kEpisodeTid,
+                        {{"task", r.task}, {"episode", episode_seed}, {"success", er.success},
+                         {"calls", agent.episode_records().size()}});
       if (plot) write_episode_plots(r.task, er, agent, full, ec.image_size, plots);
       if (labeler)
         sim::write_episode((std::filesystem::path(args.record_expert) / r.task / ("ep_" + std::to_string(episode_seed))).string(), er,
@@ -233,9 +252,14 @@ int run_eval() {
     f << doc.dump(2) << "\n";
     if (!f) throw Error(args.json + ": cannot write");
   }
+  if (calls) {
+    calls->close();
+    std::printf("evla eval: %lld call lines in %s\n", static_cast<long long>(call_lines), args.calls.c_str());
+  }
   if (trace) {
     trace->close();
-    std::printf("evla eval: %lld trace lines in %s\n", static_cast<long long>(trace_lines), args.trace.c_str());
+    std::printf("evla eval: %d policy calls, %zu events in %s (Chrome trace JSON: chrome://tracing or ui.perfetto.dev)\n",
+                trace_calls, trace->size(), args.trace.c_str());
   }
   if (plots) std::printf("evla eval: %d schedule timelines and rollout contact sheets in %s\n", plots, args.plot.c_str());
   if (!args.markdown.empty()) {
@@ -274,7 +298,9 @@ Registrar reg{"eval",
                 c->add_flag("--wrist-camera", args.wrist, "render the wrist camera too");
                 c->add_option("--json", args.json, "write the results as JSON");
                 c->add_option("--markdown", args.markdown, "write the results as a markdown table");
-                c->add_option("--trace", args.trace, "write one JSON line per policy call (levels, signals, FLOPs, wall ms)");
+                c->add_option("--trace", args.trace,
+                              "write a Chrome trace JSON: episodes, policy calls, segments, kernels, scheduler decisions");
+                c->add_option("--calls", args.calls, "write one JSON line per policy call (levels, signals, FLOPs, wall ms)");
                 c->add_option("--plot", args.plot, "write <task>_ep<seed>_schedule.png and _rollout.png into this folder");
                 c->add_option("--plot-episodes", args.plot_episodes, "episodes per task plotted with --plot (the first N)");
                 c->add_option("--record-expert", args.record_expert,

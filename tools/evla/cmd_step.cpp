@@ -26,6 +26,9 @@ struct StepArgs {
 } args;
 
 int run_step() {
+  // Opened first: a path that cannot be written fails before a long model load.
+  std::unique_ptr<TraceWriter> trace;
+  if (!args.trace.empty()) trace = std::make_unique<TraceWriter>(args.trace, "evla step");
   PolicyOptions opt;
   opt.threads = args.threads;
   args.backend.apply(opt);
@@ -50,11 +53,9 @@ int run_step() {
       scheduled->reset(args.seed, args.steps + args.warmup);
       std::printf("  scheduler %s (probe-first, residual level 1)\n", sp->name().c_str());
     }
-    std::unique_ptr<TraceWriter> trace;
-    if (!args.trace.empty()) trace = std::make_unique<TraceWriter>("evla step " + c.name);
     t = time_steps_traced(*policy, scheduled.get(), obs, args.steps, args.warmup, trace.get());
     if (trace) {
-      trace->write(args.trace);
+      trace->close();
       std::printf("  trace: %s (%zu events; open in chrome://tracing or ui.perfetto.dev)\n", args.trace.c_str(),
                   trace->size());
     }
@@ -86,7 +87,7 @@ Registrar reg{"step",
                 args.backend.add_options(c);
                 c->add_flag("--print-actions", args.print_actions, "print the last action chunk");
                 c->add_option("--trace", args.trace,
-                              "write a Chrome trace JSON of the timed steps (segments, scheduler decisions)");
+                              "write a Chrome trace JSON of the timed steps (segments, kernels, scheduler decisions)");
                 c->add_option("--scheduler", args.scheduler,
                               "run the steps through the ElegantVLA ladder with this scheduling policy "
                               "(full, random[:p], stride-K, threshold, ...); default: no scheduler");

@@ -1,8 +1,7 @@
-// `evla eval --trace FILE`: one JSON object per line per policy call (JSON Lines), so that a long
-// evaluation streams to disk instead of building one document in memory, and `grep`/`jq -c`
-// work on it line by line. (tools/evla/trace.h's TraceWriter is a different thing: a Chrome
-// Trace Event document of segment timings, built in memory and written at the end.)
-// Keys of a line: README.md, "evla eval --trace".
+// `evla eval --calls FILE`: one JSON object per line per policy call (JSON Lines), so that a long
+// evaluation streams to disk and `grep`/`jq -c` work on it line by line. (`evla eval --trace` is
+// the Chrome trace of tools/evla/trace.h, whose call events carry the same keys as their args.)
+// Keys of a line: README.md, "evla eval --calls".
 #pragma once
 #include <cstdint>
 #include <fstream>

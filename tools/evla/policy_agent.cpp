@@ -59,6 +59,7 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
   for (int i = 0; i < c.image.cameras; ++i) views_[i] = ImageView{obs.images[i].data(), obs.height, obs.width};
   Observation o{views_, obs.state, obs.instruction};
   auto t0 = std::chrono::steady_clock::now();
+  last_start_ = t0;
   double flops = 0;
   sched::StepRecord rec;
   if (scheduled_) {

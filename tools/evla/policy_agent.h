@@ -3,6 +3,7 @@
 // the chunk from full compute on the same observation (a shadow full-compute policy).
 #pragma once
 #include <array>
+#include <chrono>
 #include <functional>
 #include <memory>
 #include <vector>
@@ -47,8 +48,9 @@ class PolicyAgent : public sim::Agent {
   const sched::StepRecord* last_record() const { return scheduled_ ? &scheduled_->record() : nullptr; }
   // Per-call records of the current episode (for plots), with or without a scheduler.
   const std::vector<sched::StepRecord>& episode_records() const { return records_; }
-  // Wall time of the last call's policy step (seconds).
+  // Wall time of the last call's policy step (seconds), and when it started.
   double last_wall_s() const { return last_wall_s_; }
+  std::chrono::steady_clock::time_point last_start() const { return last_start_; }
 
  private:
   Policy& policy_;
@@ -62,6 +64,7 @@ class PolicyAgent : public sim::Agent {
   std::vector<sched::StepRecord> records_;
   sched::MotionSignals motion_;  // signals of the unscheduled path's records
   double last_wall_s_ = 0;
+  std::chrono::steady_clock::time_point last_start_{};
 };
 
 }  // namespace evla::tool
