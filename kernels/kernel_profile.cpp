@@ -45,7 +45,17 @@ int64_t KernelProfile::open(const char* name, double flops, int64_t d0, int64_t 
   e.flops = flops;
   e.begin_ns = now_ns();
   e.end_ns = e.begin_ns;
+  e.device = false;
   return static_cast<int64_t>(size_++);
+}
+
+void KernelProfile::record(const char* name, double flops, int64_t d0, int64_t d1, int64_t d2, int64_t d3,
+                           int64_t begin_ns, int64_t end_ns) {
+  const int64_t i = open(name, flops, d0, d1, d2, d3);
+  if (i < 0) return;
+  events_[i].begin_ns = begin_ns;
+  events_[i].end_ns = end_ns;
+  events_[i].device = true;
 }
 
 void KernelProfile::close(int64_t index) {

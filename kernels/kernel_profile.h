@@ -18,6 +18,7 @@ struct KernelEvent {
   int64_t dims[4] = {-1, -1, -1, -1};  // its shape, -1 past the last (linear: M, N, K)
   double flops = 0;        // analytic FLOPs (0 for memory-bound ops)
   int64_t begin_ns = 0, end_ns = 0;  // std::chrono::steady_clock, since its epoch
+  bool device = false;     // timed on a device (record()): dims are its workgroup grid
 };
 
 class KernelProfile {
@@ -38,6 +39,9 @@ class KernelProfile {
   // Makes p the calling thread's profile (nullptr uninstalls); returns the previous one.
   static KernelProfile* install(KernelProfile* p);
 
+  // A finished device event whose times are known (a GPU dispatch, kernels/vulkan/context.h).
+  void record(const char* name, double flops, int64_t d0, int64_t d1, int64_t d2, int64_t d3,
+              int64_t begin_ns, int64_t end_ns);
   // For KernelScope: opens an event (its index, or -1 when full) and closes it.
   int64_t open(const char* name, double flops, int64_t d0, int64_t d1, int64_t d2, int64_t d3);
   void close(int64_t index);

@@ -60,6 +60,7 @@ void Policy::open_vulkan(const PolicyOptions& options) {
       vk::ContextOptions co;
       co.device_index = options.vulkan_device;
       co.validation = co.require_validation = options.vulkan_validation;
+      co.timestamps = options.vulkan_timestamps;
       co.device_pool_bytes = 1ull << 20;  // the model sizes its own pools
       std::string log;
       own_context_ = vk::open_backend(options.backend, co, &log);

@@ -26,6 +26,7 @@ struct PolicyOptions {
   bool vulkan_validation = false;  // the Khronos validation layer (must be installed)
   bool vulkan_f16 = false;         // linear weights as F16 on the device (16-bit storage)
   std::string vulkan_cpu_segments;  // groups kept on the CPU: vision,llm,head (debugging)
+  bool vulkan_timestamps = false;   // time every dispatch (traces: vk::ContextOptions::timestamps)
   // >= 0: replaces the config's head.noise_scale (x^0 = scale * N(0, I)); < 0: the config's.
   float noise_scale = -1.f;
   // A Vulkan context to use instead of creating one (borrowed; must outlive the policy). Tests

@@ -1,7 +1,12 @@
 // The whole model on the Vulkan backend (runtime/vulkan_graph.h): golden parity for both head
 // types, the per-segment CPU fallback, F16 weights, the scheduler's ladder unchanged, no heap
-// allocation per step, and the backend choice rules. Validation layer on (testing.h context).
+// allocation per step, the backend choice rules, and traced steps with the device's dispatches. Validation layer on (testing.h context).
 #include <doctest/doctest.h>
+
+#include <cstdlib>
+#include <fstream>
+#include <map>
+#include <nlohmann/json.hpp>
 
 #include "kernels/vulkan/testing.h"
 #include "runtime/vulkan_graph.h"
@@ -10,6 +15,7 @@
 #include "tests/head_reuse_check.h"
 #include "tests/safety_helpers.h"
 #include "tools/evla/alloc_counter.h"
+#include "tools/evla/trace.h"
 
 using namespace evla;
 using namespace evla::vk::testing;
@@ -273,4 +279,59 @@ EVLA_VK_TEST("vulkan: a NaN hidden state is found on the device; the step runs a
     REQUIRE(probe.caches_on_device());  // the finiteness checks run on the device
   }
   test::check_nan_forces_full(*p);
+}
+
+EVLA_VK_TEST("vulkan: a traced step has the device's dispatches inside their segments (timestamps)") {
+  vk::ContextOptions co;
+  co.validation = co.require_validation = std::getenv("EVLA_VULKAN_NO_VALIDATION") == nullptr;
+  co.device_pool_bytes = 1ull << 20;
+  co.timestamps = true;
+  vk::Context ctx(co);
+  if (!ctx.timestamps()) {
+    MESSAGE("SKIPPED: the device has no timestamps on its compute queue");
+    return;
+  }
+  PolicyOptions opt = on_vulkan();
+  opt.vulkan_context = &ctx;
+  auto p = Policy::load(test::data_path("golden_flow"), opt);
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  test::TempDir dir("vktrace");
+  const std::string path = dir.str("trace.json");
+  {
+    tool::TraceWriter tw(path, "test");
+    tool::time_steps_traced(*p, nullptr, obs, 2, 1, &tw);
+    tw.close();
+  }
+  std::ifstream f(path);
+  const nlohmann::json j = nlohmann::json::parse(f);
+  struct Span { double t0, t1; };
+  std::map<int, std::vector<Span>> segs;
+  std::vector<nlohmann::json> dispatches;
+  for (const auto& e : j["traceEvents"]) {
+    if (e["ph"] != "X") continue;
+    if (e["cat"] == "segment") segs[e["args"]["step"]].push_back({e["ts"], e["ts"].get<double>() + e["dur"].get<double>()});
+    if (e["cat"] == "kernel") dispatches.push_back(e);
+  }
+  REQUIRE(dispatches.size() > 20);
+  for (const auto& e : dispatches) {
+    CHECK(e["args"]["device"] == true);
+    CHECK(e["args"].contains("grid"));
+    const double t0 = e["ts"], t1 = t0 + e["dur"].get<double>();
+    bool inside = false;
+    for (const Span& s : segs[e["args"]["step"]]) inside |= t0 >= s.t0 - 0.01 && t1 <= s.t1 + 0.01;
+    CHECK_MESSAGE(inside, e["name"] << " at " << t0 << " us lies in no segment");
+  }
+  // Recording the dispatches allocates nothing on the stepping thread either (driver calls aside).
+  if (diag::alloc_counting_available()) {
+    KernelProfile profile(4096);
+    ScopedKernelProfile installed(&profile);
+    ActionChunk chunk = p->make_chunk();
+    p->step(obs.view(), chunk);
+    profile.clear();
+    const uint64_t before = diag::thread_alloc_count();
+    p->step(obs.view(), chunk);
+    CHECK(diag::thread_alloc_count() - before == 0);
+    CHECK(profile.events().size() > 20);
+  }
+  CHECK(ctx.validation_message_count() == 0);
 }

@@ -1,10 +1,12 @@
 #include "kernels/vulkan/context.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 
+#include "kernels/kernel_profile.h"
 #include "kernels/vulkan/loader.h"
 #include "kernels/vulkan/spirv.h"
 
@@ -100,8 +102,10 @@ DeviceInfo query_device(VkPhysicalDevice pd, int index, uint32_t min_shared) {
   for (uint32_t i = 0; i < nq; ++i)
     if ((q[i].queueFlags & VK_QUEUE_COMPUTE_BIT) && q[i].queueCount > 0) {
       d.compute_queue_family = static_cast<int>(i);
+      d.timestamp_valid_bits = q[i].timestampValidBits;
       break;
     }
+  d.timestamp_period = p.limits.timestampPeriod;
   if (d.unsuitable.empty() && d.compute_queue_family < 0) d.unsuitable = "no compute queue";
   if (d.unsuitable.empty() && d.shared_memory < min_shared)
     d.unsuitable = "shared memory " + std::to_string(d.shared_memory) + " B < required " +
@@ -508,6 +512,10 @@ void Context::create_device(const ContextOptions& opts) {
   check(vkCreateFence(device_, &fi, nullptr, &fence_), "vkCreateFence");
   VkPipelineCacheCreateInfo ci{VK_STRUCTURE_TYPE_PIPELINE_CACHE_CREATE_INFO};
   check(vkCreatePipelineCache(device_, &ci, nullptr, &pipeline_cache_), "vkCreatePipelineCache");
+  timestamps_ = opts.timestamps && info_.timestamp_valid_bits > 0 && info_.timestamp_period > 0;
+  if (opts.timestamps && !timestamps_)
+    std::fprintf(stderr, "vulkan: device '%s' has no timestamps on its compute queue: its dispatches are not timed\n",
+                 info_.name.c_str());
 }
 
 Context::~Context() { destroy(); }
@@ -577,6 +585,16 @@ void Context::submit(const Cmd& cmd) {
     check(vkQueueSubmit(queue_, 1, &si, fence_), "vkQueueSubmit");
   }
   fence_pending_ = true;
+}
+
+void Context::run(const Cmd& cmd) {
+  submit(cmd);
+  wait();
+  if (!timestamps_) return;
+  if (KernelProfile* p = KernelProfile::installed())
+    cmd.report(*p, std::chrono::duration_cast<std::chrono::nanoseconds>(
+                       std::chrono::steady_clock::now().time_since_epoch())
+                       .count());
 }
 
 void Context::wait() {
@@ -861,12 +879,55 @@ Cmd::Cmd(Context& ctx) : ctx_(ctx) {
   ai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
   ai.commandBufferCount = 1;
   check(vkAllocateCommandBuffers(ctx.vk_device(), &ai, &cb_), "vkAllocateCommandBuffers");
+  if (ctx.timestamps()) {
+    VkQueryPoolCreateInfo qi{VK_STRUCTURE_TYPE_QUERY_POOL_CREATE_INFO};
+    qi.queryType = VK_QUERY_TYPE_TIMESTAMP;
+    qi.queryCount = kMaxTimestamps;
+    VkResult r = vkCreateQueryPool(ctx.vk_device(), &qi, nullptr, &queries_);
+    if (r != VK_SUCCESS) {
+      vkFreeCommandBuffers(ctx.vk_device(), ctx.command_pool(), 1, &cb_);
+      check(r, "vkCreateQueryPool");
+    }
+    timed_cmds_.reserve(kMaxTimestamps - 1);
+    ticks_.resize(kMaxTimestamps);
+  }
 }
 
 Cmd::~Cmd() {
   if (cb_) {
     ctx_.wait();
     vkFreeCommandBuffers(ctx_.vk_device(), ctx_.command_pool(), 1, &cb_);
+  }
+  if (queries_) vkDestroyQueryPool(ctx_.vk_device(), queries_, nullptr);
+}
+
+void Cmd::stamp(const char* name, uint32_t gx, uint32_t gy, uint32_t gz) {
+  if (!queries_) return;
+  if (timed_ >= kMaxTimestamps) {
+    ++untimed_;
+    return;
+  }
+  // BOTTOM_OF_PIPE: written once every earlier command has finished.
+  vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT, queries_, timed_++);
+  if (name) timed_cmds_.push_back({name, {gx, gy, gz}});
+}
+
+void Cmd::report(KernelProfile& profile, int64_t end_ns) const {
+  if (!queries_ || timed_ < 2) return;
+  DriverCall dc;
+  check(vkGetQueryPoolResults(ctx_.vk_device(), queries_, 0, timed_, timed_ * sizeof(uint64_t), ticks_.data(),
+                              sizeof(uint64_t), VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT),
+        "vkGetQueryPoolResults");
+  const uint32_t bits = ctx_.device().timestamp_valid_bits;
+  const uint64_t mask = bits >= 64 ? ~0ull : (1ull << bits) - 1;
+  const double ns_per_tick = ctx_.device().timestamp_period;
+  const uint64_t last = ticks_[timed_ - 1];
+  auto host_ns = [&](uint64_t t) {  // the GPU's interval to the last timestamp, back from end_ns
+    return end_ns - static_cast<int64_t>(static_cast<double>((last - t) & mask) * ns_per_tick);
+  };
+  for (uint32_t i = 0; i + 1 < timed_; ++i) {
+    const Timed& c = timed_cmds_[i];
+    profile.record(c.name, 0, c.grid[0], c.grid[1], c.grid[2], -1, host_ns(ticks_[i]), host_ns(ticks_[i + 1]));
   }
 }
 
@@ -880,6 +941,12 @@ void Cmd::begin() {
   dispatches_ = barriers_ = 0;
   // Make the previous submission's writes (and transfers) visible to this one.
   full_barrier(cb_, kAllAccess, kAllStages);
+  timed_ = untimed_ = 0;
+  timed_cmds_.clear();
+  if (queries_) {
+    vkCmdResetQueryPool(cb_, queries_, 0, kMaxTimestamps);
+    stamp(nullptr, 0, 0, 0);  // query 0: the start
+  }
 }
 
 void Cmd::end() {
@@ -938,6 +1005,7 @@ void Cmd::dispatch(const char* shader, std::initializer_list<uint32_t> spec,
   vkCmdPushConstants(cb_, p.layout, VK_SHADER_STAGE_COMPUTE_BIT, 0, kMaxPushBytes, pc);
   vkCmdDispatch(cb_, gx, gy, gz);
   ++dispatches_;
+  stamp(shader, gx, gy, gz);
 }
 
 void Cmd::copy(const Buffer& src, const Buffer& dst, uint64_t bytes) {
@@ -946,6 +1014,7 @@ void Cmd::copy(const Buffer& src, const Buffer& dst, uint64_t bytes) {
         {Range{dst.handle(), dst.offset, dst.offset + bytes}});
   VkBufferCopy c{src.offset, dst.offset, bytes};
   vkCmdCopyBuffer(cb_, src.handle(), dst.handle(), 1, &c);
+  stamp("copy", static_cast<uint32_t>(bytes / 4), 1, 1);
 }
 
 void Cmd::fill(const Buffer& dst, uint32_t word) {
@@ -953,6 +1022,7 @@ void Cmd::fill(const Buffer& dst, uint32_t word) {
   if (dst.size % 4) fail(ErrorKind::Runtime, "fill: size not a multiple of 4");
   track({}, {range_of(dst)});
   vkCmdFillBuffer(cb_, dst.handle(), dst.offset, dst.size, word);
+  stamp("fill", static_cast<uint32_t>(dst.size / 4), 1, 1);
 }
 
 }  // namespace evla::vk

@@ -16,6 +16,10 @@
 
 #include "runtime/error.h"
 
+namespace evla {
+class KernelProfile;
+}
+
 namespace evla::vk {
 
 // ---- errors ---------------------------------------------------------------------------------
@@ -52,6 +56,8 @@ struct DeviceInfo {
   uint64_t max_allocation = 0;  // maxMemoryAllocationSize (1.1)
   uint64_t device_local_bytes = 0;
   int compute_queue_family = -1;
+  uint32_t timestamp_valid_bits = 0;  // of the compute queue family (0: no timestamps)
+  float timestamp_period = 0;         // ns per timestamp tick
   std::string unsuitable;  // empty when the device meets the backend's requirements
   bool suitable() const { return unsuitable.empty(); }
 };
@@ -152,7 +158,8 @@ class Cmd {
   VkCommandBuffer handle() const { return cb_; }
   bool recording() const { return recording_; }
 
-  // Records one compute dispatch of `shader` (the shaders/<name>.comp module).
+  // Records one compute dispatch of `shader` (the shaders/<name>.comp module). With timestamps
+  // (ContextOptions::timestamps) a GPU timestamp follows it.
   void dispatch(const char* shader, std::initializer_list<uint32_t> spec,
                 std::initializer_list<Buffer> bindings, const void* push, uint32_t push_bytes,
                 uint32_t gx, uint32_t gy, uint32_t gz, std::initializer_list<Range> reads,
@@ -164,13 +171,32 @@ class Cmd {
   uint32_t dispatches() const { return dispatches_; }
   uint32_t barriers() const { return barriers_; }
 
+  // Commands timed by timestamps (0 without them), and those past kMaxTimestamps left untimed.
+  uint32_t timed() const { return timed_ ? timed_ - 1 : 0; }
+  uint32_t untimed() const { return untimed_; }
+  static constexpr uint32_t kMaxTimestamps = 1024;
+  // After the Cmd's last run has finished (host clock end_ns, steady_clock): each timed command
+  // as a kernel event (its shader, or "copy" / "fill"; dims: the workgroup grid) of `profile`, laid
+  // out back from end_ns by the GPU's own intervals. No allocation.
+  void report(KernelProfile& profile, int64_t end_ns) const;
+
  private:
   void track(std::initializer_list<Range> reads, std::initializer_list<Range> writes);
+  void stamp(const char* name, uint32_t gx, uint32_t gy, uint32_t gz);
   Context& ctx_;
   VkCommandBuffer cb_ = VK_NULL_HANDLE;
   bool recording_ = false;
   std::vector<Range> pending_reads_, pending_writes_;
   uint32_t dispatches_ = 0, barriers_ = 0;
+  // Timestamps: query i + 1 follows command i; query 0 the start of the buffer.
+  VkQueryPool queries_ = VK_NULL_HANDLE;
+  struct Timed {
+    const char* name;
+    uint32_t grid[3];
+  };
+  std::vector<Timed> timed_cmds_;
+  mutable std::vector<uint64_t> ticks_;
+  uint32_t timed_ = 0, untimed_ = 0;
 };
 
 // ---- the context ----------------------------------------------------------------------------
@@ -187,6 +213,10 @@ struct ContextOptions {
   std::string fault;
   bool use_subgroups = true;  // subgroup reductions where the device has them
                               // (EVLA_VULKAN_NO_SUBGROUPS=1 turns them off)
+  // A GPU timestamp after every dispatch of every Cmd recorded from then on; a run then reports
+  // each dispatch as a kernel event to the calling thread's KernelProfile (kernels/kernel_profile.h),
+  // if one is installed (`--trace`). Off: no query pools, nothing recorded.
+  bool timestamps = false;
 };
 
 struct Pipeline {
@@ -238,7 +268,10 @@ class Context {
   std::unique_ptr<Cmd> new_cmd() { return std::make_unique<Cmd>(*this); }
   void submit(const Cmd& cmd);  // queue it (fence-signalled)
   void wait();                  // wait for the last submit
-  void run(const Cmd& cmd) { submit(cmd); wait(); }
+  // submit + wait; with timestamps and an installed KernelProfile, reports the Cmd's commands.
+  void run(const Cmd& cmd);
+  // ContextOptions::timestamps, on a device whose compute queue has them.
+  bool timestamps() const { return timestamps_; }
 
   // Pipelines and descriptor sets (used by kernels/vulkan/ops.cpp while recording).
   const Pipeline& pipeline(const char* shader, const uint32_t* spec, uint32_t nspec,
@@ -275,6 +308,7 @@ class Context {
   VkFence fence_ = VK_NULL_HANDLE;
   bool fence_pending_ = false;
   bool use_subgroups_ = true;
+  bool timestamps_ = false;
   std::string fault_;  // ContextOptions::fault
   int pool_count_ = 0;  // pools made so far (fault injection)
   friend class Pool;

@@ -63,6 +63,11 @@ namespace evla::vk {
   X(vkCmdPipelineBarrier)                    \
   X(vkCmdCopyBuffer)                         \
   X(vkCmdFillBuffer)                         \
+  X(vkCreateQueryPool)                       \
+  X(vkDestroyQueryPool)                      \
+  X(vkCmdResetQueryPool)                     \
+  X(vkCmdWriteTimestamp)                     \
+  X(vkGetQueryPoolResults)                   \
   X(vkQueueSubmit)                           \
   X(vkQueueWaitIdle)                         \
   X(vkDeviceWaitIdle)                        \

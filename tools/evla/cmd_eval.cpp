@@ -114,6 +114,7 @@ int run_eval() {
   popt.threads = args.threads;
   popt.noise_scale = args.noise_scale;
   args.backend.apply(popt);
+  popt.vulkan_timestamps = trace != nullptr;  // the device's dispatches as kernel events
   auto policy = Policy::load(args.model, popt);
   std::unique_ptr<Policy> shadow;
   if (args.deviation && args.scheduler != "full") shadow = Policy::load(args.model, popt);

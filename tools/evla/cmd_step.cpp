@@ -32,6 +32,7 @@ int run_step() {
   PolicyOptions opt;
   opt.threads = args.threads;
   args.backend.apply(opt);
+  opt.vulkan_timestamps = trace != nullptr;  // the device's dispatches as kernel events
   auto policy = Policy::load(args.source.resolve(), opt);
   policy->reset(args.seed);
   OwnedObservation obs = args.observation.empty() ? synthetic_observation(*policy, args.seed)

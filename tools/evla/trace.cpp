@@ -87,7 +87,8 @@ void TraceWriter::add_step(int index, Clock::time_point start, double dur_us, co
   for (const KernelEvent& e : kernels_.events()) {
     if (e.begin_ns < begin_ns || e.begin_ns > end_ns) continue;  // e.g. a shadow policy's step
     const double dus = static_cast<double>(e.end_ns - e.begin_ns) / 1e3;
-    nlohmann::json a = {{"shape", kernel_shape(e)}, {"step", index}};
+    nlohmann::json a = {{e.device ? "grid" : "shape", kernel_shape(e)}, {"step", index}};
+    if (e.device) a["device"] = true;
     if (e.flops > 0) {
       a["mflop"] = e.flops / 1e6;
       if (dus > 0) a["gflops"] = e.flops / (dus * 1e3);
