@@ -40,6 +40,9 @@ for m in models/tiny-gr00t models/tiny-cogact; do
     "$BUILD/evla" step --model "$m" --steps 200 --warmup 20 --backend "$b" --threads 1 2>&1 | grep -E "evla step|step:" | tee -a "$OUT/step.txt"
   done
 done
+log "kernel trace on Vulkan (per-dispatch GPU timestamps): tiny-gr00t, 20 steps"
+"$BUILD/evla" step --model models/tiny-gr00t --steps 20 --warmup 5 --backend vulkan --trace "$OUT/trace_vulkan.json" 2>&1 | grep -E "trace|step:" | tee -a "$OUT/step.txt"
+command -v jq >/dev/null && jq -c '[.traceEvents[] | select(.cat == "kernel" and .args.step == 0)] | group_by(.name) | map({k: .[0].name, n: length, us: (map(.dur) | add)}) | sort_by(-.us)' "$OUT/trace_vulkan.json" | tee -a "$OUT/summary.txt"
 log "closed loop on Vulkan: evla eval, learned scheduler, 5 episodes per task"
 "$BUILD/evla" eval --model models/tiny-gr00t --tasks all --episodes 5 --latency flops --backend vulkan \
   --scheduler learned:models/tiny-gr00t/scheduler.safetensors 2>&1 | tail -9 | tee "$OUT/eval_vulkan.txt"
