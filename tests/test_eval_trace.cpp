@@ -7,6 +7,7 @@
 #include <fstream>
 #include <limits>
 #include <map>
+#include <memory>
 #include <nlohmann/json.hpp>
 
 #include "runtime/policy.h"
@@ -61,26 +62,39 @@ TEST_CASE("eval trace: a call's line has every key, rho null when not measured, 
   CHECK_THROWS(tool::CallTraceFile(dir.str("no/such/dir/t.jsonl")));
 }
 
+namespace {
+// The committed tiny-gr00t on pick-place, episodes of `calls` calls of 2 actions (no policy when
+// the model is not there).
+struct TinyEpisodes {
+  std::unique_ptr<Policy> p;
+  std::unique_ptr<sim::Env> env;
+  sim::RunnerOptions ro;
+  explicit TinyEpisodes(int calls) {
+    const std::string model = test::source_dir() + "/models/tiny-gr00t";
+    if (!std::filesystem::exists(model + "/model.safetensors")) return;
+    PolicyOptions opt;
+    opt.threads = 1;
+    p = Policy::load(model, opt);
+    sim::EnvConfig ec;
+    ec.task = sim::TaskId::PickPlace;
+    ec.image_size = p->model().config().image.height;
+    env = std::make_unique<sim::Env>(ec);
+    ro.execute_actions = 2;
+    ro.max_ticks = 2 * calls;
+  }
+};
+}  // namespace
+
 TEST_CASE("eval trace: PolicyAgent reports every call to on_record, scheduled or not") {
-  const std::string model = test::source_dir() + "/models/tiny-gr00t";
-  if (!std::filesystem::exists(model + "/model.safetensors")) {
+  TinyEpisodes t(3);
+  if (!t.p) {
     MESSAGE("SKIPPED: no models/tiny-gr00t");
     return;
   }
-  PolicyOptions opt;
-  opt.threads = 1;
-  auto p = Policy::load(model, opt);
-  sim::EnvConfig ec;
-  ec.task = sim::TaskId::PickPlace;
-  ec.image_size = p->model().config().image.height;
-  sim::Env env(ec);
-  sim::RunnerOptions ro;
-  ro.max_ticks = 6;
-  ro.execute_actions = 2;  // three calls
   for (bool scheduled : {false, true}) {
     INFO("scheduled " << scheduled);
     auto threshold = sched::make_scheduling_policy("threshold");
-    tool::PolicyAgent agent(*p, scheduled ? threshold.get() : nullptr, {}, 8);
+    tool::PolicyAgent agent(*t.p, scheduled ? threshold.get() : nullptr, {}, 8);
     int calls = 0;
     agent.on_record = [&](const sched::StepRecord& r) {
       CHECK(static_cast<int>(agent.episode_records().size()) == calls + 1);  // already recorded
@@ -96,7 +110,7 @@ TEST_CASE("eval trace: PolicyAgent reports every call to on_record, scheduled or
       CHECK(r.xi.progress == doctest::Approx(calls / 8.0));
       ++calls;
     };
-    sim::EpisodeResult er = sim::run_episode(env, agent, 3, ro);
+    sim::EpisodeResult er = sim::run_episode(*t.env, agent, 3, t.ro);
     CHECK(calls == er.calls);
     CHECK(calls == 3);
     CHECK(agent.stats().calls == 3);
@@ -104,35 +118,25 @@ TEST_CASE("eval trace: PolicyAgent reports every call to on_record, scheduled or
 }
 
 TEST_CASE("eval trace: --trace's Chrome trace has every call with its segments and kernels inside it") {
-  const std::string model = test::source_dir() + "/models/tiny-gr00t";
-  if (!std::filesystem::exists(model + "/model.safetensors")) {
+  TinyEpisodes t(4);
+  if (!t.p) {
     MESSAGE("SKIPPED: no models/tiny-gr00t");
     return;
   }
-  PolicyOptions opt;
-  opt.threads = 1;
-  auto p = Policy::load(model, opt);
-  sim::EnvConfig ec;
-  ec.task = sim::TaskId::PickPlace;
-  ec.image_size = p->model().config().image.height;
-  sim::Env env(ec);
-  sim::RunnerOptions ro;
-  ro.max_ticks = 8;
-  ro.execute_actions = 2;  // four calls
   auto threshold = sched::make_scheduling_policy("threshold");
   test::TempDir dir("chrome");
   const std::string path = dir.str("eval.json");
   int calls = 0;
   {
     tool::TraceWriter trace(path, "test eval");
-    tool::PolicyAgent agent(*p, threshold.get(), {}, 8);
+    tool::PolicyAgent agent(*t.p, threshold.get(), {}, 8);
     ScopedKernelProfile profile(&trace.kernels());
     agent.on_record = [&](const sched::StepRecord& r) {
-      tool::add_policy_call(trace, calls, agent, p->model(),
+      tool::add_policy_call(trace, calls, agent, t.p->model(),
                             tool::call_trace_json("pick_place", 3, calls, r, agent.last_wall_s()), true);
       ++calls;
     };
-    sim::run_episode(env, agent, 3, ro);
+    sim::run_episode(*t.env, agent, 3, t.ro);
     trace.close();
   }
   REQUIRE(calls == 4);
@@ -166,6 +170,6 @@ TEST_CASE("eval trace: --trace's Chrome trace has every call with its segments a
     else ++segments;
   }
   CHECK(decisions == 4);
-  CHECK(segments == 4 * static_cast<int>(p->model().plan().size()));
+  CHECK(segments == 4 * static_cast<int>(t.p->model().plan().size()));
   CHECK(kernels > 4 * 10);
 }
