@@ -159,7 +159,8 @@ class Cmd {
   bool recording() const { return recording_; }
 
   // Records one compute dispatch of `shader` (the shaders/<name>.comp module). With timestamps
-  // (ContextOptions::timestamps) a GPU timestamp follows it.
+  // (ContextOptions::timestamps) a GPU timestamp follows it, and the Cmd keeps the `shader`
+  // pointer as the event's name: pass a string literal.
   void dispatch(const char* shader, std::initializer_list<uint32_t> spec,
                 std::initializer_list<Buffer> bindings, const void* push, uint32_t push_bytes,
                 uint32_t gx, uint32_t gy, uint32_t gz, std::initializer_list<Range> reads,
