@@ -1,18 +1,10 @@
 #include "kernels/kernel_profile.h"
 
-#include <chrono>
-
 namespace evla {
 
 namespace {
 
 thread_local KernelProfile* t_installed = nullptr;
-
-int64_t now_ns() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(
-             std::chrono::steady_clock::now().time_since_epoch())
-      .count();
-}
 
 }  // namespace
 
@@ -43,7 +35,7 @@ int64_t KernelProfile::open(const char* name, double flops, int64_t d0, int64_t 
   e.dims[2] = d2;
   e.dims[3] = d3;
   e.flops = flops;
-  e.begin_ns = now_ns();
+  e.begin_ns = steady_now_ns();
   e.end_ns = e.begin_ns;
   e.device = false;
   return static_cast<int64_t>(size_++);
@@ -60,7 +52,7 @@ void KernelProfile::record(const char* name, double flops, int64_t d0, int64_t d
 
 void KernelProfile::close(int64_t index) {
   // An index past size_ was cleared while its kernel ran (clear() inside a kernel: not done).
-  if (index >= 0 && static_cast<size_t>(index) < size_) events_[index].end_ns = now_ns();
+  if (index >= 0 && static_cast<size_t>(index) < size_) events_[index].end_ns = steady_now_ns();
 }
 
 }  // namespace evla

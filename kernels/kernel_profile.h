@@ -6,6 +6,7 @@
 // Only the installing thread records: the work a kernel hands to the pool's workers is inside its
 // caller's event, and a kernel called by another kernel (linear inside gelu_mlp) nests inside it.
 #pragma once
+#include <chrono>
 #include <cstddef>
 #include <cstdint>
 #include <span>
@@ -13,11 +14,17 @@
 
 namespace evla {
 
+// The clock of KernelEvent times: std::chrono::steady_clock in ns since its epoch.
+inline int64_t steady_ns(std::chrono::steady_clock::time_point t) {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(t.time_since_epoch()).count();
+}
+inline int64_t steady_now_ns() { return steady_ns(std::chrono::steady_clock::now()); }
+
 struct KernelEvent {
   const char* name = "";   // the kernel's function name (a string literal)
   int64_t dims[4] = {-1, -1, -1, -1};  // its shape, -1 past the last (linear: M, N, K)
   double flops = 0;        // analytic FLOPs (0 for memory-bound ops)
-  int64_t begin_ns = 0, end_ns = 0;  // std::chrono::steady_clock, since its epoch
+  int64_t begin_ns = 0, end_ns = 0;  // steady_ns()
   bool device = false;     // timed on a device (record()): dims are its workgroup grid
 };
 

@@ -3,7 +3,6 @@
 // allocation per step, the backend choice rules, and traced steps with the device's dispatches. Validation layer on (testing.h context).
 #include <doctest/doctest.h>
 
-#include <cstdlib>
 #include <fstream>
 #include <map>
 #include <nlohmann/json.hpp>
@@ -282,9 +281,7 @@ EVLA_VK_TEST("vulkan: a NaN hidden state is found on the device; the step runs a
 }
 
 EVLA_VK_TEST("vulkan: a traced step has the device's dispatches inside their segments (timestamps)") {
-  vk::ContextOptions co;
-  co.validation = co.require_validation = std::getenv("EVLA_VULKAN_NO_VALIDATION") == nullptr;
-  co.device_pool_bytes = 1ull << 20;
+  vk::ContextOptions co = test_options(1ull << 20, vk::ContextOptions{}.staging_bytes);
   co.timestamps = true;
   vk::Context ctx(co);
   if (!ctx.timestamps()) {

@@ -3,8 +3,6 @@
 // calling thread's KernelProfile; without the option (or without a profile) nothing is recorded.
 #include <doctest/doctest.h>
 
-#include <chrono>
-#include <cstdlib>
 #include <string>
 
 #include "kernels/kernel_profile.h"
@@ -17,15 +15,8 @@ using namespace evla::vk;
 using namespace evla::vk::testing;
 
 namespace {
-int64_t now_ns() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now().time_since_epoch())
-      .count();
-}
 ContextOptions options(bool timestamps) {
-  ContextOptions o;
-  o.validation = o.require_validation = std::getenv("EVLA_VULKAN_NO_VALIDATION") == nullptr;
-  o.device_pool_bytes = 4ull << 20;
-  o.staging_bytes = 1ull << 20;
+  ContextOptions o = test_options(4ull << 20, 1ull << 20);
   o.timestamps = timestamps;
   return o;
 }
@@ -56,9 +47,9 @@ EVLA_VK_TEST("vulkan: timestamps time every dispatch into an installed kernel pr
   int64_t before = 0, after = 0;
   {
     ScopedKernelProfile installed(&profile);
-    before = now_ns();
+    before = steady_now_ns();
     ctx.run(*cmd);
-    after = now_ns();
+    after = steady_now_ns();
   }
   const auto ev = profile.events();
   REQUIRE(ev.size() == 3);

@@ -1,7 +1,6 @@
 #include "kernels/vulkan/context.h"
 
 #include <algorithm>
-#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -592,9 +591,7 @@ void Context::run(const Cmd& cmd) {
   wait();
   if (!timestamps_) return;
   if (KernelProfile* p = KernelProfile::installed())
-    cmd.report(*p, std::chrono::duration_cast<std::chrono::nanoseconds>(
-                       std::chrono::steady_clock::now().time_since_epoch())
-                       .count());
+    cmd.report(*p, steady_now_ns());
 }
 
 void Context::wait() {

@@ -35,21 +35,24 @@ inline bool should_skip() { return !skip_reason().empty(); }
 // release_context() when the test run ends (tests/test_vulkan_device.cpp's listener), not by a
 // static destructor: at exit the validation layer's own statics may already be gone, and
 // vkDestroyInstance would read freed memory inside the layer (found by ASan).
+// Options of a test context: the validation layer on and required unless
+// EVLA_VULKAN_NO_VALIDATION is set. Tests that need their own context (other options) start here.
+inline ContextOptions test_options(uint64_t device_pool_bytes, uint64_t staging_bytes) {
+  ContextOptions o;
+  const bool no_val = std::getenv("EVLA_VULKAN_NO_VALIDATION") != nullptr;
+  o.validation = !no_val;
+  o.require_validation = !no_val;
+  o.device_pool_bytes = device_pool_bytes;
+  o.staging_bytes = staging_bytes;
+  return o;
+}
 inline std::unique_ptr<Context>& context_holder() {
   static std::unique_ptr<Context> ctx;
   return ctx;
 }
 inline Context& context() {
   std::unique_ptr<Context>& ctx = context_holder();
-  if (!ctx) {
-    ContextOptions o;
-    const bool no_val = std::getenv("EVLA_VULKAN_NO_VALIDATION") != nullptr;
-    o.validation = !no_val;
-    o.require_validation = !no_val;
-    o.device_pool_bytes = 96ull << 20;
-    o.staging_bytes = 16ull << 20;
-    ctx = std::make_unique<Context>(o);
-  }
+  if (!ctx) ctx = std::make_unique<Context>(test_options(96ull << 20, 16ull << 20));
   return *ctx;
 }
 inline void release_context() { context_holder().reset(); }

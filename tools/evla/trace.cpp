@@ -81,7 +81,7 @@ void TraceWriter::add_step(int index, Clock::time_point start, double dur_us, co
     seg_us += d;
     flops += s.flops;
   }
-  const int64_t begin_ns = std::chrono::duration_cast<std::chrono::nanoseconds>(start.time_since_epoch()).count();
+  const int64_t begin_ns = steady_ns(start);
   const int64_t end_ns = begin_ns + static_cast<int64_t>(dur_us * 1e3);
   int kernels = 0;
   for (const KernelEvent& e : kernels_.events()) {
