@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
+#include <memory>
 
 namespace evla::sim {
 
@@ -83,6 +84,13 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
   env.reset(seed);
   agent.reset(seed);
   const int exec = std::min(opt.execute_actions, H);
+  if (opt.ensemble.enabled() && opt.replan_on_grip)
+    throw SimError("replan on gripper change and temporal ensembling exclude each other");
+  std::unique_ptr<ActionEnsemble> ens;
+  if (opt.ensemble.enabled()) ens = std::make_unique<ActionEnsemble>(H, kActionDim, opt.ensemble);
+  float ens_action[kActionDim];
+  int64_t tick = 0;         // control ticks started (ensemble: the tick each chunk row predicts)
+  bool call_tick = false;   // the tick that starts right after a call (its state is the call's record)
   const int max_ticks = opt.max_ticks > 0 ? opt.max_ticks : env.step_limit();
   const int64_t max_steps = int64_t(max_ticks) * kStepsPerTick;
 
@@ -121,17 +129,25 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
   // Advances one physics step, feeding actions tick by tick from `cur`.
   auto physics = [&]() {
     if (sub >= kStepsPerTick) {
-      if (cursor < H) {
-        const float* a = &cur[size_t(cursor) * kActionDim];
+      const float* a = nullptr;
+      if (ens) {
+        if (ens->action(tick, ens_action)) a = ens_action;
+        if (a && dense && !call_tick) record_tick(a);
+      } else if (cursor < H) {
+        a = &cur[size_t(cursor) * kActionDim];
         if (dense && cursor > 0) record_tick(a);  // index 0's state is the call's own record
+        ++cursor;
+      }
+      call_tick = false;
+      ++tick;
+      if (a) {
         if (opt.action_noise_m > 0) {
           std::copy(a, a + kActionDim, noisy);
           for (int d = 0; d < 3; ++d) noisy[d] += float(opt.action_noise_m * gauss());
           a = noisy;
         }
+        hold[6] = a[6];
         env.set_action(a);
-        hold[6] = cur[size_t(cursor) * kActionDim + 6];
-        ++cursor;
       } else {
         env.set_action(hold);
       }
@@ -169,6 +185,8 @@ EpisodeResult run_episode(Env& env, Agent& agent, uint64_t seed, const RunnerOpt
     std::swap(cur, next);
     cursor = 0;
     sub = kStepsPerTick;
+    call_tick = true;
+    if (ens) ens->add(cur.data(), tick);
     const int n = opt.replan_on_grip ? actions_before_grip_change(cur.data(), exec) : exec;
     for (int64_t k = 0; k < int64_t(n) * kStepsPerTick && !done; ++k) physics();
     if (n < exec) cursor = H;  // hold still (gripper as is) until the next chunk takes over

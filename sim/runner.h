@@ -4,12 +4,16 @@
 // a chunk; its latency L (0, measured wall time, or FLOPs / device throughput) passes in simulated
 // time while the previous chunk keeps executing from where it was (holding still once it runs out);
 // at t + L the new chunk replaces it and its first `execute_actions` actions run (one control tick,
-// 100 ms, each); then the next call happens.
+// 100 ms, each); then the next call happens. So `execute_actions` is the cadence: one call every k
+// ticks. With an ensemble (RunnerOptions::ensemble) the new chunk does not replace the old ones:
+// each tick executes the weighted mean of every stored chunk's prediction for it
+// (sim/action_ensemble.h), the ticks counted from the episode's start.
 #pragma once
 #include <cstdint>
 #include <string>
 #include <vector>
 
+#include "sim/action_ensemble.h"
 #include "sim/agent.h"
 #include "sim/tasks.h"
 
@@ -40,6 +44,9 @@ struct RunnerOptions {
   // the arm holds still while that call runs. A change at index 0 was decided from the current
   // observation and executes. Off: every chunk runs its first `execute_actions` actions.
   bool replan_on_grip = false;
+  // Temporal ensembling of overlapping chunks (none: each chunk replaces the last, as above).
+  // Excludes replan_on_grip.
+  EnsembleOptions ensemble;
   LatencyMode latency = LatencyMode::None;
   double fixed_latency_s = 0.072;  // for LatencyMode::Fixed
   DeviceProfile profile = device_profile("robot-72ms", 1.0);

@@ -27,7 +27,7 @@ namespace {
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
   std::string probe = "probe-first", level1 = "residual", head_reuse = "fixed", latency = "none", profile = "robot-72ms";
-  std::string json, markdown, trace, calls, plot, record_expert;
+  std::string json, markdown, trace, calls, plot, record_expert, ensemble = "none";
   BackendArgs backend;
   int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
   int64_t seed = 0;
@@ -41,6 +41,10 @@ struct TaskResult {
   double lo = 0, hi = 0;
   AgentStats stats;
   double full_flops = 0;  // analytic full-step FLOPs for this task's instruction
+  double sim_seconds = 0;  // simulated time of all episodes
+  // Over the successful episodes only (failures run to the step cap and weigh a pooled figure).
+  int64_t success_calls = 0;
+  double success_flops = 0, success_full_flops = 0;
 };
 
 nlohmann::json to_json(const TaskResult& r) {
@@ -60,7 +64,11 @@ nlohmann::json to_json(const TaskResult& r) {
           {"backbone_levels", r.stats.backbone_hist},
           {"head_levels", r.stats.head_hist},
           {"forced_full", r.stats.forced_full},
-          {"action_deviation", r.stats.deviation_calls ? r.stats.deviation_sum / r.stats.deviation_calls : -1.0}};
+          {"action_deviation", r.stats.deviation_calls ? r.stats.deviation_sum / r.stats.deviation_calls : -1.0},
+          {"sim_seconds", r.sim_seconds},
+          {"flops_per_sim_second", r.sim_seconds > 0 ? r.stats.flops / r.sim_seconds : 0.0},
+          {"success_calls", r.success_calls},
+          {"success_flops_speedup", r.success_flops > 0 ? r.success_full_flops / r.success_flops : 0.0}};
 }
 
 // --plot: the schedule timeline and the rollout's front-camera contact sheet of one episode.
@@ -125,12 +133,15 @@ int run_eval() {
   lopt.level1 = sched::parse_level1_form(args.level1);
   lopt.max_reuse_steps = args.max_reuse;
   lopt.head_shift = sched::parse_head_reuse(args.head_reuse, args.execute_actions);
+  const sim::EnsembleOptions ensemble = sim::parse_ensemble(args.ensemble);
+  if (ensemble.enabled() && args.replan_on_grip) throw Error("--ensemble and --replan-on-grip exclude each other");
+  if (args.execute_actions < 1) throw Error("--execute-actions must be >= 1");
 
   const ModelConfig& c = policy->model().config();
-  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g, %d actions per call%s\n",
+  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g, %d actions per call, ensemble %s%s\n",
               c.name.c_str(), args.scheduler.c_str(), args.probe.c_str(), args.level1.c_str(), args.head_reuse.c_str(), args.episodes,
               static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str(), policy->noise_scale(),
-              args.execute_actions, args.replan_on_grip ? " (replan on gripper change)" : "");
+              args.execute_actions, sim::ensemble_name(ensemble).c_str(), args.replan_on_grip ? " (replan on gripper change)" : "");
   std::vector<TaskResult> results;
   for (sim::TaskId task : tasks) {
     const sim::EnvConfig ec = env_config_for(c, task, args.variant, args.wrist);
@@ -138,6 +149,7 @@ int run_eval() {
     sim::RunnerOptions ro;
     ro.execute_actions = args.execute_actions;
     ro.replan_on_grip = args.replan_on_grip;
+    ro.ensemble = ensemble;
     ro.label_every_tick = args.label_every_tick;
     ro.latency = sim::parse_latency_mode(args.latency);
     // Full-step FLOPs for this task's instruction length, for the flops latency model and the speedup.
@@ -156,7 +168,8 @@ int run_eval() {
     if (calls || trace)
       agent.on_record = [&](const sched::StepRecord& rec) {
         const nlohmann::ordered_json line = call_trace_json(
-            r.task, episode_seed, static_cast<int>(agent.episode_records().size()) - 1, rec, agent.last_wall_s());
+            r.task, episode_seed, static_cast<int>(agent.episode_records().size()) - 1, rec, agent.last_wall_s(),
+            agent.last_deviation());
         if (calls) {
           calls->write(line);
           call_lines++;
@@ -194,6 +207,12 @@ int run_eval() {
                            rinfo, true);
       r.episodes++;
       r.successes += er.success;
+      r.sim_seconds += er.sim_time_s;
+      if (er.success) {
+        for (const auto& rec : agent.episode_records()) r.success_flops += rec.flops;
+        r.success_calls += static_cast<int64_t>(agent.episode_records().size());
+        r.success_full_flops += full * double(agent.episode_records().size());
+      }
       std::fprintf(stderr, "\r  %-14s episode %d/%d, %d successes", r.task.c_str(), e + 1, args.episodes, r.successes);
     }
     std::fprintf(stderr, "\n");
@@ -209,15 +228,19 @@ int run_eval() {
     all.successes += r.successes;
     all.stats.merge(r.stats);
     speed_num += r.full_flops * r.stats.calls;
+    all.sim_seconds += r.sim_seconds;
+    all.success_calls += r.success_calls;
+    all.success_flops += r.success_flops;
+    all.success_full_flops += r.success_full_flops;
   }
   sim::wilson_interval(all.successes, all.episodes, all.lo, all.hi);
   all.full_flops = all.stats.calls ? speed_num / all.stats.calls : 0;
   results.push_back(all);
 
-  std::printf("%-14s %8s %16s %10s %8s %10s %8s %9s  %s\n", "task", "success", "95% Wilson", "MFLOP/step",
-              "speedup", "latency", "Hz", "deviation", "lB 0-4 / lH 0-2 (% of steps)");
-  std::string md = "| task | success | 95% Wilson | MFLOP/step | FLOPs speedup | latency ms | Hz | deviation |\n"
-                   "| --- | --- | --- | --- | --- | --- | --- | --- |\n";
+  std::printf("%-14s %8s %16s %10s %8s %8s %10s %10s %8s %9s  %s\n", "task", "success", "95% Wilson", "MFLOP/step",
+              "speedup", "succ-spd", "MFLOP/sim-s", "latency", "Hz", "deviation", "lB 0-4 / lH 0-2 (% of steps)");
+  std::string md = "| task | success | 95% Wilson | MFLOP/step | FLOPs speedup | speedup (successes) | MFLOP per sim s | latency ms | Hz | deviation |\n"
+                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
   nlohmann::json jr = nlohmann::json::array();
   for (const auto& r : results) {
     nlohmann::json j = to_json(r);
@@ -232,22 +255,24 @@ int run_eval() {
       n += std::snprintf(hist + n, sizeof(hist) - n, " %.0f", 100 * r.stats.head_hist[i] / calls);
     const double dev = j["action_deviation"];
     char line[400];
-    std::snprintf(line, sizeof(line), "%-14s %7.1f%% %7.1f-%5.1f%% %10.2f %7.2fx %8.2fms %8.1f %9s  %s\n",
+    std::snprintf(line, sizeof(line), "%-14s %7.1f%% %7.1f-%5.1f%% %10.2f %7.2fx %7.2fx %11.1f %8.2fms %8.1f %9s  %s\n",
                   r.task.c_str(), 100.0 * (double)j["success_rate"], 100 * r.lo, 100 * r.hi,
-                  (double)j["flops_per_step"] / 1e6, (double)j["flops_speedup"], (double)j["latency_ms"],
+                  (double)j["flops_per_step"] / 1e6, (double)j["flops_speedup"], (double)j["success_flops_speedup"],
+                  (double)j["flops_per_sim_second"] / 1e6, (double)j["latency_ms"],
                   (double)j["hz"], dev < 0 ? "-" : std::to_string(dev).substr(0, 7).c_str(), hist);
     std::fputs(line, stdout);
     char mrow[300];
-    std::snprintf(mrow, sizeof(mrow), "| %s | %d/%d (%.1f%%) | %.1f-%.1f%% | %.2f | %.2fx | %.2f | %.1f | %s |\n",
+    std::snprintf(mrow, sizeof(mrow), "| %s | %d/%d (%.1f%%) | %.1f-%.1f%% | %.2f | %.2fx | %.2fx | %.1f | %.2f | %.1f | %s |\n",
                   r.task.c_str(), r.successes, r.episodes, 100.0 * (double)j["success_rate"], 100 * r.lo, 100 * r.hi,
-                  (double)j["flops_per_step"] / 1e6, (double)j["flops_speedup"], (double)j["latency_ms"],
+                  (double)j["flops_per_step"] / 1e6, (double)j["flops_speedup"], (double)j["success_flops_speedup"],
+                  (double)j["flops_per_sim_second"] / 1e6, (double)j["latency_ms"],
                   (double)j["hz"], dev < 0 ? "-" : std::to_string(dev).substr(0, 7).c_str());
     md += mrow;
   }
   nlohmann::json doc = {{"model", c.name}, {"scheduler", args.scheduler}, {"probe", args.probe},
                         {"level1", args.level1}, {"head_reuse", args.head_reuse}, {"variant", args.variant}, {"latency", args.latency},
                         {"profile", args.profile}, {"episodes_per_task", args.episodes}, {"seed", args.seed},
-                        {"execute_actions", args.execute_actions}, {"replan_on_grip", args.replan_on_grip}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
+                        {"execute_actions", args.execute_actions}, {"ensemble", sim::ensemble_name(ensemble)}, {"replan_on_grip", args.replan_on_grip}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
   if (!args.json.empty()) {
     std::ofstream f(args.json);
     f << doc.dump(2) << "\n";
@@ -288,7 +313,10 @@ Registrar reg{"eval",
                 c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)");
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops (robot-72ms, <N>ms)");
-                c->add_option("--execute-actions", args.execute_actions, "actions of each chunk executed per call");
+                c->add_option("--execute-actions,--call-every", args.execute_actions,
+                              "cadence: the policy is called every N control ticks (N actions of each chunk run per call)");
+                c->add_option("--ensemble", args.ensemble,
+                              "temporal ensembling of overlapping chunks: none | act[:m] | adaptive[:alpha], optionally ,grip=newest (docs/SIM.md)");
                 c->add_flag("--replan-on-grip", args.replan_on_grip,
                             "stop a chunk before its first gripper change after index 0 and decide it from a fresh observation");
                 c->add_option("--threads", args.threads, "threads (0: all cores)");

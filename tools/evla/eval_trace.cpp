@@ -7,7 +7,7 @@
 namespace evla::tool {
 
 nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode, int step, const sched::StepRecord& r,
-                               double wall_s) {
+                               double wall_s, double deviation) {
   // Non-finite values become null explicitly (a line must stay valid JSON for every reader);
   // signals are rounded to 6 decimals so that a float's binary tail does not bloat every line.
   using J = nlohmann::ordered_json;  // keys in the documented order
@@ -26,7 +26,8 @@ nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode
           {"in_window", r.in_window},
           {"flops", r.flops},
           {"scheduler_flops", r.scheduler_flops},
-          {"wall_ms", wall_s * 1e3}};
+          {"wall_ms", wall_s * 1e3},
+          {"deviation", deviation >= 0 ? J(deviation) : J(nullptr)}};
 }
 
 CallTraceFile::CallTraceFile(const std::string& path) : path_(path), f_(path, std::ios::trunc) {

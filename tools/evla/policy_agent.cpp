@@ -49,6 +49,7 @@ void PolicyAgent::reset(uint64_t seed) {
   if (shadow_) shadow_->reset(seed);
   records_.clear();
   motion_.reset();
+  last_deviation_ = -1;
 }
 
 sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
@@ -90,12 +91,11 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
     rec.xi.progress = static_cast<float>(records_.size()) / static_cast<float>(std::max(1, max_calls_));
     rec.xi.rho = std::numeric_limits<float>::quiet_NaN();
   }
-  records_.push_back(rec);
-  if (on_record) on_record(rec);
   std::memcpy(chunk, chunk_.data.data(), chunk_.data.size() * sizeof(float));
+  last_deviation_ = -1;
   if (shadow_) {
     // Full compute on the same x^0 as the scheduled call (aligned head reuse moves it).
-    if (head_shift_ > 0 && records_.size() > 1) shadow_->advance_noise(head_shift_);
+    if (head_shift_ > 0 && !records_.empty()) shadow_->advance_noise(head_shift_);
     shadow_->step(o, shadow_chunk_);
     double num = 0, den = 0;
     for (size_t i = 0; i < chunk_.data.size(); ++i) {
@@ -103,9 +103,12 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
       num += d * d;
       den += double(shadow_chunk_.data[i]) * shadow_chunk_.data[i];
     }
-    stats_.deviation_sum += std::sqrt(num / std::max(den, 1e-30));
+    last_deviation_ = std::sqrt(num / std::max(den, 1e-30));
+    stats_.deviation_sum += last_deviation_;
     stats_.deviation_calls++;
   }
+  records_.push_back(rec);
+  if (on_record) on_record(rec);
   return sim::StepResult{wall, flops};
 }
 

@@ -50,6 +50,8 @@ class PolicyAgent : public sim::Agent {
   const std::vector<sched::StepRecord>& episode_records() const { return records_; }
   // Wall time of the last call's policy step (seconds), and when it started.
   double last_wall_s() const { return last_wall_s_; }
+  // The last call's relative L2 deviation from full compute (with a shadow policy), else -1.
+  double last_deviation() const { return last_deviation_; }
   std::chrono::steady_clock::time_point last_start() const { return last_start_; }
 
  private:
@@ -64,6 +66,7 @@ class PolicyAgent : public sim::Agent {
   std::vector<sched::StepRecord> records_;
   sched::MotionSignals motion_;  // signals of the unscheduled path's records
   double last_wall_s_ = 0;
+  double last_deviation_ = -1;
   std::chrono::steady_clock::time_point last_start_{};
 };
 
