@@ -35,6 +35,22 @@ void save_checkpoint(const std::string& path, const sched::ActorCritic& net, con
 
 }  // namespace
 
+float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const sched::Decision& teacher,
+                      double full_flops) {
+  float rew = -o.lambda_c * static_cast<float>(r.flops / full_flops) -
+              o.lambda_r * sched::reuse_horizon(r.decision.backbone) / 3.f;
+  if (o.stage == 1)
+    rew -= o.lambda_b * std::abs(r.decision.backbone - teacher.backbone) / 4.f +
+           o.lambda_h * std::abs(r.decision.head - teacher.head) / 2.f;
+  return rew;
+}
+
+void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool success, float r_succ) {
+  if (buffer.size() <= first) return;  // no decision was sampled in this episode
+  buffer.back().reward += success ? r_succ : 0.f;
+  buffer.back().done = true;
+}
+
 TrainerReport train_scheduler(const TrainerOptions& o) {
   if (o.stage != 1 && o.stage != 2) throw Error("--stage must be 1 or 2");
   if (o.model.empty()) throw Error("--model is required");
@@ -95,23 +111,13 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
       // Reward of each decision from the step's record (FLOPs, levels, teacher).
       agent.on_record = [&](const sched::StepRecord& r) {
         if (r.forced_full || ppo.buffer().size() == first) return;  // no decision was sampled
-        sched::Transition& tr = ppo.buffer().back();
-        const sched::Decision t = teacher.teacher(r.xi);
-        float rew = -o.lambda_c * static_cast<float>(r.flops / slot.full_flops) -
-                    o.lambda_r * sched::reuse_horizon(r.decision.backbone) / 3.f;
-        if (o.stage == 1)
-          rew -= o.lambda_b * std::abs(r.decision.backbone - t.backbone) / 4.f +
-                 o.lambda_h * std::abs(r.decision.head - t.head) / 2.f;
-        tr.reward = rew;
+        ppo.buffer().back().reward = decision_reward(o, r, teacher.teacher(r.xi), slot.full_flops);
         flops += r.flops;
         full += slot.full_flops;
       };
       const uint64_t seed = static_cast<uint64_t>(o.seed + episode_counter++);
       sim::EpisodeResult er = sim::run_episode(*slot.env, agent, seed, ro);
-      if (ppo.buffer().size() > first) {
-        ppo.buffer().back().reward += er.success ? o.r_succ : 0.f;
-        ppo.buffer().back().done = true;
-      }
+      end_episode(ppo.buffer(), first, er.success, o.r_succ);
       for (size_t i = first; i < ppo.buffer().size(); ++i) ret += ppo.buffer()[i].reward;
       ++episodes;
       successes += er.success;

@@ -9,6 +9,7 @@
 #include <string>
 #include <vector>
 
+#include "scheduler/compute_ladder.h"
 #include "scheduler/ppo/maskable_ppo.h"
 
 namespace evla::tool {
@@ -32,5 +33,15 @@ struct TrainerReport {
 };
 
 TrainerReport train_scheduler(const TrainerOptions& o);
+
+// The reward of one sampled decision (the formulas above, without r_succ): r.decision and r.flops
+// from the step's record, `teacher` the threshold rule's levels on r.xi, `full_flops` the task's
+// full-step FLOPs. Stage 2 (o.stage) leaves out the teacher terms.
+float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const sched::Decision& teacher,
+                      double full_flops);
+// Closes an episode whose decisions are buffer[first..]: adds r_succ to its last decision's reward
+// if it succeeded and marks that decision done (GAE neither bootstraps nor carries past it).
+// Nothing when the episode sampled no decision.
+void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool success, float r_succ);
 
 }  // namespace evla::tool
