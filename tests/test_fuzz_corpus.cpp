@@ -57,14 +57,20 @@ TEST_CASE("fuzz corpora: every seed gets the outcome its name states") {
 TEST_CASE("fuzz regressions: inputs that once crashed run cleanly") {
   const fs::path root = fs::path(evla::test::source_dir()) / "tests" / "fuzz" / "regressions";
   for (const Target& t : kTargets) {
-    if (!fs::exists(root / t.name)) continue;
+    INFO(t.name);
+    // Every target has regression inputs (tests/fuzz/make_regressions.py writes the hand-made
+    // ones): a missing or empty folder would make this case pass without replaying anything.
+    REQUIRE_MESSAGE(fs::is_directory(root / t.name), (root / t.name).string() << " is missing");
+    int files = 0;
     for (const auto& entry : fs::directory_iterator(root / t.name)) {
       const std::vector<uint8_t> b = read_bytes(entry.path());
       INFO(entry.path().string());
       Outcome o = Outcome::Accepted;
       CHECK_NOTHROW(o = t.run(b.data(), b.size()));
       if (entry.path().filename().string().rfind("reject", 0) == 0) CHECK(o == Outcome::Rejected);
+      ++files;
     }
+    CHECK_MESSAGE(files >= 1, (root / t.name).string() << " is empty");
   }
 }
 

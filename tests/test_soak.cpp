@@ -2,6 +2,8 @@
 // first episode reproduced by the same objects after the soak, and the report's bookkeeping.
 #include <doctest/doctest.h>
 
+#include <filesystem>
+
 #include "tests/test_helpers.h"
 #include "tools/evla/soak.h"
 
@@ -48,9 +50,13 @@ TEST_CASE("soak: the same seed gives the same first episode; another seed does n
   CHECK(a != c);
 }
 
-TEST_CASE("soak: auto picks the committed learned scheduler or the threshold teacher") {
+TEST_CASE("soak: auto picks the committed learned scheduler, or the threshold teacher without one") {
+  // tiny-gr00t has a committed scheduler.safetensors (tests/test_schedulers_committed.cpp replays it).
   const std::string m = test::source_dir() + "/models/tiny-gr00t";
-  const std::string s = tool::resolve_soak_scheduler("auto", m);
-  CHECK((s == "threshold" || s == "learned:" + m + "/scheduler.safetensors"));
+  REQUIRE(std::filesystem::exists(m + "/scheduler.safetensors"));
+  CHECK(tool::resolve_soak_scheduler("auto", m) == "learned:" + m + "/scheduler.safetensors");
+  // A model folder without one: the teacher.
+  test::TempDir bare("soak-no-scheduler");
+  CHECK(tool::resolve_soak_scheduler("auto", bare.str()) == "threshold");
   CHECK(tool::resolve_soak_scheduler("stride-2", m) == "stride-2");
 }

@@ -1,0 +1,91 @@
+#!/usr/bin/python3
+"""Writes the hand-made regression inputs under tests/fuzz/regressions/<target>/ (committed).
+
+    /usr/bin/python3 tests/fuzz/make_regressions.py
+
+Each input reaches a guard that keeps a parser from reading out of bounds, overflowing a size
+or accepting garbage; all must be rejected (names start with "reject"). Crashes found by
+tools/fuzz are copied next to them unchanged (docs/ROBUSTNESS.md, "Fuzzing"). The doctest
+suite replays every file (tests/test_fuzz_corpus.cpp) and fails if a target's folder is empty.
+Only the standard library is used.
+"""
+import json
+import os
+import struct
+
+here = os.path.dirname(os.path.abspath(__file__))
+
+
+def put(target, name, data):
+    d = os.path.join(here, "regressions", target)
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, name), "wb") as f:
+        f.write(data if isinstance(data, bytes) else data.encode())
+
+
+def safetensors_header(header, data=b""):
+    h = json.dumps(header).encode()
+    h += b" " * ((8 - len(h) % 8) % 8)
+    return struct.pack("<Q", len(h)) + h + data
+
+
+def npy(descr, shape, payload, version=1):
+    shape_txt = "(" + "".join("%d, " % d for d in shape).rstrip(" ") + ")"
+    h = ("{'descr': '%s', 'fortran_order': False, 'shape': %s, }" % (descr, shape_txt)).encode()
+    pad = (64 - (10 + len(h) + 1) % 64) % 64
+    h += b" " * pad + b"\n"
+    return b"\x93NUMPY" + bytes([version, 0]) + struct.pack("<H", len(h)) + h + payload
+
+
+def main():
+    # safetensors
+    # 2^32 x 2^32 x 16 floats: the element count wraps a 64-bit product (the overflow guard).
+    put("safetensors", "reject_shape_overflow",
+        safetensors_header({"w": {"dtype": "F32", "shape": [1 << 32, 1 << 32, 16], "data_offsets": [0, 0]}}))
+    # A header length near 2^64: 8 + length wraps around.
+    put("safetensors", "reject_header_length_wraps", struct.pack("<Q", 0xFFFFFFFFFFFFFFF8) + b"{}")
+    # The byte range ends past the data area by one byte.
+    put("safetensors", "reject_range_past_end",
+        safetensors_header({"w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}}, struct.pack("<f", 1.0) + b"\0\0\0"))
+    # Two tensors sharing bytes.
+    put("safetensors", "reject_overlap",
+        safetensors_header({"a": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
+                            "b": {"dtype": "F32", "shape": [2], "data_offsets": [4, 12]}}, b"\0" * 12))
+    # config
+    with open(os.path.join(here, "corpus", "config", "golden_flow"), "rb") as f:
+        base = json.loads(f.read())
+    c = json.loads(json.dumps(base))
+    c["llm"]["kv_heads"] = 0  # a zero divisor
+    put("config", "reject_zero_kv_heads", json.dumps(c, indent=1))
+    c = json.loads(json.dumps(base))
+    c["vision"]["patch"] = 0  # a zero patch size (division, zero patches)
+    put("config", "reject_zero_patch", json.dumps(c, indent=1))
+    c = json.loads(json.dumps(base))
+    c["image"]["height"] = 1 << 40  # does not fit an int
+    put("config", "reject_huge_image", json.dumps(c, indent=1))
+    put("config", "reject_truncated", json.dumps(base)[:-7])
+    # tokenizer: vocab, NUL, instruction.
+    put("tokenizer", "reject_duplicate_word", b"<unk>\n<pad>\ncube\ncube\n\0cube")
+    put("tokenizer", "reject_punctuation_only", b"<unk>\n<pad>\ncube\n\0?!,.")
+    put("tokenizer", "reject_empty_vocab", b"\0cube")
+    put("tokenizer", "reject_too_many_words", b"<unk>\n<pad>\ncube\n\0" + b"cube " * 17)
+    # episode: mode byte 0 (.npy), 1 (episode.json), 2 (folder).
+    # .npy whose shape's element count overflows 64 bits.
+    put("episode", "reject_npy_shape_overflow", b"\0" + npy("<f4", [1 << 62, 1 << 62], b""))
+    # .npy whose header length runs past the file.
+    put("episode", "reject_npy_header_past_end", b"\0" + b"\x93NUMPY\x01\x00" + struct.pack("<H", 0xFFFF) + b"{'descr'")
+    # .npy with one float missing from its payload.
+    put("episode", "reject_npy_truncated", b"\0" + npy("<f4", [2, 3], struct.pack("<5f", 1, 2, 3, 4, 5)))
+    # A whole recorded folder (the corpus seed) whose episode.json claims more records than the
+    # arrays hold, and one claiming a negative count.
+    with open(os.path.join(here, "corpus", "episode", "folder"), "rb") as f:
+        parts = f.read()[1:].split(b"\n--\n")
+    meta = json.loads(parts[0])
+    for name, records in (("reject_folder_records_past_arrays", meta["records"] + 1),
+                          ("reject_folder_negative_records", -3)):
+        m = dict(meta, records=records)
+        put("episode", name, b"\2" + b"\n--\n".join([json.dumps(m, indent=2).encode()] + parts[1:]))
+
+
+if __name__ == "__main__":
+    main()
