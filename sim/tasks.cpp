@@ -3,6 +3,7 @@
 #include "sim/tasks.h"
 
 #include <cmath>
+#include <tuple>
 
 namespace evla::sim {
 
@@ -35,10 +36,13 @@ const TaskInfo kTasks[] = {
     {TaskId::ConveyorPick, "conveyor_pick", "pick the red cube from the belt and put it on the plate", 150},
 };
 
-void add_plate(World& w, V3 c) {
+// Returns the marks around the plate's geoms and visuals (the perturbed variant moves them).
+std::pair<StaticMark, StaticMark> add_plate(World& w, V3 c) {
+  const StaticMark m0 = w.static_mark();
   // Collision is a thin square slab; drawn as a disc.
   w.add_static_box({2 * kPlateRadius * 0.9, 2 * kPlateRadius * 0.9, kPlateThick}, Pose{c, M3{}}, kPlate, true);
   w.add_static_visual(Shape::Cylinder, {kPlateRadius, kPlateRadius, kPlateThick + 0.001}, Pose{c, M3{}}, kPlate);
+  return {m0, w.static_mark()};
 }
 
 double dist_xy(V3 a, V3 b) { return std::hypot(a.x - b.x, a.y - b.y); }
@@ -80,12 +84,31 @@ std::vector<TaskId> parse_task_list(const std::string& spec) {
   }
   return tasks;
 }
-std::string variant_name(Variant v) { return v == Variant::VisualMatching ? "visual_matching" : "variant_aggregation"; }
+std::string variant_name(Variant v) {
+  switch (v) {
+    case Variant::VisualMatching: return "visual_matching";
+    case Variant::VariantAggregation: return "variant_aggregation";
+    case Variant::Perturbed: return "perturbed";
+  }
+  return "?";
+}
 Variant parse_variant(const std::string& n) {
   if (n == "visual_matching") return Variant::VisualMatching;
   if (n == "variant_aggregation") return Variant::VariantAggregation;
-  throw SimError("unknown variant '" + n + "' (valid: visual_matching, variant_aggregation)");
+  if (n == "perturbed") return Variant::Perturbed;
+  throw SimError("unknown variant '" + n + "' (valid: visual_matching, variant_aggregation, perturbed)");
 }
+std::string perturbation_kind_name(PerturbationKind k) {
+  switch (k) {
+    case PerturbationKind::None: return "none";
+    case PerturbationKind::TargetNudge: return "target_nudge";
+    case PerturbationKind::GoalNudge: return "goal_nudge";
+    case PerturbationKind::DrawerShift: return "drawer_shift";
+    case PerturbationKind::BeltSpeed: return "belt_speed";
+  }
+  return "?";
+}
+std::string perturbation_phase_name(PerturbationPhase p) { return p == PerturbationPhase::Approach ? "approach" : "carry"; }
 std::string task_instruction(TaskId t) {
   for (auto& k : kTasks)
     if (k.id == t) return k.instruction;
@@ -160,6 +183,7 @@ void Env::reset(uint64_t seed) {
   world_.begin(Pose{V3{0.40, 0.0, 0.25}, tcp_down_rotation()}, cfg_.world);
   scene_ = TaskScene{};
   scene_.task = cfg_.task;
+  plate0_ = plate1_ = StaticMark{};
   std::vector<std::pair<V3, double>> occupied;  // (xy centre, clearance radius)
   auto free_at = [&](V3 p, double r) {
     for (auto& [q, rq] : occupied)
@@ -185,7 +209,7 @@ void Env::reset(uint64_t seed) {
       scene_.place = {p.x, p.y, kPlateThick / 2};
       scene_.plate_radius = kPlateRadius;
       scene_.plate_top = kPlateThick;
-      add_plate(world_, scene_.place);
+      std::tie(plate0_, plate1_) = add_plate(world_, scene_.place);
       break;
     }
     case TaskId::Stack: {
@@ -239,7 +263,7 @@ void Env::reset(uint64_t seed) {
       scene_.place = p;
       scene_.plate_radius = kPlateRadius;
       scene_.plate_top = kPlateThick;
-      add_plate(world_, p);
+      std::tie(plate0_, plate1_) = add_plate(world_, p);
       occupied.push_back({V3{bx, 0, 0}, 0.15});
       occupied.push_back({p, 0.12});
       break;
@@ -280,6 +304,178 @@ void Env::reset(uint64_t seed) {
     }
   }
   renderer_.build(world_);
+  plan_perturbation(seed);
+}
+
+// ---- perturbed variant (docs/SIM.md "Perturbed variant") ----
+
+namespace {
+// Nudge candidates: the drawn direction first, then turned by these (deterministic order).
+const double kTurns[8] = {0, M_PI / 4, -M_PI / 4, M_PI / 2, -M_PI / 2, 3 * M_PI / 4, -3 * M_PI / 4, M_PI};
+// Trigger and magnitude bands (m; m/s for the belt).
+constexpr double kApproachLo = 0.12, kApproachHi = 0.17;  // TCP to target / handle, 3-D
+constexpr double kLiftedZ = 0.07;                         // carried: target centre above this
+}  // namespace
+
+void Env::plan_perturbation(uint64_t seed) {
+  pert_ = Perturbation{};
+  if (cfg_.variant != Variant::Perturbed) return;
+  // A stream of its own: the scene above is visual_matching's for the same seed.
+  Rng pr(seed * 31 + uint64_t(cfg_.task) * 1000003ull + 0x5EED0000ull);
+  const bool carry = pr.integer(0, 1) == 1;
+  const double u_trig = pr.uniform(0, 1), u_mag = pr.uniform(0, 1);
+  pert_.direction = pr.uniform(-M_PI, M_PI);
+  const bool belt_stop = pr.integer(0, 1) == 1;
+  auto band = [](double u, double lo, double hi) { return lo + (hi - lo) * u; };
+  Perturbation& p = pert_;
+  p.phase = carry ? PerturbationPhase::Carry : PerturbationPhase::Approach;
+  p.trigger_distance = band(u_trig, kApproachLo, kApproachHi);
+  switch (cfg_.task) {
+    case TaskId::PickPlace:
+    case TaskId::Stack:
+    case TaskId::MoveNear:
+      if (!carry) {
+        p.kind = PerturbationKind::TargetNudge;
+        p.magnitude = band(u_mag, 0.04, 0.06);
+      } else {
+        p.kind = PerturbationKind::GoalNudge;
+        if (cfg_.task == TaskId::PickPlace) p.trigger_distance = band(u_trig, 0.09, 0.14);
+        if (cfg_.task == TaskId::Stack) p.trigger_distance = band(u_trig, 0.09, 0.12);
+        if (cfg_.task == TaskId::MoveNear) p.trigger_distance = band(u_trig, 0.13, 0.16);
+        p.magnitude = cfg_.task == TaskId::Stack ? band(u_mag, 0.04, 0.06) : band(u_mag, 0.05, 0.07);
+        // move_near: the reference is pushed away from the carried cube (within +-30 deg).
+        if (cfg_.task == TaskId::MoveNear) p.direction = band(u_trig, -M_PI / 6, M_PI / 6);
+      }
+      break;
+    case TaskId::OpenDrawer:
+    case TaskId::CloseDrawer:
+      // Approach only: while the handle is held the drawer moves with the hand.
+      p.phase = PerturbationPhase::Approach;
+      p.kind = PerturbationKind::DrawerShift;
+      p.magnitude = band(u_mag, 0.04, 0.07);
+      break;
+    case TaskId::ConveyorPick:
+      if (!carry) {
+        p.kind = PerturbationKind::BeltSpeed;
+        p.magnitude = belt_stop ? -world_.belt().speed : band(u_mag, 0.035, 0.05);
+      } else {
+        p.kind = PerturbationKind::GoalNudge;
+        p.trigger_distance = band(u_trig, 0.09, 0.13);
+        p.magnitude = band(u_mag, 0.05, 0.07);
+      }
+      break;
+  }
+}
+
+// Is `to` a valid place for object `object` (-1: the plate) after a nudge: on the table inside the
+// workspace, clear of the other resting objects and of a low gripper, and not completing the task.
+bool Env::nudge_ok(int object, V3 to) const {
+  const World& w = world_;
+  const bool plate = object < 0;
+  double x0 = 0.33, x1 = 0.67;
+  if (plate && w.belt().geom) {
+    x0 = 0.26;
+    x1 = w.belt().centre.x - w.belt().size.x / 2 - kPlateRadius - 0.01;
+  }
+  if (to.x < x0 || to.x > x1 || std::fabs(to.y) > 0.30) return false;
+  for (int k = 0; k < int(w.objects().size()); ++k) {
+    if (k == object || w.holding(k)) continue;
+    if (dist_xy(w.object_pose(k).p, to) < (plate ? kPlateRadius + 0.04 : 0.07)) return false;
+  }
+  const Pose tcp = w.tcp_pose();
+  if (!plate && tcp.p.z < 0.10 && dist_xy(tcp.p, to) < 0.08) return false;
+  if (!plate && scene_.plate_radius > 0 && dist_xy(to, scene_.place) < kPlateRadius + 0.05) return false;
+  if (cfg_.task == TaskId::MoveNear) {
+    // The yellow cube stays > 12 cm from the blue one (not a success by the nudge, nor under the carried cube).
+    const int other = object == scene_.target ? scene_.reference : scene_.target;
+    if (dist_xy(w.object_pose(other).p, to) < 0.12) return false;
+  }
+  return true;
+}
+
+void Env::step_physics() {
+  world_.step();
+  if (pert_.kind != PerturbationKind::None && !pert_.applied && world_.physics_steps() % kStepsPerTick == 0)
+    maybe_perturb();
+}
+
+void Env::maybe_perturb() {
+  Perturbation& p = pert_;
+  const World& w = world_;
+  if (check_success(w, scene_)) return;  // never once the task is complete
+  const Pose tcp = w.tcp_pose();
+  // Trigger.
+  if (p.phase == PerturbationPhase::Approach) {
+    if (w.held_body()) return;
+    const V3 at = w.has_drawer() ? w.drawer_handle() : w.object_pose(scene_.target).p;
+    if (norm(tcp.p - at) > p.trigger_distance) return;
+  } else {
+    if (!w.holding(scene_.target)) return;
+    const V3 o = w.object_pose(scene_.target).p;
+    if (o.z < kLiftedZ) return;
+    const V3 goal = scene_.reference >= 0 ? w.object_pose(scene_.reference).p : scene_.place;
+    if (dist_xy(o, goal) > p.trigger_distance) return;
+  }
+  // Apply.
+  V3 d{};
+  switch (p.kind) {
+    case PerturbationKind::None:
+      return;
+    case PerturbationKind::TargetNudge:
+    case PerturbationKind::GoalNudge: {
+      const bool goal = p.kind == PerturbationKind::GoalNudge;
+      const int obj = goal ? scene_.reference : scene_.target;  // -1: the plate
+      const V3 from = obj >= 0 ? w.object_pose(obj).p : scene_.place;
+      double base = p.direction;
+      if (goal && cfg_.task == TaskId::MoveNear) {
+        const V3 o = w.object_pose(scene_.target).p;
+        base += std::atan2(from.y - o.y, from.x - o.x);  // away from the carried cube
+      }
+      bool found = false;
+      for (double m : {p.magnitude, 0.04}) {
+        for (double turn : kTurns) {
+          if (goal && cfg_.task == TaskId::MoveNear && std::fabs(turn) > M_PI / 4) continue;
+          const V3 c{m * std::cos(base + turn), m * std::sin(base + turn), 0};
+          if (nudge_ok(obj, from + c)) {
+            d = c;
+            found = true;
+            break;
+          }
+        }
+        if (found) break;
+      }
+      if (!found) return;  // no valid place in this state: try again at the next tick
+      if (obj >= 0) {
+        world_.displace_object(obj, d);
+        p.subject = w.objects()[size_t(obj)].name;
+        p.object = obj;
+      } else {
+        world_.translate_statics(plate0_, plate1_, d);
+        scene_.place = scene_.place + d;
+        p.subject = "plate";
+      }
+      break;
+    }
+    case PerturbationKind::DrawerShift: {
+      const double q = w.drawer_position();
+      const double dq = cfg_.task == TaskId::OpenDrawer ? p.magnitude : -p.magnitude;  // pulled open / pushed back
+      const V3 h0 = w.drawer_handle();
+      world_.set_drawer_position(q + dq);
+      d = w.drawer_handle() - h0;
+      p.subject = "drawer";
+      break;
+    }
+    case PerturbationKind::BeltSpeed:
+      p.belt_speed_before = w.belt().speed;
+      p.belt_speed_after = std::max(0.0, w.belt().speed + p.magnitude);
+      world_.set_belt_speed(p.belt_speed_after);
+      p.subject = "belt";
+      break;
+  }
+  p.displacement = d;
+  p.applied = true;
+  p.tick = int(w.physics_steps() / kStepsPerTick);
+  p.time_s = w.time();
 }
 
 }  // namespace evla::sim

@@ -12,7 +12,9 @@
 namespace evla::sim {
 
 enum class TaskId { PickPlace, Stack, OpenDrawer, CloseDrawer, MoveNear, ConveyorPick };
-enum class Variant { VisualMatching, VariantAggregation };
+// Perturbed: visual_matching's scenes (same seed, same scene) plus one perturbation per episode
+// (Env::perturbation(), docs/SIM.md "Perturbed variant").
+enum class Variant { VisualMatching, VariantAggregation, Perturbed };
 
 const std::vector<TaskId>& all_tasks();
 std::string task_name(TaskId t);
@@ -50,6 +52,32 @@ struct TaskScene {
   double drawer_start = 0;
 };
 
+// The perturbed variant's one event per episode. What and when are drawn at Env::reset from the
+// seed (a generator stream of its own); it is applied at the first control tick whose state meets
+// the trigger (approach: the TCP within trigger_distance of the target / handle, 3-D, before any
+// grasp; carry: the target held, lifted and within trigger_distance of its goal, xy), never once
+// the task is complete. Other variants: kind None.
+enum class PerturbationKind { None, TargetNudge, GoalNudge, DrawerShift, BeltSpeed };
+enum class PerturbationPhase { Approach, Carry };
+std::string perturbation_kind_name(PerturbationKind k);   // none, target_nudge, goal_nudge, drawer_shift, belt_speed
+std::string perturbation_phase_name(PerturbationPhase p);  // approach, carry
+
+struct Perturbation {
+  PerturbationKind kind = PerturbationKind::None;  // planned at reset
+  PerturbationPhase phase = PerturbationPhase::Approach;
+  double trigger_distance = 0;  // m
+  double magnitude = 0;         // m (nudge, drawer shift) or m/s (belt speed change, signed)
+  double direction = 0;         // rad, first nudge direction tried (xy)
+  // Filled when it happens.
+  bool applied = false;
+  int tick = -1;           // control tick at whose end it was applied (the state of tick `tick` on is perturbed)
+  double time_s = -1;      // simulated time, s
+  std::string subject;     // the object's name, "plate", "drawer" or "belt"
+  int object = -1;         // World::objects() index of a displaced object, else -1
+  V3 displacement;         // m: of the object, plate or drawer handle
+  double belt_speed_before = 0, belt_speed_after = 0;  // m/s (belt_speed)
+};
+
 struct EnvConfig {
   TaskId task = TaskId::PickPlace;
   Variant variant = Variant::VisualMatching;
@@ -69,7 +97,9 @@ class Env {
   SimObservation make_observation() const;  // buffers sized for this config
   void observe(SimObservation& obs);         // renders into obs's buffers, no allocation
   void set_action(const float* a) { world_.set_action(a); }
-  void step_physics() { world_.step(); }
+  // One physics step; in the perturbed variant, at the end of each control tick, the perturbation's
+  // trigger is checked and it is applied.
+  void step_physics();
   bool success() const { return check_success(world_, scene_); }
   int step_limit() const { return task_step_limit(cfg_.task); }
   double time() const { return world_.time(); }
@@ -82,8 +112,13 @@ class Env {
   const Look& look() const { return look_; }
   Renderer& renderer() { return renderer_; }
   uint64_t seed() const { return seed_; }
+  const Perturbation& perturbation() const { return pert_; }
 
  private:
+  void plan_perturbation(uint64_t seed);
+  void maybe_perturb();
+  bool nudge_ok(int object, V3 to) const;
+
   EnvConfig cfg_;
   World world_;
   TaskScene scene_;
@@ -92,6 +127,8 @@ class Env {
   Look look_;
   std::string instruction_;
   uint64_t seed_ = 0;
+  Perturbation pert_;
+  StaticMark plate0_, plate1_;  // the plate's static geoms and visuals
 };
 
 }  // namespace evla::sim

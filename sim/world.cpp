@@ -380,6 +380,29 @@ void World::set_object_pose(int i, V3 pos, double yaw) {
   dBodySetAngularVel(b, 0, 0, 0);
 }
 
+void World::displace_object(int i, V3 d) {
+  dBodyID b = objects_[i].body;
+  if (held_ == b) {
+    dJointDestroy(hold_joint_);
+    hold_joint_ = nullptr;
+    held_ = nullptr;
+  }
+  const dReal* p = dBodyGetPosition(b);
+  dBodySetPosition(b, p[0] + d.x, p[1] + d.y, p[2] + d.z);
+  dBodySetLinearVel(b, 0, 0, 0);
+  dBodySetAngularVel(b, 0, 0, 0);
+  objects_[i].start = objects_[i].start + d;
+}
+
+void World::translate_statics(StaticMark from, StaticMark to, V3 d) {
+  for (size_t g = from.geoms; g < to.geoms && g < static_geoms_.size(); ++g) {
+    const dReal* p = dGeomGetPosition(static_geoms_[g]);
+    dGeomSetPosition(static_geoms_[g], p[0] + d.x, p[1] + d.y, p[2] + d.z);
+  }
+  for (size_t v = from.visuals; v < to.visuals && v < visuals_.size(); ++v)
+    if (!visuals_[v].body) visuals_[v].local.p = visuals_[v].local.p + d;
+}
+
 double World::drawer_position() const { return drawer_.body ? dJointGetSliderPosition(drawer_.slider) : 0.0; }
 void World::set_drawer_position(double q) {
   // Moving the body shifts the slider reading by the same amount along its axis (-x).

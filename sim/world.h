@@ -32,7 +32,13 @@ struct Object {
   dBodyID body = nullptr;
   dGeomID geom = nullptr;
   V3 size;  // full box extents
-  V3 start;
+  V3 start;  // where the scene put it (moved by displace_object: the rest pose tasks measure from)
+};
+
+// Counts of the static collision geoms and visuals at one moment of scene building: two marks
+// bracket what was added between them (e.g. a plate), so it can be moved later.
+struct StaticMark {
+  size_t geoms = 0, visuals = 0;
 };
 
 struct DrawerInfo {
@@ -92,6 +98,12 @@ class World {
   Pose object_pose(int i) const;
   V3 object_velocity(int i) const;
   void set_object_pose(int i, V3 pos, double yaw);
+  // Translates object i by d keeping its orientation (a nudge; releases it if held), zeroes its
+  // velocity and moves its `start` with it.
+  void displace_object(int i, V3 d);
+  StaticMark static_mark() const { return {static_geoms_.size(), visuals_.size()}; }
+  // Translates the static geoms and world-fixed visuals added between two marks by d.
+  void translate_statics(StaticMark from, StaticMark to, V3 d);
   // Which body the assist holds (nullptr when none).
   dBodyID held_body() const { return held_; }
   bool holding(int object) const { return held_ && held_ == objects_[object].body; }
@@ -101,6 +113,7 @@ class World {
   const DrawerInfo& drawer() const { return drawer_; }
   V3 drawer_handle() const;  // current handle centre
   const BeltInfo& belt() const { return belt_; }
+  void set_belt_speed(double speed) { belt_.speed = speed; }
   bool finger_contact(int side) const { return finger_touch_[side] != nullptr; }
 
   const std::vector<Visual>& visuals() const { return visuals_; }
