@@ -32,6 +32,8 @@ struct Waypoint {
   int dwell = 0;       // > 0: a timed phase of that many ticks
 };
 
+double dist_xy(V3 a, V3 b) { return std::hypot(a.x - b.x, a.y - b.y); }
+
 double yaw_of(const M3& r) {
   M3 rel = r * transpose(tcp_down_rotation());
   return std::atan2(rel.m[1][0], rel.m[0][0]);
@@ -186,6 +188,8 @@ class Expert final : public Agent {
       case Ph::Approach: {
         V3 o = target_pos(ahead);
         wp.p = o + V3{0, 0, kHover};
+        // Low and off to the side (a missed grasp, a nudged cube): straight up first, clear of it.
+        if (vp.z < wp.p.z - 0.02 && dist_xy(vp, o) > 0.02) wp.p = {vp.x, vp.y, wp.p.z};
         wp.yaw = grasp_yaw_;
         wp.grip = 1;
         break;
@@ -236,6 +240,7 @@ class Expert final : public Agent {
       // --- open drawer: grasp the bar from above with the fingers closing along x, pull.
       case Ph::DApproach:
         wp.p = w.drawer_handle() + V3{0, 0, kHover};
+        if (vp.z < wp.p.z - 0.02 && dist_xy(vp, w.drawer_handle()) > 0.02) wp.p = {vp.x, vp.y, wp.p.z};
         wp.yaw = M_PI / 2;
         wp.grip = 0.6;
         break;
@@ -325,6 +330,9 @@ class Expert final : public Agent {
     }
     const bool held = sc.target >= 0 && w.holding(sc.target);
     const bool drawer_held = w.has_drawer() && w.held_body() == w.drawer().body;
+    // The object, the goal or the handle moved away from where the plan goes (a nudge, the belt's
+    // speed changed): threshold on the xy distance.
+    constexpr double kMoved = 0.025;
     switch (phase_) {
       case Ph::Approach:
       case Ph::Descend:
@@ -332,6 +340,8 @@ class Expert final : public Agent {
         if (held) {
           offset_ = w.object_pose(sc.target).p - act.p;
           set_phase(Ph::Lift, now);
+        } else if (phase_ != Ph::Approach && dist_xy(target_pos(0), cmd.p) > kMoved) {
+          set_phase(Ph::Approach, now);  // the cube is not under the gripper any more: approach again
         }
         break;
       case Ph::Lift:
@@ -342,6 +352,18 @@ class Expert final : public Agent {
           set_phase(Ph::Approach, now);  // missed or dropped: open and try again
         } else if (!offset_set_) {
           offset_ = w.object_pose(sc.target).p - act.p;
+        } else if (phase_ == Ph::Lower && dist_xy(w.object_pose(sc.target).p, place_point()) > kMoved) {
+          set_phase(Ph::Transport, now);  // the goal moved: carry it over again
+        }
+        break;
+      case Ph::Release:
+        if (held && dist_xy(w.object_pose(sc.target).p, place_point()) > kMoved) set_phase(Ph::Transport, now);
+        break;
+      case Ph::Retreat:
+        // Released off the goal (it moved during an open-loop chunk) and now at rest: pick it up again.
+        if (!held && !env_.success() && norm(w.object_velocity(sc.target)) < 0.05) {
+          grasp_yaw_set_ = false;
+          set_phase(Ph::Approach, now);
         }
         break;
       case Ph::DApproach:
@@ -350,6 +372,8 @@ class Expert final : public Agent {
         if (drawer_held) {
           offset_ = w.drawer_handle() - act.p;
           set_phase(Ph::DPull, now);
+        } else if (phase_ != Ph::DApproach && dist_xy(w.drawer_handle(), cmd.p) > kMoved) {
+          set_phase(Ph::DApproach, now);  // the handle moved
         }
         break;
       case Ph::DPull:
