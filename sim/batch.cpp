@@ -64,6 +64,7 @@ static nlohmann::json task_json(const TaskSummary& t) {
   j["total_flops"] = t.total_flops;
   j["latency_mean_s"] = t.latency_mean_s;
   j["failed_seeds"] = t.failed_seeds;
+  j["perturbed_episodes"] = t.perturbed;
   return j;
 }
 
@@ -118,6 +119,8 @@ BatchSummary run_batch(const BatchOptions& o, std::FILE* progress, std::FILE* re
       ro.record_steps = o.record || frames;
       ro.record_images = o.record || frames;
       EpisodeResult r = run_episode(env, *agent, seed, ro);
+      if (cfg.variant == Variant::Perturbed) info.perturbation = env.perturbation();
+      ts.perturbed += env.perturbation().applied ? 1 : 0;
       char name[32];
       std::snprintf(name, sizeof(name), "ep_%06llu", static_cast<unsigned long long>(seed));
       const std::string edir = (fs::path(tdir) / name).string();
@@ -162,6 +165,7 @@ BatchSummary run_batch(const BatchOptions& o, std::FILE* progress, std::FILE* re
     double n = ts.episodes;
     sum.overall.episodes += ts.episodes;
     sum.overall.successes += ts.successes;
+    sum.overall.perturbed += ts.perturbed;
     sum.overall.mean_steps += ts.mean_steps;
     sum.overall.mean_sim_time_s += ts.mean_sim_time_s;
     sum.overall.mean_calls += ts.mean_calls;

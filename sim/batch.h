@@ -43,6 +43,7 @@ struct TaskSummary {
   int episodes = 0, successes = 0;
   double success_rate = 0, wilson_low = 0, wilson_high = 0;
   double mean_steps = 0, mean_sim_time_s = 0, mean_calls = 0, total_flops = 0, latency_mean_s = 0;
+  int perturbed = 0;  // episodes whose perturbation happened (variant perturbed)
   std::vector<uint64_t> failed_seeds;
 };
 

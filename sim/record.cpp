@@ -97,6 +97,23 @@ std::string episode_json(const EpisodeResult& r, const RecordInfo& info) {
   j["control_dt_s"] = kControlDt;
   j["physics_dt_s"] = kPhysicsDt;
   j["records"] = r.steps.size();
+  if (info.perturbation) {
+    const Perturbation& p = *info.perturbation;
+    nlohmann::json q;
+    q["kind"] = perturbation_kind_name(p.kind);
+    q["phase"] = perturbation_phase_name(p.phase);
+    q["applied"] = p.applied;
+    q["tick"] = p.tick;
+    q["time_s"] = p.time_s;
+    q["subject"] = p.subject;
+    q["displacement_m"] = {p.displacement.x, p.displacement.y, p.displacement.z};
+    q["trigger_distance_m"] = p.trigger_distance;
+    if (p.kind == PerturbationKind::BeltSpeed) {
+      q["belt_speed_before"] = p.belt_speed_before;
+      q["belt_speed_after"] = p.belt_speed_after;
+    }
+    j["perturbation"] = q;
+  }
   return j.dump(2);
 }
 

@@ -2,6 +2,7 @@
 // PNG frames and contact sheets (stb_image_write).
 #pragma once
 #include <cstdint>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -26,6 +27,7 @@ struct RecordInfo {
   bool label_every_tick = false;  // records at every tick, not only at calls (episode.json key only when true)
   std::string latency;
   std::string profile;
+  std::optional<Perturbation> perturbation;  // the perturbed variant's event (episode.json "perturbation")
 };
 
 // Writes DIR/episode.json; with npy = true also images.npy [T,H,W,3] u1, wrist.npy (if recorded),

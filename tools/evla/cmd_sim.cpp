@@ -20,7 +20,7 @@ CLI::App* add_sim(CLI::App& app) {
   c->add_option("--seed", sim_args.seed, "first episode seed (episode i uses seed + i)")->capture_default_str();
   c->add_option("--out", sim_args.out, "output folder (per-episode JSON, PNG frames, contact sheets)")
       ->capture_default_str();
-  c->add_option("--variant", sim_args.variant, "visual_matching | variant_aggregation")->capture_default_str();
+  c->add_option("--variant", sim_args.variant, "visual_matching | variant_aggregation | perturbed")->capture_default_str();
   c->add_option("--json", sim_args.json, "write the success summary as JSON to this file");
   c->add_flag("--record", sim_args.record, "write NPY recordings (images, state, actions, chunks) of every episode");
   c->add_flag("--wrist-camera", sim_args.wrist_camera, "also render the wrist camera");

@@ -141,7 +141,7 @@ Registrar reg{"soak",
                 c->add_option("--scheduler", opt.scheduler, "auto (learned:MODEL/scheduler.safetensors if present, else threshold) or any evla eval spec");
                 opt.backend.add_options(c);
                 c->add_option("--tasks", opt.tasks, "all, or a comma-separated list (episodes cycle over them)");
-                c->add_option("--variant", opt.variant, "visual_matching | variant_aggregation");
+                c->add_option("--variant", opt.variant, "visual_matching | variant_aggregation | perturbed");
                 c->add_option("--threads", opt.threads, "threads (default 1; 0: all cores)");
                 c->add_option("--execute-actions", opt.execute_actions, "actions of each chunk executed per call");
                 c->add_option("--max-reuse", opt.max_reuse, "cap on consecutive steps without a full backbone (0: none)");

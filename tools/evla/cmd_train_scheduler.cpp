@@ -35,7 +35,7 @@ Registrar reg{"train-scheduler",
                 c->add_option("--eval-every", args.eval_every, "greedy evaluation every N iterations (0: never)");
                 c->add_option("--eval-episodes", args.eval_episodes, "validation episodes per task");
                 c->add_option("--tasks", args.tasks, "all, or a comma-separated list");
-                c->add_option("--variant", args.variant, "visual_matching | variant_aggregation");
+                c->add_option("--variant", args.variant, "visual_matching | variant_aggregation | perturbed");
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops");
                 c->add_option("--obs", args.obs, "scheduler inputs: cka,speed,progress or a subset");
