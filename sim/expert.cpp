@@ -379,6 +379,11 @@ class Expert final : public Agent {
       case Ph::DPull:
         if (!drawer_held) set_phase(Ph::DApproach, now);
         break;
+      case Ph::DRelease:
+      case Ph::DRetreat:
+        // A chunk ran past a missed grasp (the handle moved under it): the drawer is still shut.
+        if (!drawer_held && !env_.success()) set_phase(Ph::DApproach, now);
+        break;
       default:
         break;
     }

@@ -374,7 +374,7 @@ bool Env::nudge_ok(int object, V3 to) const {
   const bool plate = object < 0;
   double x0 = 0.33, x1 = 0.67;
   if (plate && w.belt().geom) {
-    x0 = 0.26;
+    x0 = 0.30;  // nearer the base the arm tracks the carry poorly
     x1 = w.belt().centre.x - w.belt().size.x / 2 - kPlateRadius - 0.01;
   }
   if (to.x < x0 || to.x > x1 || std::fabs(to.y) > 0.30) return false;

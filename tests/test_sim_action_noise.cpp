@@ -59,8 +59,9 @@ TEST_CASE("sim: action noise perturbs the executed path, keeps the recorded chun
 
 TEST_CASE("sim: the expert replanning every tick stays finite over a long noisy episode") {
   // Stack, seed 7, noise 2 mm: 58 calls in, the expert's plan rotation overflowed to NaN before
-  // the fix (and the NaN action then aborted ODE).
-  const EpisodeResult r = run(TaskId::Stack, 7, 0.002);
+  // the fix (and the NaN action then aborted ODE). That episode now ends sooner (the expert picks a
+  // cube released off the goal again); seed 8 at 6 mm runs the whole step limit.
+  const EpisodeResult r = run(TaskId::Stack, 8, 0.006);
   CHECK(r.steps.size() > 60);
   CHECK(all_finite(r));
   // A whole step limit of calls without success still plans finite chunks.
