@@ -240,6 +240,12 @@ TEST_CASE("scheduler values: levels 2-4 reuse z_bar and its cross-attention K/V 
       rig.step(ladder, spy, o);
       const int lb = ladder.record().decision.backbone;
       REQUIRE(lb == expect_lb[t]);
+      // head_prepare recomputes the cross-attention K/V exactly when z is new (FLOPs of the
+      // segment with / without them; the same for the DDIM head, which has none).
+      const VlaModel& vm = rig.policy->model();
+      const SegmentId prep{SegmentKind::HeadPrepare, 0};
+      for (const SegmentStats& st : vm.last_stats())
+        if (st.id.kind == SegmentKind::HeadPrepare) CHECK(st.flops == vm.segment_flops(prep, lb <= 1));
       if (lb <= 1) {
         REQUIRE(spy.last_ran);
         z_bar = spy.z_out;

@@ -4,6 +4,7 @@
 #include <doctest/doctest.h>
 
 #include <cmath>
+#include <memory>
 #include <vector>
 
 #include "scheduler/factory.h"
@@ -214,4 +215,69 @@ TEST_CASE("clamp: the most reuse not above the wanted level, else the least-reus
   CHECK(clamp_head(0, m) == 2);
   m.head = {true, true, false};
   CHECK(clamp_head(2, m) == 1);
+}
+
+TEST_CASE("policies: full, stride-K, force-*-full and random levels on a table of masks") {
+  const Signals xi{0.99f, 0.f, 0.5f, 0.f, 0.f};  // the teacher wants (4, 2) here
+  const ActionMask all;
+  FullPolicy full;
+  CHECK(full.decide(xi, all).backbone == 0);
+  CHECK(full.decide(xi, all).head == 0);
+  CHECK(full.decide(xi, ActionMask::only(3, 1)).backbone == 3);  // a window: the only valid level
+
+  // stride-3: full on calls 0, 3, 6; in between lB = min(3, 4) = 3 and lH = 1.
+  StridePolicy s3(3);
+  s3.reset(0);
+  const int want_b3[] = {0, 3, 3, 0, 3, 3, 0};
+  const int want_h3[] = {0, 1, 1, 0, 1, 1, 0};
+  for (int t = 0; t < 7; ++t) {
+    INFO("stride-3 call " << t);
+    const Decision d = s3.decide(xi, all);
+    CHECK(d.backbone == want_b3[t]);
+    CHECK(d.head == want_h3[t]);
+  }
+  // stride-6: lB = min(6, 4) = 4; reset() starts the cycle again.
+  StridePolicy s6(6);
+  s6.decide(xi, all);
+  s6.reset(0);
+  CHECK(s6.decide(xi, all).backbone == 0);
+  CHECK(s6.decide(xi, all).backbone == 4);
+  CHECK(s6.decide(xi, all).head == 1);
+
+  // force-llm-full: the inner policy's head level, backbone 0; force-ah-full: the reverse.
+  ForceFullPolicy llm(std::make_unique<ThresholdPolicy>(), ForceFullPolicy::Backbone);
+  ForceFullPolicy ah(std::make_unique<ThresholdPolicy>(), ForceFullPolicy::Head);
+  Decision d = llm.decide(xi, all);
+  CHECK(d.backbone == 0);
+  CHECK(d.head == 2);
+  d = ah.decide(xi, all);
+  CHECK(d.backbone == 4);
+  CHECK(d.head == 0);
+  CHECK(llm.name() == "force-llm-full");
+  CHECK(ah.name() == "force-ah-full");
+
+  // random:0 never leaves level 0 where it is valid; random:1 always does where it can.
+  RandomPolicy never(0.f), always(1.f);
+  never.reset(5);
+  always.reset(5);
+  for (int i = 0; i < 200; ++i) {
+    d = never.decide(xi, all);
+    REQUIRE(d.backbone == 0);
+    REQUIRE(d.head == 0);
+    d = always.decide(xi, all);
+    REQUIRE(d.backbone >= 1);
+    REQUIRE(d.head >= 1);
+  }
+  // Same seed, same sequence; the levels drawn cover every non-zero level.
+  RandomPolicy a(0.5f), b(0.5f);
+  a.reset(9);
+  b.reset(9);
+  int seen[kBackboneLevels] = {};
+  for (int i = 0; i < 400; ++i) {
+    const Decision da = a.decide(xi, all), db = b.decide(xi, all);
+    REQUIRE(da.backbone == db.backbone);
+    REQUIRE(da.head == db.head);
+    ++seen[da.backbone];
+  }
+  for (int l = 0; l < kBackboneLevels; ++l) CHECK(seen[l] > 0);
 }
