@@ -311,7 +311,9 @@ void Env::reset(uint64_t seed) {
 
 namespace {
 // Nudge candidates: the drawn direction first, then turned by these (deterministic order).
-const double kTurns[8] = {0, M_PI / 4, -M_PI / 4, M_PI / 2, -M_PI / 2, 3 * M_PI / 4, -3 * M_PI / 4, M_PI};
+const double kTurns[16] = {0,           M_PI / 4,      -M_PI / 4,     M_PI / 2,     -M_PI / 2,     3 * M_PI / 4,
+                           -3 * M_PI / 4, M_PI,        M_PI / 8,      -M_PI / 8,    3 * M_PI / 8,  -3 * M_PI / 8,
+                           5 * M_PI / 8,  -5 * M_PI / 8, 7 * M_PI / 8, -7 * M_PI / 8};
 // Trigger and magnitude bands (m; m/s for the belt).
 constexpr double kApproachLo = 0.12, kApproachHi = 0.17;  // TCP to target / handle, 3-D
 constexpr double kLiftedZ = 0.07;                         // carried: target centre above this
