@@ -43,6 +43,7 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
       opt_(opt),
       probe_(model.pool(), model.config().max_tokens(), model.config().llm.width, device_cka(model)),
       motion_(opt.motion),
+      image_(model.config().image.cameras, model.config().image.height, model.config().image.width),
       dev_(device_ladder(model)) {
   const ModelConfig& c = model.config();
   L_ = c.llm.layers;
@@ -63,6 +64,7 @@ void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {
   policy_.reset(seed);
   probe_.clear();
   motion_.reset();
+  image_.reset();
   t_ = -1;
   max_steps_ = std::max(1, max_steps);
   have_full_ = have_deltas_ = false;
@@ -104,7 +106,7 @@ double seconds_since(Clock::time_point t0) {
 }
 }  // namespace
 
-void ComputeLadder::begin_step(std::span<const float> state) {
+void ComputeLadder::begin_step(std::span<const float> state, std::span<const ImageView> images) {
   ++t_;
   if (opt_.head_shift > 0 && t_ > 0 && have_deltas_) shift_deltas();
   rec_ = StepRecord{};
@@ -112,6 +114,14 @@ void ComputeLadder::begin_step(std::span<const float> state) {
   keep_cache_ = false;
   const auto t0 = Clock::now();
   state_ok_ = motion_.update(state, xi_);
+  xi_.img_front = xi_.img_wrist = 0.f;
+  if (!images.empty()) {
+    float img[ImageChange::kSignals];
+    image_.measure(images, img);  // NaN for a missing camera: the step is forced full
+    xi_.img_front = img[0];
+    xi_.img_wrist = img[1];
+    rec_.scheduler_flops += image_.flops();
+  }
   rec_.scheduler_seconds += seconds_since(t0);
   xi_.progress = static_cast<float>(t_) / static_cast<float>(max_steps_);
   xi_.rho = last_rho_;
@@ -167,6 +177,7 @@ void ComputeLadder::decide() {
     window_left_ = reuse_window(d.backbone) - 1;  // the steps after this one
   }
   since_full_ = d.backbone == 0 ? 0 : since_full_ + 1;
+  if (d.backbone == 0) image_.promote();  // this step's frames anchor the reuse that follows
   rec_.decision = d;
   rec_.xi = xi_;
   decided_ = true;

@@ -10,6 +10,7 @@
 #include "runtime/arena.h"
 #include "runtime/hooks.h"
 #include "runtime/vla_model.h"
+#include "scheduler/image_change.h"
 #include "scheduler/levels.h"
 #include "scheduler/policies.h"
 #include "scheduler/signals.h"
@@ -61,9 +62,9 @@ class ComputeLadder : public ExecutionHooks {
 
   // A new episode: clears every cache (the first step is then full). max_steps gives p_t.
   void begin_episode(uint64_t seed, int max_steps);
-  // Call before Policy::step with the observation's robot state; after it, record() describes
-  // the step.
-  void begin_step(std::span<const float> state);
+  // Call before Policy::step with the observation's robot state and camera images; after it,
+  // record() describes the step. Without images the image-change signals stay 0.
+  void begin_step(std::span<const float> state, std::span<const ImageView> images = {});
   const StepRecord& record() const { return rec_; }
   int step_index() const { return t_; }
   // Counters over the episode.
@@ -97,6 +98,7 @@ class ComputeLadder : public ExecutionHooks {
   LadderOptions opt_;
   CkaProbe probe_;
   MotionSignals motion_;
+  ImageChange image_;
   DeviceLadder* dev_ = nullptr;  // the caches on the device, or null: the host arrays below
   Arena arena_;
   Tensor h1_tau_, h1_now_, u_;

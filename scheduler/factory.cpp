@@ -69,10 +69,16 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       }
     }
     if (!std::isfinite(v))
-      throw Error("scheduler '" + spec + "': '" + kv + "' must be key=number (keys rho1..rho4, grip, rot, trans_fresh, trans_smooth)");
+      throw Error("scheduler '" + spec + "': '" + kv +
+                  "' must be key=number (keys rho1..rho4, img1..img4, grip, rot, trans_fresh, trans_smooth, img_fresh)");
     if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
       p.rho[key[3] - '1'] = v;
+    } else if (key.size() == 4 && key.rfind("img", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
+      if (v < 0.f) throw Error("scheduler '" + spec + "': " + key + " must be >= 0");
+      p.img[key[3] - '1'] = v;
+    } else if (key == "img_fresh") {
+      p.img_fresh = v;
     } else if (key == "grip") {
       p.grip_fresh = v;
     } else if (key == "rot") {
@@ -83,12 +89,15 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.trans_smooth = v;
     } else {
       throw Error("scheduler '" + spec + "': unknown threshold key '" + key +
-                  "' (keys rho1..rho4, grip, rot, trans_fresh, trans_smooth)");
+                  "' (keys rho1..rho4, img1..img4, grip, rot, trans_fresh, trans_smooth, img_fresh)");
     }
   }
   for (int j = 1; j < 4; ++j)
     if (p.rho[j] < p.rho[j - 1])
       throw Error("scheduler '" + spec + "': rho1..rho4 must not decrease (a deeper level needs more similarity)");
+  for (int j = 1; j < 4; ++j)
+    if (p.img[j] > p.img[j - 1])
+      throw Error("scheduler '" + spec + "': img1..img4 must not increase (a deeper level needs less change)");
   return p;
 }
 

@@ -2,6 +2,7 @@
 // full, random (the paper's Random Dropping), stride-k, threshold (the rule teacher), and the
 // module ablations force-llm-full / force-ah-full as wrappers. The learned MLP is in learned.h.
 #pragma once
+#include <cmath>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -68,6 +69,11 @@ struct ThresholdParams {
   float rot_fresh = 1.0f;     // v_rot above: head level 0
   float trans_fresh = 2.0f;   // v_trans above: head level 0 (fast, goal-sensitive)
   float trans_smooth = 1.0f;  // v_trans below (and no gripper/rotation): head level 2
+  // Image change (max of img_front, img_wrist) at most img[j-1] allows backbone level j (with the
+  // rho rule: the lower of the two levels); infinite by default: the paper's rule alone.
+  float img[4] = {INFINITY, INFINITY, INFINITY, INFINITY};
+  // Image change above: head level 0 (the scene moved where the policy looks).
+  float img_fresh = INFINITY;
 };
 class ThresholdPolicy : public SchedulingPolicy {
  public:

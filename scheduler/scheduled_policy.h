@@ -19,7 +19,7 @@ class ScheduledPolicy {
   void step(const Observation& obs, ActionChunk& out) {
     // Aligned head reuse: x^0 follows the executed actions, as the cached deltas do.
     if (const int s = ladder_.options().head_shift; s > 0 && ladder_.calls() > 0) policy_.advance_noise(s);
-    ladder_.begin_step(obs.state);
+    ladder_.begin_step(obs.state, obs.images);
     policy_.set_hooks(&ladder_);
     policy_.step(obs, out);
   }

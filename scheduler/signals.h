@@ -1,4 +1,6 @@
-// Scheduler signals xi_t = [rho, v_grip, v_trans, v_rot, p] (DESIGN.md, "Scheduler signals").
+// Scheduler signals xi_t = [rho, v_grip, v_trans, v_rot, p] (DESIGN.md, "Scheduler signals"), and
+// ours: the image change of camera 0 and of the other cameras since the anchor frame
+// (scheduler/image_change.h).
 #pragma once
 #include <cmath>
 #include <cstdint>
@@ -17,12 +19,17 @@ struct Signals {
   float v_trans = 0.f;  // end-effector translation speed / trans_ref
   float v_rot = 0.f;    // end-effector rotation speed / rot_ref
   float progress = 0.f; // t / T_max
+  float img_front = 0.f;  // largest per-patch change of camera 0 since the anchor frame, 0..1
+  float img_wrist = 0.f;  // the same, largest over the other cameras (the wrist camera)
   bool finite() const {
     return std::isfinite(rho) && std::isfinite(v_grip) && std::isfinite(v_trans) &&
-           std::isfinite(v_rot) && std::isfinite(progress);
+           std::isfinite(v_rot) && std::isfinite(progress) && std::isfinite(img_front) && std::isfinite(img_wrist);
   }
-  static constexpr int kSize = 5;
-  void to_array(float* out) const { out[0] = rho; out[1] = v_grip; out[2] = v_trans; out[3] = v_rot; out[4] = progress; }
+  static constexpr int kSize = 7;
+  void to_array(float* out) const {
+    out[0] = rho; out[1] = v_grip; out[2] = v_trans; out[3] = v_rot; out[4] = progress;
+    out[5] = img_front; out[6] = img_wrist;
+  }
 };
 
 // Where the speeds come from in the robot state (sim/ layout: docs/SIM.md) and the constants

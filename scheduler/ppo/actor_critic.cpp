@@ -19,7 +19,8 @@ FeatureSubset FeatureSubset::parse(const std::string& spec) {
     if (w == "cka") f.use[0] = true;
     else if (w == "speed") f.use[1] = f.use[2] = f.use[3] = true;
     else if (w == "progress") f.use[4] = true;
-    else throw Error("--obs '" + spec + "': unknown feature '" + w + "' (expected cka, speed, progress)");
+    else if (w == "image") f.use[5] = f.use[6] = true;
+    else throw Error("--obs '" + spec + "': unknown feature '" + w + "' (expected cka, speed, progress, image)");
     if (q == std::string::npos) break;
     p = q + 1;
   }
@@ -31,6 +32,7 @@ std::string FeatureSubset::name() const {
   if (use[0]) s += "cka";
   if (use[1] || use[2] || use[3]) s += std::string(s.empty() ? "" : ",") + "speed";
   if (use[4]) s += std::string(s.empty() ? "" : ",") + "progress";
+  if (use[5] || use[6]) s += std::string(s.empty() ? "" : ",") + "image";
   return s;
 }
 
@@ -90,6 +92,7 @@ void ActorCritic::save(const std::string& path, const std::string& metadata_json
 }
 
 ActorCritic ActorCritic::load(const std::string& path) {
+  constexpr int kLegacyInputs = 5;
   SafeTensors st = SafeTensors::open(path);
   auto it = st.metadata().find("hidden");
   if (it == st.metadata().end()) throw Error(path + ": not a scheduler file (no 'hidden' metadata)");
@@ -102,10 +105,19 @@ ActorCritic ActorCritic::load(const std::string& path) {
   auto get = [&](const std::string& prefix, Mlp& m) {
     for (int l = 0; l < m.layers(); ++l) {
       const int in = m.sizes()[l], out = m.sizes()[l + 1];
-      Tensor w = st.get(prefix + "." + std::to_string(l) + ".weight", {out, in});
+      const std::string wname = prefix + "." + std::to_string(l) + ".weight";
+      // Files written before the image features have kLegacyInputs input columns: the missing
+      // columns are zero (those features are outside the file's subset, zeroed at the input).
+      const bool legacy = l == 0 && st.has(wname) && st.info(wname).shape == std::vector<int64_t>{out, kLegacyInputs};
+      Tensor w = st.get(wname, {out, legacy ? kLegacyInputs : in});
       Tensor b = st.get(prefix + "." + std::to_string(l) + ".bias", {out});
       float* dst = m.params().data() + m.weight_offset(l);
-      std::copy(w.data, w.data + int64_t(in) * out, dst);
+      if (legacy) {
+        for (int o = 0; o < out; ++o)
+          for (int i = 0; i < in; ++i) dst[int64_t(o) * in + i] = i < kLegacyInputs ? w.data[int64_t(o) * kLegacyInputs + i] : 0.f;
+      } else {
+        std::copy(w.data, w.data + int64_t(in) * out, dst);
+      }
       std::copy(b.data, b.data + out, dst + int64_t(in) * out);
     }
   };

@@ -22,6 +22,8 @@ nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode
           {"v_trans", num(r.xi.v_trans)},
           {"v_rot", num(r.xi.v_rot)},
           {"progress", num(r.xi.progress)},
+          {"img_front", num(r.xi.img_front)},
+          {"img_wrist", num(r.xi.img_wrist)},
           {"forced_full", r.forced_full},
           {"in_window", r.in_window},
           {"flops", r.flops},

@@ -1,0 +1,149 @@
+// The image-change signal (scheduler/image_change.h): values computed by hand on synthetic frames,
+// the anchor rule inside the ladder, and the threshold keys that use it.
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <vector>
+
+#include "runtime/error.h"
+#include "runtime/policy.h"
+#include "scheduler/factory.h"
+#include "scheduler/image_change.h"
+#include "scheduler/scheduled_policy.h"
+#include "test_helpers.h"
+#include "tools/evla/model_source.h"
+
+using namespace evla;
+using namespace evla::sched;
+
+namespace {
+std::vector<uint8_t> frame(int h, int w, uint8_t v) { return std::vector<uint8_t>(size_t(h) * w * 3, v); }
+void set_pixel(std::vector<uint8_t>& f, int w, int y, int x, uint8_t v) {
+  for (int k = 0; k < 3; ++k) f[(size_t(y) * w + x) * 3 + k] = v;
+}
+}  // namespace
+
+TEST_CASE("image change: largest per-patch mean absolute change, per camera, against the anchor") {
+  // 16 x 12 frames, 8-pixel patches: rows of 8 + 8, columns of 8 + 4 (the last column narrower).
+  ImageChange ic(2, 16, 12, 8);
+  std::vector<uint8_t> front = frame(16, 12, 100), wrist = frame(16, 12, 50);
+  std::vector<ImageView> views{{front.data(), 16, 12}, {wrist.data(), 16, 12}};
+  float out[2] = {-1, -1};
+  REQUIRE(ic.measure(views, out));
+  CHECK(out[0] == 0.f);  // no anchor yet
+  CHECK(out[1] == 0.f);
+  CHECK_FALSE(ic.has_anchor());
+  ic.promote();
+  CHECK(ic.has_anchor());
+
+  // Front: one pixel of the top-left 8x8 patch moves by 155 in every channel:
+  // 3 * 155 / (8 * 8 * 3 * 255) = 155 / 16320.
+  set_pixel(front, 12, 2, 3, 255);
+  // Wrist: one pixel of the narrow bottom-right 8x4 patch moves by 205: 205 / (8 * 4 * 255).
+  set_pixel(wrist, 12, 15, 11, 255);
+  REQUIRE(ic.measure(views, out));
+  CHECK(out[0] == doctest::Approx(155.0 / 16320.0));
+  CHECK(out[1] == doctest::Approx(205.0 / (32.0 * 255.0)));
+
+  // Not promoted: the anchor stays the first frame, so a second changed pixel in another patch
+  // does not lower the maximum and the same patch doubles.
+  set_pixel(front, 12, 3, 3, 255);
+  REQUIRE(ic.measure(views, out));
+  CHECK(out[0] == doctest::Approx(2 * 155.0 / 16320.0));
+  // Promoted: the current frames become the anchor, the change is 0 again.
+  ic.promote();
+  REQUIRE(ic.measure(views, out));
+  CHECK(out[0] == 0.f);
+  CHECK(out[1] == 0.f);
+
+  // A whole patch inverted (0 -> 255 from a 0 anchor) is 1.
+  ImageChange one(1, 8, 8, 8);
+  std::vector<uint8_t> black = frame(8, 8, 0), white = frame(8, 8, 255);
+  std::vector<ImageView> vb{{black.data(), 8, 8}}, vw{{white.data(), 8, 8}};
+  one.measure(vb, out);
+  one.promote();
+  REQUIRE(one.measure(vw, out));
+  CHECK(out[0] == 1.f);
+  CHECK(out[1] == 0.f);  // one camera: no other cameras
+
+  // A missing camera or an empty image: NaN (the ladder forces full compute).
+  std::vector<ImageView> only_front{{front.data(), 16, 12}};
+  CHECK_FALSE(ic.measure(only_front, out));
+  CHECK(std::isnan(out[0]));
+  std::vector<ImageView> empty{{nullptr, 0, 0}, {wrist.data(), 16, 12}};
+  CHECK_FALSE(ic.measure(empty, out));
+  CHECK_THROWS_AS(ImageChange(0, 8, 8), Error);
+}
+
+TEST_CASE("image change: frames of another size are sampled to the configured size") {
+  // Configured 8 x 8, given 16 x 16: pixel (y, x) samples (2y, 2x).
+  ImageChange ic(1, 8, 8, 4);
+  std::vector<uint8_t> f = frame(16, 16, 0);
+  std::vector<ImageView> v{{f.data(), 16, 16}};
+  float out[2];
+  ic.measure(v, out);
+  ic.promote();
+  set_pixel(f, 16, 1, 1, 255);  // odd row and column: never sampled
+  ic.measure(v, out);
+  CHECK(out[0] == 0.f);
+  set_pixel(f, 16, 2, 2, 255);  // sampled as (1, 1), inside the first 4x4 patch: 1 / 16
+  ic.measure(v, out);
+  CHECK(out[0] == doctest::Approx(1.0 / 16.0));
+}
+
+TEST_CASE("threshold: img1..img4 cap the backbone level, img_fresh forces a fresh head") {
+  const ThresholdParams p = parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0,img1=0.3,img2=0.2,img3=0.1,img4=0.05,img_fresh=0.25", "t");
+  ThresholdPolicy t(p);
+  Signals xi;
+  xi.rho = 1.f;
+  // Levels at and around each threshold (the larger of the two cameras counts).
+  const struct { float front, wrist; int lb; } rows[] = {
+      {0.0f, 0.0f, 4}, {0.05f, 0.0f, 4}, {0.0f, 0.06f, 3}, {0.1f, 0.0f, 3}, {0.11f, 0.0f, 2},
+      {0.0f, 0.2f, 2}, {0.21f, 0.1f, 1}, {0.3f, 0.0f, 1}, {0.31f, 0.0f, 0}, {0.0f, 0.9f, 0}};
+  for (const auto& r : rows) {
+    xi.img_front = r.front;
+    xi.img_wrist = r.wrist;
+    CAPTURE(r.front);
+    CAPTURE(r.wrist);
+    CHECK(t.teacher(xi).backbone == r.lb);
+  }
+  xi.img_wrist = 0.f;
+  xi.img_front = 0.25f;
+  CHECK(t.teacher(xi).head == 2);  // v_trans 0 < trans_smooth, at the img_fresh bound
+  xi.img_front = 0.26f;
+  CHECK(t.teacher(xi).head == 0);
+  // Without img keys the rule is the paper's: rho alone.
+  ThresholdPolicy plain;
+  xi.img_front = 1.f;
+  CHECK(plain.teacher(xi).backbone == 4);
+  CHECK_THROWS_AS(parse_threshold_params("img1=0.1,img2=0.2", "t"), Error);  // must not increase
+  CHECK_THROWS_AS(parse_threshold_params("img1=-1", "t"), Error);
+}
+
+TEST_CASE("scheduler: the image change is measured against the frame of the last full backbone") {
+  PolicyOptions opt;
+  opt.threads = 1;
+  auto policy = Policy::load(test::data_path("golden_flow"), opt);
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = policy->make_chunk();
+  auto stride = make_scheduling_policy("stride-3");
+  ScheduledPolicy s(*policy, *stride);
+  s.reset(1, 100);
+  s.step(obs.view(), chunk);  // full: the anchor
+  CHECK(s.record().decision.backbone == 0);
+  CHECK(s.record().xi.img_front == 0.f);
+  tool::OwnedObservation moved = obs;
+  const int w = moved.views[0].width;
+  for (int k = 0; k < 3; ++k) moved.pixels[0][size_t(w + 1) * 3 + k] = uint8_t(255 - moved.pixels[0][size_t(w + 1) * 3 + k]);
+  s.step(moved.view(), chunk);  // reuse (stride): still against the first frame
+  CHECK(s.record().decision.backbone == 3);
+  const float first = s.record().xi.img_front;
+  CHECK(first > 0.f);
+  s.step(moved.view(), chunk);  // the same frame, the anchor unchanged: the same change
+  CHECK(s.record().xi.img_front == first);
+  s.step(moved.view(), chunk);  // full again: this frame becomes the anchor
+  CHECK(s.record().decision.backbone == 0);
+  s.step(moved.view(), chunk);
+  CHECK(s.record().xi.img_front == 0.f);
+  CHECK(s.record().scheduler_flops >= 2.0 * 3 * moved.views[0].height * w);
+}
