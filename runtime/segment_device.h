@@ -38,6 +38,8 @@ class DeviceLadder {
   // delta^m <- x^{m+1} - x^m (after a computed step); x^{m+1} <- x^m + delta^m (a reused step).
   virtual void save_delta(int m) = 0;
   virtual void apply_delta(int m) = 0;
+  // Within-call head reuse: x^{m+1} <- x^m + delta^0 (this call's first step), m >= 1.
+  virtual void apply_first_delta(int m) = 0;
   // Aligned head reuse: records the op (at load time) that moves every delta up by `rows` rows,
   // the tail repeating the last row; shift_deltas() runs it.
   virtual void prepare_shift(int rows) = 0;

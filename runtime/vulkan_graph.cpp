@@ -109,7 +109,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   Mat h1_now, h1_tau, u_cache, l1_tmp;
   std::vector<Mat> delta;
   std::vector<std::unique_ptr<vk::Cmd>> save_h1_now, save_h1_both, save_u_cmd, level1_res, level1_plain;
-  std::vector<std::unique_ptr<vk::Cmd>> save_delta_cmd, apply_delta_cmd;
+  std::vector<std::unique_ptr<vk::Cmd>> save_delta_cmd, apply_delta_cmd, apply_first_delta_cmd;
   std::unique_ptr<vk::Cmd> shift_cmd;
   std::vector<std::unique_ptr<vk::Cmd>> finite_h1, finite_z;  // [n_text]
   std::unique_ptr<vk::Cmd> finite_chunk;
@@ -605,9 +605,11 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     }
     save_delta_cmd.clear();
     apply_delta_cmd.clear();
+    apply_first_delta_cmd.clear();
     for (int m = 0; m < c.head.steps; ++m) {
       save_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::axpy(cmd, xs[m + 1], xs[m], -1.f, delta[m]); }));
       apply_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, xs[m], delta[m], xs[m + 1]); }));
+      apply_first_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, xs[m], delta[0], xs[m + 1]); }));
     }
     finite_chunk = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, xs[c.head.steps], finite_out); });
   }
@@ -641,6 +643,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     ctx.run(*shift_cmd);
   }
   void apply_delta(int m) override { ctx.run(*apply_delta_cmd.at(m)); }
+  void apply_first_delta(int m) override { ctx.run(*apply_first_delta_cmd.at(m)); }
   bool output_finite(const SegmentId& s, int tokens) override {
     if (s.kind == SegmentKind::LlmLayer && s.index == 0) ctx.run(by_tokens(finite_h1, tokens));
     else if (s.kind == SegmentKind::LlmLayer && s.index == c.llm.layers - 1) ctx.run(by_tokens(finite_z, tokens));
@@ -740,7 +743,7 @@ VulkanGraph::~VulkanGraph() {
   impl_->cka_measure.clear();
   impl_->cka_promote.reset();
   for (auto* v : {&impl_->save_h1_now, &impl_->save_h1_both, &impl_->save_u_cmd, &impl_->level1_res,
-                  &impl_->level1_plain, &impl_->save_delta_cmd, &impl_->apply_delta_cmd, &impl_->finite_h1,
+                  &impl_->level1_plain, &impl_->save_delta_cmd, &impl_->apply_delta_cmd, &impl_->apply_first_delta_cmd, &impl_->finite_h1,
                   &impl_->finite_z})
     v->clear();
   impl_->finite_chunk.reset();

@@ -56,6 +56,7 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
   for (int m = 0; m < M_; ++m) delta_.push_back(arena_.alloc({c.head.horizon, c.head.action_dim}, "ladder delta"));
   last_row_ = arena_.alloc({1, c.head.action_dim}, "ladder delta row");
   if (opt_.head_shift < 0) throw Error("ladder: head_shift must be >= 0, not " + std::to_string(opt_.head_shift));
+  if (opt_.head_within && opt_.head_shift > 0) throw Error("ladder: within-call and aligned head reuse exclude each other");
   if (dev_ && opt_.head_shift > 0) dev_->prepare_shift(opt_.head_shift);
   probe_cache_bytes_ = size_t(2 * Tm * Tm + cpu::centred_gram_scratch(Tm, Dl)) * sizeof(float);
 }
@@ -142,7 +143,7 @@ ActionMask ComputeLadder::current_mask() const {
     m.backbone.fill(false);
     m.backbone[0] = true;
   }
-  if (!have_deltas_) {
+  if (!have_deltas_ && !opt_.head_within) {
     m.head.fill(false);
     m.head[0] = true;
   }
@@ -227,8 +228,10 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
     case SegmentKind::HeadStep: {
       if (seg.index == 0 && opt_.head_shift > 0 && rec_.decision.head > 0) align_noise_tail(io.input);
       if (!head_step_reused(rec_.decision.head, seg.index, M_)) return false;
-      if (dev_) dev_->apply_delta(seg.index);
-      else cpu::add(io.input.data, delta_[seg.index].data, io.output.data, io.output.numel());
+      const int src = opt_.head_within ? 0 : seg.index;
+      if (dev_ && opt_.head_within) dev_->apply_first_delta(seg.index);
+      else if (dev_) dev_->apply_delta(seg.index);
+      else cpu::add(io.input.data, delta_[src].data, io.output.data, io.output.numel());
       return true;
     }
   }

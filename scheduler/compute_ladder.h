@@ -39,6 +39,12 @@ struct LadderOptions {
   // so a reused step continues the cached plan instead of replaying its start. 0: the fixed
   // form of DESIGN.md (deltas applied row for row, one x^0 per episode).
   int head_shift = 0;
+  // Within-call head reuse (ours): a reused refinement step m adds this call's own Delta^0
+  // (step 0 always runs fresh at lH >= 1) instead of a cached delta of an earlier call, as
+  // diffusion caching methods reuse the previous step's output. For a flow head's uniform Euler
+  // steps that is the velocity of step 0 held over the reused steps; no cross-call cache, so
+  // lH >= 1 is valid from an episode's first call. Excludes head_shift.
+  bool head_within = false;
 };
 
 

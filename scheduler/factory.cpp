@@ -120,7 +120,13 @@ int parse_head_reuse(const std::string& form, int executed_actions) {
       throw Error("--head-reuse aligned needs the actions executed per call (>= 1), not " + std::to_string(executed_actions));
     return executed_actions;
   }
-  throw Error("--head-reuse must be fixed or aligned, not '" + form + "'");
+  if (form == "within") return 0;
+  throw Error("--head-reuse must be fixed, aligned or within, not '" + form + "'");
+}
+
+void apply_head_reuse(const std::string& form, int executed_actions, LadderOptions& opt) {
+  opt.head_shift = parse_head_reuse(form, executed_actions);
+  opt.head_within = form == "within";
 }
 
 }  // namespace evla::sched

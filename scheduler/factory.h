@@ -22,5 +22,7 @@ Level1Form parse_level1_form(const std::string& s);
 // --head-reuse fixed | aligned: LadderOptions::head_shift (0 for fixed; for aligned the actions
 // executed per call, which must be >= 1).
 int parse_head_reuse(const std::string& form, int executed_actions);
+// --head-reuse fixed | aligned | within into the ladder options (head_shift, head_within).
+void apply_head_reuse(const std::string& form, int executed_actions, LadderOptions& opt);
 
 }  // namespace evla::sched

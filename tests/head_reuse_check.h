@@ -78,4 +78,43 @@ inline void check_head_reuse_form(Policy& p, const tool::OwnedObservation& obs, 
   }
 }
 
+// Within-call head reuse: from an episode's first call (no cross-call cache), a reused step m adds
+// this call's own Delta^0 = x^1 - x^0. Against a full step on the same seed (same x^0, same z):
+// at lH = 2, x^M = x^0 + M (x^1 - x^0); at lH = 1, x^{M-1} = x^0 + (M-1) (x^1 - x^0) and the last
+// step runs fresh from there.
+inline void check_within_call_head_reuse(Policy& p, const tool::OwnedObservation& obs) {
+  const int M = p.model().config().head.steps;
+  REQUIRE(M >= 3);
+  ActionChunk chunk = p.make_chunk();
+  sched::FullPolicy full_policy;
+  sched::LadderOptions opt;
+  opt.head_within = true;
+  std::vector<std::vector<float>> full;
+  {
+    sched::ScheduledPolicy sp(p, full_policy, opt);
+    sp.reset(11, 100);
+    sp.step(obs.view(), chunk);
+    full = head_states(p);
+  }
+  HeadReuseScript script;
+  script.script = {sched::Decision{0, 2}, sched::Decision{0, 1}};
+  sched::ScheduledPolicy sp(p, script, opt);
+  for (int level : {2, 1}) {
+    sp.reset(11, 100);  // the same x^0 as the full step
+    script.next = level == 2 ? 0 : 1;
+    sp.step(obs.view(), chunk);
+    REQUIRE(sp.record().decision.head == level);
+    const auto now = head_states(p);
+    CHECK(now[0] == full[0]);
+    CHECK(rel_error(now[1].data(), full[1].data(), full[1].size()) < 1e-6);
+    const int last_reused = level == 2 ? M : M - 1;  // x^{last_reused} ends the reused run
+    std::vector<float> want(full[0].size());
+    for (size_t i = 0; i < want.size(); ++i)
+      want[i] = float(double(full[0][i]) + last_reused * (double(full[1][i]) - full[0][i]));
+    INFO("head level " << level);
+    CHECK(rel_error(now[last_reused].data(), want.data(), want.size()) < 1e-5);
+    if (level == 1) CHECK(rel_error(now[M].data(), now[M - 1].data(), want.size()) > 1e-4);  // fresh last step
+  }
+}
+
 }  // namespace evla::test

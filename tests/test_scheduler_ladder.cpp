@@ -164,6 +164,27 @@ TEST_CASE("scheduler: aligned head reuse moves the cached deltas and x^0 with th
   }
 }
 
+TEST_CASE("scheduler: within-call head reuse adds the call's own first delta, valid from the first call") {
+  for (const char* model : {"golden_flow", "golden_ddim"}) {
+    INFO(model);
+    Fixture f(model);
+    test::check_within_call_head_reuse(*f.policy, f.obs);
+  }
+  Fixture f;
+  sched::FullPolicy full;
+  sched::LadderOptions opt;
+  opt.head_within = true;
+  opt.head_shift = 2;
+  CHECK_THROWS_WITH_AS(ScheduledPolicy(*f.policy, full, opt), doctest::Contains("exclude"), Error);
+  sched::LadderOptions parsed;
+  sched::apply_head_reuse("within", 8, parsed);
+  CHECK(parsed.head_within);
+  CHECK(parsed.head_shift == 0);
+  sched::apply_head_reuse("aligned", 8, parsed);
+  CHECK_FALSE(parsed.head_within);
+  CHECK(parsed.head_shift == 8);
+}
+
 TEST_CASE("policy: advance_noise follows one noise stream per episode") {
   Fixture f;
   const auto& h = f.policy->model().config().head;
@@ -190,7 +211,7 @@ TEST_CASE("policy: advance_noise follows one noise stream per episode") {
   for (float v : far) REQUIRE(std::isfinite(v));
   CHECK(far != x0);
   CHECK_THROWS_AS(f.policy->advance_noise(-1), Error);
-  CHECK_THROWS_WITH_AS(sched::parse_head_reuse("shifted", 8), doctest::Contains("fixed or aligned"), Error);
+  CHECK_THROWS_WITH_AS(sched::parse_head_reuse("shifted", 8), doctest::Contains("fixed, aligned or within"), Error);
   CHECK_THROWS_WITH_AS(sched::parse_head_reuse("aligned", 0), doctest::Contains("actions executed per call"), Error);
   CHECK(sched::parse_head_reuse("aligned", 8) == 8);
   CHECK(sched::parse_head_reuse("fixed", 8) == 0);

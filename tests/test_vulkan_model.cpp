@@ -167,6 +167,7 @@ EVLA_VK_TEST("vulkan: aligned head reuse on the device caches moves the deltas a
     REQUIRE(p->model().device() != nullptr);
     REQUIRE(p->model().device()->ladder() != nullptr);
     for (int shift : {0, 3}) test::check_head_reuse_form(*p, obs, shift);
+    test::check_within_call_head_reuse(*p, obs);  // the device's apply_first_delta
     // And the same chunks as the CPU ladder over a changing scene (the host-written x^0 tail
     // reaches the device's head_step(0)).
     PolicyOptions cpu;

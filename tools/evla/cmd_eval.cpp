@@ -132,7 +132,7 @@ int run_eval() {
   lopt.probe = sched::parse_probe_mode(args.probe);
   lopt.level1 = sched::parse_level1_form(args.level1);
   lopt.max_reuse_steps = args.max_reuse;
-  lopt.head_shift = sched::parse_head_reuse(args.head_reuse, args.execute_actions);
+  sched::apply_head_reuse(args.head_reuse, args.execute_actions, lopt);
   const sim::EnsembleOptions ensemble = sim::parse_ensemble(args.ensemble);
   if (ensemble.enabled() && args.replan_on_grip) throw Error("--ensemble and --replan-on-grip exclude each other");
   if (args.execute_actions < 1) throw Error("--execute-actions must be >= 1");
@@ -309,7 +309,7 @@ Registrar reg{"eval",
                 c->add_option("--scheduler", args.scheduler, "full | random[:p] | stride-K | threshold[:rho1=..,grip=..,trans_fresh=..] | learned:FILE | force-llm-full[:INNER] | force-ah-full[:INNER]");
                 c->add_option("--probe", args.probe, "probe-first | last-probe");
                 c->add_option("--level1", args.level1, "residual | plain (level-1 form)");
-                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned (cached deltas and x^0 follow the executed actions; docs/SCHEDULER.md)");
+                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned (cached deltas and x^0 follow the executed actions) | within (a reused step adds this call's first delta; docs/SCHEDULER.md)");
                 c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)");
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops (robot-72ms, <N>ms)");

@@ -75,7 +75,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
   sched::PpoSamplingPolicy sampler(net, ppo, static_cast<uint64_t>(o.seed) + start_iteration);
   sched::ThresholdPolicy teacher(sched::parse_threshold_params(o.teacher, "teacher " + o.teacher));
   sched::LadderOptions lopt;
-  lopt.head_shift = sched::parse_head_reuse(o.head_reuse, o.execute_actions);
+  sched::apply_head_reuse(o.head_reuse, o.execute_actions, lopt);
 
   std::vector<TaskSlot> slots;
   for (sim::TaskId t : sim::parse_task_list(o.tasks)) {
