@@ -131,9 +131,18 @@ TEST_CASE("trainer: the reward of a decision, stage 1 and stage 2, and the succe
   CHECK(buf[4].reward == doctest::Approx(-0.4 + 1.0).epsilon(1e-6));
   CHECK_FALSE(buf[3].done);
   CHECK(buf[3].reward == doctest::Approx(-0.3).epsilon(1e-6));
-  tool::end_episode(buf, 2, false, 1.f);  // a failure: done, no bonus
-  CHECK(buf[4].reward == doctest::Approx(0.6).epsilon(1e-6));
+  // A failure: done too, no bonus.
+  std::vector<Transition> failed(3);
+  for (int i = 0; i < 3; ++i) failed[i].reward = -0.1f * i;
+  tool::end_episode(failed, 1, false, 1.f);
+  CHECK(failed[2].done);
+  CHECK(failed[2].reward == doctest::Approx(-0.2).epsilon(1e-6));
+  CHECK_FALSE(failed[1].done);
+  // No decision in this episode (first == size): nothing changes.
   const std::vector<Transition> before = buf;
-  tool::end_episode(buf, 5, true, 1.f);  // no decision in this episode: nothing changes
+  tool::end_episode(buf, 5, true, 1.f);
   CHECK(buf[4].reward == before[4].reward);
+  std::vector<Transition> none(2);
+  tool::end_episode(none, 2, false, 1.f);
+  CHECK_FALSE(none[1].done);
 }
