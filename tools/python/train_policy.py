@@ -138,9 +138,15 @@ def augment(images, gen, shift=3, brightness=0.12, contrast=0.15, gain=0.05):
 class Batcher:
     """Task-balanced random batches from a Demos subset, tensors on the device."""
 
-    def __init__(self, demos, idx, model, tok, device, seed, task_weights=None):
+    def __init__(self, demos, idx, model, tok, device, seed, task_weights=None, stale_prob=0.0, stale_max=0):
         self.d, self.idx, self.model, self.device = demos, np.asarray(idx), model, device
         self.rng = np.random.default_rng(seed)
+        # Stale frames (the ladder's reused z, --stale-prob): a sample's images may come from up to
+        # stale_max records earlier in its own episode, its state and target staying current.
+        self.stale_prob, self.stale_max = stale_prob, stale_max
+        first = np.zeros(len(demos.episodes), np.int64)
+        first[1:] = np.cumsum([e["records"] for e in demos.episodes])[:-1]
+        self.episode_first = first
         tasks = demos.task[self.idx]
         w = np.zeros(len(self.idx))
         for t in np.unique(tasks):
@@ -158,16 +164,21 @@ class Batcher:
             self.mask[i, :len(e)] = True
         self.ids, self.mask = self.ids.to(device), self.mask.to(device)
 
-    def get(self, rows):
+    def get(self, rows, stale=False):
         d = self.d
-        images = torch.from_numpy(d.images[rows]).to(self.device)
+        image_rows = rows
+        if stale and self.stale_prob > 0 and self.stale_max > 0:
+            back = self.rng.integers(1, self.stale_max + 1, size=len(rows))
+            back[self.rng.random(len(rows)) >= self.stale_prob] = 0
+            image_rows = np.maximum(rows - back, self.episode_first[d.episode[rows]])
+        images = torch.from_numpy(d.images[image_rows]).to(self.device)
         state_n = self.model.normalize_state(torch.from_numpy(d.state[rows]).to(self.device))
         act_n = self.model.normalize_actions(torch.from_numpy(d.chunks[rows]).to(self.device))
         t = torch.from_numpy(d.text[rows]).to(self.device)
         return images, self.ids[t], self.mask[t], state_n, act_n
 
     def sample(self, B):
-        return self.get(self.idx[self.rng.choice(len(self.idx), size=B, p=self.p)])
+        return self.get(self.idx[self.rng.choice(len(self.idx), size=B, p=self.p)], stale=True)
 
 
 def head_loss(model, prep, act_n, repeats, gen_seed=None, snr_weight_cap=0.0, sampler_fraction=0.0):
@@ -341,6 +352,17 @@ def main():
     ap.add_argument("--backbone-lr-scale", type=float, default=1.0,
                     help="learning rate of the vision and llm tensors relative to --lr (e.g. 0.25 to "
                          "keep a transferred backbone)")
+    ap.add_argument("--stale-prob", type=float, default=0.0, metavar="P",
+                    help="ladder-tolerant training: with probability P a sample's camera images come "
+                         "from 1..--stale-max records earlier in its episode (state and target stay "
+                         "current), as the head sees them when the scheduler reuses z_bar; "
+                         "recordings must hold one record per control tick (--execute-actions 1)")
+    ap.add_argument("--stale-max", type=int, default=3, metavar="S",
+                    help="largest image staleness in records for --stale-prob (default 3: backbone "
+                         "level 4's window at one call per tick)")
+    ap.add_argument("--init-keep-norm", action="store_true",
+                    help="with --init: keep the init model's state/action normalisation instead of "
+                         "recomputing it from --data (a fine-tune then starts from the same outputs)")
     ap.add_argument("--ckpt", default=None, help="checkpoint file (default /tmp/evla-train-<name>.pt)")
     ap.add_argument("--smoke", action="store_true",
                     help="tiny model, 2 episodes per task and variant, 40 iterations: about a minute")
@@ -382,8 +404,24 @@ def main():
         raise SystemExit(f"--data: {len(demos.episodes)} episodes give {len(tr_idx)} training and "
                          f"{len(va_idx)} validation samples; record more episodes or change "
                          f"--val-fraction ({args.val_fraction})")
+    if not 0 <= args.stale_prob <= 1 or args.stale_max < 0:
+        raise SystemExit(f"--stale-prob {args.stale_prob} / --stale-max {args.stale_max}: need 0 <= P <= 1, S >= 0")
+    if args.init_keep_norm and not args.init:
+        raise SystemExit("--init-keep-norm needs --init")
     norm = demos.norm_stats(tr_idx, args.std_floor)
     words = ds.build_vocab(demos.instructions)
+    if args.init:
+        # The init model's embedding rows keep their words: take its vocabulary (first-seen order
+        # would depend on which recording folder is read first).
+        with open(os.path.join(args.init, "vocab.txt")) as f:
+            init_words = [w.rstrip("\n") for w in f if w.strip()]
+        missing = [w for w in words if w not in init_words]
+        if missing:
+            raise SystemExit(f"--init {args.init}: the data's words {missing[:5]} are not in its vocab.txt")
+        words = init_words
+    if args.init_keep_norm:
+        with open(os.path.join(args.init, "config.json")) as f:
+            norm = json.load(f)["normalization"]
     tok = vm.Tokenizer(words)
     cfg = make_config(args, norm)
     model = vm.VLA(cfg, len(tok))
@@ -441,7 +479,7 @@ def main():
              "episodes": len(demos.episodes), "args": vars(args), "device": str(dev),
              "torch": torch.__version__, "threads": args.threads})
 
-    batcher = Batcher(demos, tr_idx, model, tok, dev, args.seed + it, task_weights)
+    batcher = Batcher(demos, tr_idx, model, tok, dev, args.seed + it, task_weights, args.stale_prob, args.stale_max)
     vrng = np.random.default_rng(12345)
     val_rows = va_idx if len(va_idx) <= args.val_samples else np.sort(
         vrng.choice(va_idx, args.val_samples, replace=False))
