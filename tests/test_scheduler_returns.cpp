@@ -122,6 +122,13 @@ TEST_CASE("trainer: the reward of a decision, stage 1 and stage 2, and the succe
   deep.flops = 25;
   deep.decision = {4, 0};
   CHECK(tool::decision_reward(o, deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775).epsilon(1e-6));
+  // Per tick: at one call every 2 ticks each decision's terms are 2/8 of that; at 8 ticks unchanged.
+  o.reward_per_tick = true;
+  o.execute_actions = 2;
+  CHECK(tool::decision_reward(o, deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775 * 0.25).epsilon(1e-6));
+  o.execute_actions = 8;
+  CHECK(tool::decision_reward(o, deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775).epsilon(1e-6));
+  o.reward_per_tick = false;
 
   // The episode's last decision gets r_succ if it succeeded, and is marked done.
   std::vector<Transition> buf(5);

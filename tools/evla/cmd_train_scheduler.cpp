@@ -38,8 +38,13 @@ Registrar reg{"train-scheduler",
                 c->add_option("--variant", args.variant, "visual_matching | variant_aggregation | perturbed");
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops");
-                c->add_option("--obs", args.obs, "scheduler inputs: cka,speed,progress or a subset");
-                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned: the head-reuse form the scheduler is trained under (docs/SCHEDULER.md)");
+                c->add_option("--obs", args.obs, "scheduler inputs: cka,speed,progress,image or a subset (default cka,speed,progress)");
+                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned | within: the head-reuse form the scheduler is trained under (docs/SCHEDULER.md)");
+                c->add_option("--execute-actions,--call-every", args.execute_actions, "cadence: a call every N control ticks")
+                    ->check(CLI::PositiveNumber);
+                c->add_option("--ensemble", args.ensemble, "temporal ensembling of overlapping chunks (evla eval --ensemble)");
+                c->add_flag("--reward-per-tick", args.reward_per_tick,
+                            "scale the per-decision terms by N/8 (N the cadence): penalties per simulated 0.8 s, not per call");
                 c->add_option("--hidden", args.hidden, "hidden width of the two MLPs");
                 c->add_option("--seed", args.seed, "first training seed (default 1000000, disjoint from evaluation)");
                 c->add_option("--threads", args.threads, "threads (0: all cores)");

@@ -42,7 +42,7 @@ float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const
   if (o.stage == 1)
     rew -= o.lambda_b * std::abs(r.decision.backbone - teacher.backbone) / 4.f +
            o.lambda_h * std::abs(r.decision.head - teacher.head) / 2.f;
-  return rew;
+  return o.reward_per_tick ? rew * static_cast<float>(o.execute_actions) / 8.f : rew;
 }
 
 void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool success, float r_succ) {
@@ -94,6 +94,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
 
   sim::RunnerOptions ro;
   ro.execute_actions = o.execute_actions;
+  ro.ensemble = sim::parse_ensemble(o.ensemble);
   ro.latency = sim::parse_latency_mode(o.latency);
   sched::Rng64 update_rng(static_cast<uint64_t>(o.seed) * 3 + start_iteration);
   TrainerReport rep;

@@ -3,6 +3,9 @@
 //   stage 1: r = -lambda_C FLOPs_t/FLOPs_full - lambda_B |lB - teacher_B|/4 - lambda_H |lH - teacher_H|/2
 //              - lambda_R k(lB)/3, plus r_succ at the episode's last decision if the task succeeded;
 //   stage 2: the same without the two teacher terms.
+// With reward_per_tick every term except r_succ is multiplied by execute_actions / 8: the penalties
+// then sum per simulated 0.8 s, not per call, so their total against r_succ does not grow with
+// the call rate (at the default cadence of 8 nothing changes).
 // The teacher is the threshold rule (scheduler/policies.h).
 #pragma once
 #include <cstdint>
@@ -18,7 +21,9 @@ struct TrainerOptions {
   std::string model, out = "scheduler.safetensors", init, resume, log;
   std::string tasks = "all", variant = "visual_matching", latency = "flops", profile = "robot-72ms";
   std::string obs = "cka,speed,progress";
-  std::string head_reuse = "fixed";  // fixed | aligned (LadderOptions::head_shift = execute_actions)
+  std::string head_reuse = "fixed";  // fixed | aligned | within (sched::apply_head_reuse)
+  std::string ensemble = "none";     // sim::parse_ensemble
+  bool reward_per_tick = false;
   std::string teacher;  // stage-1 teacher's threshold parameters ("rho1=...,trans_fresh=..."; "" = defaults)
   int stage = 1, iterations = 20, eval_every = 5, eval_episodes = 2, threads = 0, execute_actions = 8, hidden = 64;
   int64_t seed = 1000000;  // training seeds (disjoint from evaluation seeds 0..99999)
