@@ -70,13 +70,18 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     }
     if (!std::isfinite(v))
       throw Error("scheduler '" + spec + "': '" + kv +
-                  "' must be key=number (keys rho1..rho4, img1..img4, grip, rot, trans_fresh, trans_smooth, img_fresh)");
+                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh)");
     if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
       p.rho[key[3] - '1'] = v;
     } else if (key.size() == 4 && key.rfind("img", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f) throw Error("scheduler '" + spec + "': " + key + " must be >= 0");
       p.img[key[3] - '1'] = v;
+    } else if (key.size() == 3 && key.rfind("tr", 0) == 0 && key[2] >= '1' && key[2] <= '4') {
+      if (v < 0.f) throw Error("scheduler '" + spec + "': " + key + " must be >= 0");
+      p.trans_reuse[key[2] - '1'] = v;
+    } else if (key == "grip_b") {
+      p.grip_reuse = v;
     } else if (key == "img_fresh") {
       p.img_fresh = v;
     } else if (key == "grip") {
@@ -89,7 +94,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.trans_smooth = v;
     } else {
       throw Error("scheduler '" + spec + "': unknown threshold key '" + key +
-                  "' (keys rho1..rho4, img1..img4, grip, rot, trans_fresh, trans_smooth, img_fresh)");
+                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh)");
     }
   }
   for (int j = 1; j < 4; ++j)
@@ -98,6 +103,9 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
   for (int j = 1; j < 4; ++j)
     if (p.img[j] > p.img[j - 1])
       throw Error("scheduler '" + spec + "': img1..img4 must not increase (a deeper level needs less change)");
+  for (int j = 1; j < 4; ++j)
+    if (p.trans_reuse[j] < p.trans_reuse[j - 1])
+      throw Error("scheduler '" + spec + "': tr1..tr4 must not decrease (a deeper level needs faster travel)");
   return p;
 }
 

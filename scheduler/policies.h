@@ -74,6 +74,11 @@ struct ThresholdParams {
   float img[4] = {INFINITY, INFINITY, INFINITY, INFINITY};
   // Image change above: head level 0 (the scene moved where the policy looks).
   float img_fresh = INFINITY;
+  // Motion gates of backbone reuse (ours, off by default): level j also needs v_trans >=
+  // trans_reuse[j-1] (reuse while the arm travels, compute when it slows near an object) and
+  // v_grip <= grip_reuse (no backbone reuse while the gripper moves).
+  float trans_reuse[4] = {0.f, 0.f, 0.f, 0.f};
+  float grip_reuse = INFINITY;
 };
 class ThresholdPolicy : public SchedulingPolicy {
  public:

@@ -120,6 +120,23 @@ TEST_CASE("threshold: img1..img4 cap the backbone level, img_fresh forces a fres
   CHECK_THROWS_AS(parse_threshold_params("img1=-1", "t"), Error);
 }
 
+TEST_CASE("threshold: tr1..tr4 gate backbone reuse on travel speed, grip_b on gripper motion") {
+  ThresholdPolicy t(parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0,tr1=0.5,tr2=1,tr3=1,tr4=2,grip_b=0.3", "t"));
+  Signals xi;
+  xi.rho = 1.f;
+  const struct { float v_trans, v_grip; int lb; } rows[] = {
+      {0.f, 0.f, 0}, {0.49f, 0.f, 0}, {0.5f, 0.f, 1}, {0.99f, 0.f, 1}, {1.f, 0.f, 3},
+      {1.99f, 0.f, 3}, {2.f, 0.f, 4}, {5.f, 0.3f, 4}, {5.f, 0.31f, 0}};
+  for (const auto& r : rows) {
+    xi.v_trans = r.v_trans;
+    xi.v_grip = r.v_grip;
+    CAPTURE(r.v_trans);
+    CAPTURE(r.v_grip);
+    CHECK(t.teacher(xi).backbone == r.lb);
+  }
+  CHECK_THROWS_AS(parse_threshold_params("tr1=2,tr2=1", "t"), Error);
+}
+
 TEST_CASE("scheduler: the image change is measured against the frame of the last full backbone") {
   PolicyOptions opt;
   opt.threads = 1;
