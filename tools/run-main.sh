@@ -1,17 +1,23 @@
 #!/usr/bin/env bash
 # The README's main job: set up (Debian packages, build), then drive the simulated arm with the
 # policy at full compute and with the ElegantVLA scheduler, printing success, FLOPs speedup,
-# latency and Hz side by side. Options: EPISODES (per task, default 3), SCHEDULER (default: the
-# committed learned scheduler if present, else the threshold teacher with the model's tuned
-# thresholds, threshold.txt), MODEL (default
-# models/tiny-gr00t), LATENCY (default flops: the robot-72ms device profile), BACKEND (cpu, auto or
-# vulkan; default cpu: on a machine with only lavapipe, Vulkan runs ~50x slower than the CPU).
+# latency and Hz side by side. Options: EPISODES (per task, default 3), MODEL (default
+# models/tiny-gr00t-wrist: the two-camera model that solves the tasks; models/tiny-gr00t and
+# tiny-cogact are the one-camera controls that ignore the image), SCHEDULER (default: the model's
+# committed learned scheduler, scheduler.safetensors, else the static stride-3), CADENCE (a policy
+# call every N control ticks, default 1), ENSEMBLE (temporal ensembling of the overlapping
+# chunks, default act:-0.5; docs/SIM.md), HEAD_REUSE (default aligned; docs/SCHEDULER.md), LATENCY
+# (default flops: the robot-72ms device profile), BACKEND (cpu, auto or vulkan; default cpu: on a
+# machine with only lavapipe, Vulkan runs ~50x slower than the CPU).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 [ -x "$here/build/evla" ] || bash "$here/tools/setup.sh"
 cmake --build "$here/build" -j"$(nproc)"
 evla="$here/build/evla"
-model="${MODEL:-$here/models/tiny-gr00t}"
+model="${MODEL:-$here/models/tiny-gr00t-wrist}"
+cadence="${CADENCE:-1}"
+ensemble="${ENSEMBLE:-act:-0.5}"
+head_reuse="${HEAD_REUSE:-aligned}"
 episodes="${EPISODES:-3}"
 latency="${LATENCY:-flops}"
 backend="${BACKEND:-cpu}"
@@ -24,11 +30,11 @@ fi
 sched="${SCHEDULER:-}"
 if [ -z "$sched" ]; then
   if [ -f "$model/scheduler.safetensors" ]; then sched="learned:$model/scheduler.safetensors"
-  elif [ -f "$model/threshold.txt" ]; then sched="threshold:$(head -1 "$model/threshold.txt")"
-  else sched="threshold"; fi
+  else sched="stride-3"; fi
 fi
 "$evla" info "$model"
+loop=(--call-every "$cadence" --ensemble "$ensemble" --latency "$latency" --backend "$backend")
 echo "== full compute"
-"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler full --latency "$latency" --backend "$backend"
-echo "== ElegantVLA scheduler: $sched"
-"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --latency "$latency" --backend "$backend" --deviation
+"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler full "${loop[@]}"
+echo "== ElegantVLA scheduler: $sched (head reuse $head_reuse)"
+"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --head-reuse "$head_reuse" "${loop[@]}" --deviation

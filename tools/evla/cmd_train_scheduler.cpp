@@ -42,6 +42,7 @@ Registrar reg{"train-scheduler",
                 c->add_option("--head-reuse", args.head_reuse, "fixed | aligned | within: the head-reuse form the scheduler is trained under (docs/SCHEDULER.md)");
                 c->add_option("--execute-actions,--call-every", args.execute_actions, "cadence: a call every N control ticks")
                     ->check(CLI::PositiveNumber);
+                c->add_option("--probe", args.probe, "probe-first | last-probe (as evla eval --probe; evaluate with the same)");
                 c->add_option("--ensemble", args.ensemble, "temporal ensembling of overlapping chunks (evla eval --ensemble)");
                 c->add_flag("--reward-per-tick", args.reward_per_tick,
                             "scale the per-decision terms by N/8 (N the cadence): penalties per simulated 0.8 s, not per call");

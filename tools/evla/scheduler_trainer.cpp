@@ -76,6 +76,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
   sched::ThresholdPolicy teacher(sched::parse_threshold_params(o.teacher, "teacher " + o.teacher));
   sched::LadderOptions lopt;
   sched::apply_head_reuse(o.head_reuse, o.execute_actions, lopt);
+  lopt.probe = sched::parse_probe_mode(o.probe);
 
   std::vector<TaskSlot> slots;
   for (sim::TaskId t : sim::parse_task_list(o.tasks)) {

@@ -23,6 +23,7 @@ struct TrainerOptions {
   std::string obs = "cka,speed,progress";
   std::string head_reuse = "fixed";  // fixed | aligned | within (sched::apply_head_reuse)
   std::string ensemble = "none";     // sim::parse_ensemble
+  std::string probe = "probe-first"; // probe-first | last-probe (sched::parse_probe_mode)
   bool reward_per_tick = false;
   std::string teacher;  // stage-1 teacher's threshold parameters ("rho1=...,trans_fresh=..."; "" = defaults)
   int stage = 1, iterations = 20, eval_every = 5, eval_episodes = 2, threads = 0, execute_actions = 8, hidden = 64;
