@@ -45,6 +45,9 @@ struct TaskResult {
   // Over the successful episodes only (failures run to the step cap and weigh a pooled figure).
   int64_t success_calls = 0;
   double success_flops = 0, success_full_flops = 0;
+  // One entry per episode (seed, success, calls, executed FLOPs): paired comparisons of methods
+  // on the same seeds. Empty for the "average" row.
+  nlohmann::json per_episode = nlohmann::json::array();
 };
 
 nlohmann::json to_json(const TaskResult& r) {
@@ -68,7 +71,8 @@ nlohmann::json to_json(const TaskResult& r) {
           {"sim_seconds", r.sim_seconds},
           {"flops_per_sim_second", r.sim_seconds > 0 ? r.stats.flops / r.sim_seconds : 0.0},
           {"success_calls", r.success_calls},
-          {"success_flops_speedup", r.success_flops > 0 ? r.success_full_flops / r.success_flops : 0.0}};
+          {"success_flops_speedup", r.success_flops > 0 ? r.success_full_flops / r.success_flops : 0.0},
+          {"per_episode", r.per_episode}};
 }
 
 // --plot: the schedule timeline and the rollout's front-camera contact sheet of one episode.
@@ -208,6 +212,10 @@ int run_eval() {
       r.episodes++;
       r.successes += er.success;
       r.sim_seconds += er.sim_time_s;
+      double episode_flops = 0;
+      for (const auto& rec : agent.episode_records()) episode_flops += rec.flops;
+      r.per_episode.push_back({{"seed", episode_seed}, {"success", er.success},
+                               {"calls", agent.episode_records().size()}, {"flops", episode_flops}});
       if (er.success) {
         for (const auto& rec : agent.episode_records()) r.success_flops += rec.flops;
         r.success_calls += static_cast<int64_t>(agent.episode_records().size());
