@@ -27,9 +27,12 @@ struct TaskSlot {
   int max_calls = 0;
 };
 
+// The info metadata says how the weights were trained: evaluate them the same way.
 void save_checkpoint(const std::string& path, const sched::ActorCritic& net, const sched::MaskablePpo& ppo,
-                     int iteration, int stage, const std::string& head_reuse) {
-  nlohmann::json info = {{"iteration", iteration}, {"stage", stage}, {"updates", ppo.updates()}, {"head_reuse", head_reuse}};
+                     int iteration, const TrainerOptions& o) {
+  nlohmann::json info = {{"iteration", iteration}, {"stage", o.stage}, {"updates", ppo.updates()},
+                         {"head_reuse", o.head_reuse}, {"probe", o.probe}, {"execute_actions", o.execute_actions},
+                         {"ensemble", o.ensemble}, {"reward_per_tick", o.reward_per_tick}};
   net.save(path, info.dump());
 }
 
@@ -167,7 +170,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
                     (double)row["eval_flops_speedup"]);
     }
     if (log) log << row.dump() << "\n" << std::flush;
-    save_checkpoint(o.out, net, ppo, it + 1, o.stage, o.head_reuse);
+    save_checkpoint(o.out, net, ppo, it + 1, o);
   }
   return rep;
 }
