@@ -6,7 +6,8 @@
 # tiny-cogact are the one-camera controls that ignore the image), SCHEDULER (default: the model's
 # committed learned scheduler, scheduler.safetensors, else the static stride-3), CADENCE (a policy
 # call every N control ticks, default 1), ENSEMBLE (temporal ensembling of the overlapping
-# chunks, default act:-0.5; docs/SIM.md), HEAD_REUSE (default aligned; docs/SCHEDULER.md), LATENCY
+# chunks, default act:-0.5; docs/SIM.md), HEAD_REUSE (default aligned) and PROBE (default
+# last-probe: the settings the committed scheduler was trained under; docs/SCHEDULER.md), LATENCY
 # (default flops: the robot-72ms device profile), BACKEND (cpu, auto or vulkan; default cpu: on a
 # machine with only lavapipe, Vulkan runs ~50x slower than the CPU).
 set -euo pipefail
@@ -18,6 +19,7 @@ model="${MODEL:-$here/models/tiny-gr00t-wrist}"
 cadence="${CADENCE:-1}"
 ensemble="${ENSEMBLE:-act:-0.5}"
 head_reuse="${HEAD_REUSE:-aligned}"
+probe="${PROBE:-last-probe}"
 episodes="${EPISODES:-3}"
 latency="${LATENCY:-flops}"
 backend="${BACKEND:-cpu}"
@@ -36,5 +38,6 @@ fi
 loop=(--call-every "$cadence" --ensemble "$ensemble" --latency "$latency" --backend "$backend")
 echo "== full compute"
 "$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler full "${loop[@]}"
-echo "== ElegantVLA scheduler: $sched (head reuse $head_reuse)"
-"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --head-reuse "$head_reuse" "${loop[@]}" --deviation
+echo "== ElegantVLA scheduler: $sched (head reuse $head_reuse, $probe)"
+"$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --head-reuse "$head_reuse" \
+  --probe "$probe" "${loop[@]}" --deviation
