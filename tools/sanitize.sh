@@ -29,4 +29,15 @@ case "$kind" in
   *) echo "usage: tools/sanitize.sh asan|tsan [doctest options]" >&2; exit 2 ;;
 esac
 cmake --build "$dir" -j"$(nproc)" --target evla_tests
-cd "$dir" && EVLA_SOURCE_DIR="$here" ./evla_tests "$@"
+cd "$dir"
+if [ "$kind" = asan ] && [ $# -eq 0 ]; then
+  # The Vulkan cases run without leak checking: on some machines the loader unloads the system
+  # driver (lavapipe) before LeakSanitizer reports at exit, and the driver's own leftover
+  # allocations then come from an unknown module that tests/lsan.supp cannot name. Every other
+  # case (the CPU runtime, scheduler, simulator) keeps leak checking; addressing and UB errors are
+  # checked everywhere.
+  EVLA_SOURCE_DIR="$here" ./evla_tests -tce='vulkan*'
+  ASAN_OPTIONS="$ASAN_OPTIONS:detect_leaks=0" EVLA_SOURCE_DIR="$here" ./evla_tests -tc='vulkan*'
+else
+  EVLA_SOURCE_DIR="$here" ./evla_tests "$@"
+fi
