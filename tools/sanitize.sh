@@ -34,9 +34,11 @@ if [ "$kind" = asan ] && [ $# -eq 0 ]; then
   # The Vulkan cases run without leak checking: on some machines the loader unloads the system
   # driver (lavapipe) before LeakSanitizer reports at exit, and the driver's own leftover
   # allocations then come from an unknown module that tests/lsan.supp cannot name. Every other
-  # case (the CPU runtime, scheduler, simulator) keeps leak checking; addressing and UB errors are
-  # checked everywhere.
-  EVLA_SOURCE_DIR="$here" ./evla_tests -tce='vulkan*'
+  # case (the CPU runtime, scheduler, simulator) keeps leak checking, with no Vulkan driver to
+  # load (a missing ICD file: a case that would open a device takes the CPU); addressing and UB
+  # errors are checked everywhere.
+  VK_DRIVER_FILES=/nonexistent/icd.json VK_ICD_FILENAMES=/nonexistent/icd.json \
+    EVLA_SOURCE_DIR="$here" ./evla_tests -tce='vulkan*'
   ASAN_OPTIONS="$ASAN_OPTIONS:detect_leaks=0" EVLA_SOURCE_DIR="$here" ./evla_tests -tc='vulkan*'
 else
   EVLA_SOURCE_DIR="$here" ./evla_tests "$@"
