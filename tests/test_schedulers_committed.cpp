@@ -138,6 +138,21 @@ TEST_CASE("schedulers: every committed scheduler replays its recorded closed-loo
       REQUIRE(w.size() == episodes.size());
       for (size_t e = 0; e < episodes.size(); ++e) {
         INFO("episode " << episodes[e]["task"].get<std::string>());
+#if !defined(__x86_64__)
+        // The records are made on x86-64. Elsewhere the kernels' other summation order moves the
+        // signals by rounding, a decision at a threshold's edge can flip, and the episode then
+        // takes another path: only the first call (full compute, before any decision depends on
+        // a signal) is compared.
+        {
+          std::vector<float> a = episodes[e]["first_chunk"], b = w[e]["first_chunk"];
+          REQUIRE(a.size() == b.size());
+          CHECK(test::rel_error(a.data(), b.data(), a.size()) < 1e-4);
+          CHECK(episodes[e]["levels"][0].dump() == w[e]["levels"][0].dump());
+          for (const auto& l : episodes[e]["levels"]) reused_calls += l[0].get<int>() > 0 || l[1].get<int>() > 0;
+          ++replayed;
+          continue;
+        }
+#endif
         CHECK(episodes[e]["calls"] == w[e]["calls"]);
         // The decisions, call by call.
         CHECK(episodes[e]["levels"].dump() == w[e]["levels"].dump());
