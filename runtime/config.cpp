@@ -236,7 +236,8 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
     const json& o = *p.find(j, "", "head", true);
     p.check_object(o, "head", {"type", "width", "layers", "heads", "mlp", "eps", "steps", "horizon",
                                "action_dim", "state_dim", "train_timesteps", "beta_start",
-                               "beta_end", "cfg_scale", "clip_sample", "noise_scale", "pool"});
+                               "beta_end", "cfg_scale", "clip_sample", "noise_scale", "pool",
+                               "state_since_vision"});
     const std::string type = p.get_string(o, "head", "type");
     if (type == "flow_dit")
       c.head.type = HeadType::FlowDit;
@@ -260,6 +261,11 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
     c.head.cfg_scale = p.get_float(o, "head", "cfg_scale", d.cfg_scale, false);
     c.head.clip_sample = p.get_float(o, "head", "clip_sample", d.clip_sample, false);
     c.head.noise_scale = p.get_float(o, "head", "noise_scale", d.noise_scale, false);
+    if (o.contains("state_since_vision")) {
+      const json& v = o["state_since_vision"];
+      if (!v.is_boolean()) p.fail("head.state_since_vision", "must be true or false");
+      c.head.state_since_vision = v.get<bool>();
+    }
     if (o.contains("pool")) {
       const std::string pool = p.get_string(o, "head", "pool");
       if (pool == "mean")
@@ -400,6 +406,7 @@ std::string config_to_json(const ModelConfig& c) {
                {"clip_sample", pretty(c.head.clip_sample)},
                {"noise_scale", pretty(c.head.noise_scale)},
                {"pool", head_pool_name(c.head.pool)}};
+  if (c.head.state_since_vision) j["head"]["state_since_vision"] = true;
   // All four normalization vectors are always written; an empty one (a config built in code)
   // is written as its default (mean 0, std 1), which is what parsing it would give.
   auto vec = [](const std::vector<float>& v, int n, float def) {

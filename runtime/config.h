@@ -29,6 +29,11 @@ struct HeadConfig {
   // distribution; below 1 moves the start towards its centre (0: one deterministic chunk).
   float noise_scale = 1.f;
   HeadPool pool = HeadPool::Mean;  // ddim_dit only
+  // The head's state input also carries the state change since the camera frames the backbone
+  // last encoded (docs/MODEL.md, "State since vision"): zero when the vision segment ran this
+  // step, the robot's motion since then when the scheduler reuses z_bar.
+  bool state_since_vision = false;
+  int state_input_dim() const { return state_since_vision ? 2 * state_dim : state_dim; }
 };
 struct Normalization {
   std::vector<float> state_mean, state_std, action_mean, action_std;

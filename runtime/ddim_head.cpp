@@ -21,7 +21,7 @@ void VlaModel::run_ddim_prepare() {
     for (int64_t j = 0; j < Dl; ++j) pooled_.data[j] *= inv;
   }
   apply_linear(pooled_, h.cond_proj, cbase_);
-  Tensor s(io_.state.data, {1, cfg_.head.state_dim});
+  Tensor s(io_.state.data, {1, cfg_.head.state_input_dim()});
   apply_linear(s, h.state_fc1, temb_, cpu::Epilogue::Silu);
   apply_linear(temb_, h.state_fc2, cbase_, cpu::Epilogue::None,
               /*accumulate=*/true);

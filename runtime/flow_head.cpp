@@ -25,7 +25,7 @@ void VlaModel::dit_self_attention(const DitBlockWeights& b, int rows, Tensor& xn
 void VlaModel::run_flow_prepare() {
   const auto& h = w_.head;
   const int64_t T = tokens();
-  Tensor s(io_.state.data, {1, cfg_.head.state_dim});
+  Tensor s(io_.state.data, {1, cfg_.head.state_input_dim()});
   apply_linear(s, h.state_fc1, temb_, cpu::Epilogue::Silu);
   apply_linear(temb_, h.state_fc2, s_tok_);
   if (!prepare_ran_kv_) return;  // decided in run_segment: z is unchanged since the last prepare

@@ -64,7 +64,7 @@ void VlaModel::alloc_buffers() {
   auto r = [](int64_t n) { return (n * 4 + 63) / 64 * 64; };
   size_t bytes = r(Np * P * P * 3) + 4 * r(Np * Dv) + r(Np * 3 * Dv) + r(Np * c.vision.mlp) +
                  4 * r(Tm * Dl) + 2 * r(Tm * Hhd) + 2 * r(Tm * KVhd) + r(2 * Tm * c.llm.mlp) +
-                 r(c.head.state_dim) + 2 * ncross * r(Tm * Dh) + 6 * r(Dh) + r(6 * Dh) +
+                 r(c.head.state_input_dim()) + 2 * ncross * r(Tm * Dh) + 6 * r(Dh) + r(6 * Dh) +
                  7 * r(Nh * Dh) + r(Nh * c.head.mlp) + r(K * 2 * Dh) + r(K * Dh) + 3 * r(K * A) +
                  (M + 1) * r(K * A) + r(Dl) + flow_mod_floats * 4 + 64;
   arena_.reserve(bytes);
@@ -84,7 +84,8 @@ void VlaModel::alloc_buffers() {
   k_ = a.alloc({Tm, KVhd}, "llm k");
   v_ = a.alloc({Tm, KVhd}, "llm v");
   llm_mlp_scratch_ = a.alloc_floats(2 * Tm * c.llm.mlp, "llm mlp");
-  io_.state = a.alloc({c.head.state_dim}, "state");
+  io_.state = a.alloc({c.head.state_input_dim()}, "state");
+  vision_state_.assign(c.head.state_since_vision ? c.head.state_dim : 0, 0.f);
   cross_k_.resize(c.head.layers);
   cross_v_.resize(c.head.layers);
   for (int b = 0; b < c.head.layers; ++b)
@@ -206,7 +207,10 @@ void VlaModel::run(ExecutionHooks* hooks) {
     const SegmentId& s = plan_[i];
     SegmentIO io = segment_io(s);
     SegmentStats& st = stats_[i];
+    if (s.kind == SegmentKind::HeadPrepare && !vision_state_.empty()) write_state_since_vision();
     st.skipped = hooks && hooks->before(s, io);
+    if (s.kind == SegmentKind::Vision && !st.skipped && !vision_state_.empty())
+      std::copy_n(io_.state.data, vision_state_.size(), vision_state_.data());
     st.flops = 0;
     st.seconds = 0;
     st.start = clock::now();
@@ -218,6 +222,12 @@ void VlaModel::run(ExecutionHooks* hooks) {
     }
     if (hooks) hooks->after(s, io, st.skipped);
   }
+}
+
+void VlaModel::write_state_since_vision() {
+  const size_t S = vision_state_.size();
+  float* s = io_.state.data;
+  for (size_t i = 0; i < S; ++i) s[S + i] = s[i] - vision_state_[i];
 }
 
 // ---- FLOPs (docs/MODEL.md, "FLOPs") ----
@@ -242,7 +252,7 @@ double VlaModel::segment_flops(const SegmentId& s, bool with_kv) const {
              lin(T, H * hd, Dl) + 3 * lin(T, Dl, c.llm.mlp);
     }
     case SegmentKind::HeadPrepare: {
-      double f = lin(1, c.head.state_dim, Dh) + lin(1, Dh, Dh);
+      double f = lin(1, c.head.state_input_dim(), Dh) + lin(1, Dh, Dh);
       if (c.head.type == HeadType::FlowDit) {
         for (const auto& b : w_.head.blocks)
           if (b.cross && with_kv) f += 2 * lin(T, Dl, Dh);

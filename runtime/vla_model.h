@@ -157,6 +157,10 @@ class VlaModel {
   // layer ran since the previous prepare (a scheduler reusing z_bar keeps them).
   uint64_t z_version_ = 0, kv_version_ = ~uint64_t{0};
   bool prepare_ran_kv_ = true;
+  // head.state_since_vision: the normalised state when the vision segment last ran; head_prepare
+  // gets state - vision_state_ in the second half of its state input.
+  std::vector<float> vision_state_;
+  void write_state_since_vision();
   std::vector<float> alpha_bar_;           // ddim schedule, computed at load
   std::vector<int> ddim_timesteps_;
 };

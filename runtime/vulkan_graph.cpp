@@ -287,7 +287,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     hid[0] = p.mat(Tm, Dl);
     hid[1] = p.mat(Tm, Dl);
     z = p.mat(Tm, Dl);
-    state = p.mat(1, c.head.state_dim);
+    state = p.mat(1, c.head.state_input_dim());
     xs.clear();
     for (int m = 0; m <= c.head.steps; ++m) xs.push_back(p.mat(K, A));
     image_bytes = uint64_t(c.image.height) * c.image.width * 3;
@@ -308,7 +308,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     io.hid[0] = host(hid[0], {Tm, Dl});
     io.hid[1] = host(hid[1], {Tm, Dl});
     io.z = host(z, {Tm, Dl});
-    io.state = host(state, {c.head.state_dim});
+    io.state = host(state, {c.head.state_input_dim()});
     for (const Mat& x : xs) io.xs.push_back(host(x, {K, A}));
     model.set_io(io);
   }

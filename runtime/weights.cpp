@@ -77,7 +77,7 @@ ModelWeights bind_weights_with(const TensorGetter& get, const ModelConfig& c, in
   w.llm.final_norm = b.v("llm.norm.weight", Dl);
 
   auto& hw = w.head;
-  const int64_t K = c.head.horizon, A = c.head.action_dim, S = c.head.state_dim;
+  const int64_t K = c.head.horizon, A = c.head.action_dim, S = c.head.state_input_dim();
   hw.state_fc1 = b.lin("head.state_enc.fc1", Dh, S);
   hw.state_fc2 = b.lin("head.state_enc.fc2", Dh, Dh);
   hw.time_fc1 = b.lin("head.time_mlp.fc1", Dh, Dh);

@@ -101,6 +101,22 @@ nlohmann::json replay(Policy& p, const Committed& c) {
   return out;
 }
 
+// The kernels' vector path of this build (-march=native picks it): the summation order, so
+// whether a closed-loop replay can be exact.
+std::string kernel_isa() {
+#if defined(__x86_64__) && defined(__AVX512F__)
+  return "x86_64-avx512";
+#elif defined(__x86_64__) && defined(__AVX2__) && defined(__FMA__)
+  return "x86_64-avx2";
+#elif defined(__x86_64__)
+  return "x86_64";
+#elif defined(__aarch64__)
+  return "aarch64";
+#else
+  return "other";
+#endif
+}
+
 }  // namespace
 
 TEST_CASE("schedulers: every committed scheduler replays its recorded closed-loop levels and chunks") {
@@ -118,13 +134,23 @@ TEST_CASE("schedulers: every committed scheduler replays its recorded closed-loo
     nlohmann::json got = nlohmann::json::object();
     for (const Committed& c : committed_schedulers(dir)) got[c.file] = replay(*p, c);
     if (update) {
+      nlohmann::json out = got;
+      out["isa"] = kernel_isa();
       fs::create_directories(fs::path(record).parent_path());
-      std::ofstream(record) << got.dump(1) << "\n";
+      std::ofstream(record) << out.dump(1) << "\n";
     }
     std::ifstream rf(record);
     REQUIRE_MESSAGE(rf.good(), record << " is missing (regenerate: EVLA_UPDATE_GOLDEN=1 build/evla_tests "
                                          "-tc='schedulers: every committed scheduler*')");
-    const nlohmann::json want = nlohmann::json::parse(rf);
+    nlohmann::json want = nlohmann::json::parse(rf);
+    REQUIRE_MESSAGE(want.contains("isa"), record << ": no \"isa\" (the kernels' vector path it was recorded with)");
+    const std::string record_isa = want["isa"];
+    want.erase("isa");
+    // Exact replay only with the recording's summation order (same ISA path); otherwise a
+    // decision at a threshold's edge can flip and the episode take another path, so only each
+    // episode's first call (full compute, before any decision depends on a signal) is compared.
+    const bool exact = record_isa == kernel_isa();
+    INFO("recorded with " << record_isa << ", this build " << kernel_isa());
     // The record names exactly the committed schedulers: a new, renamed or removed file needs a
     // new record.
     std::vector<std::string> got_names, want_names;
@@ -138,12 +164,7 @@ TEST_CASE("schedulers: every committed scheduler replays its recorded closed-loo
       REQUIRE(w.size() == episodes.size());
       for (size_t e = 0; e < episodes.size(); ++e) {
         INFO("episode " << episodes[e]["task"].get<std::string>());
-#if !defined(__x86_64__)
-        // The records are made on x86-64. Elsewhere the kernels' other summation order moves the
-        // signals by rounding, a decision at a threshold's edge can flip, and the episode then
-        // takes another path: only the first call (full compute, before any decision depends on
-        // a signal) is compared.
-        {
+        if (!exact) {
           std::vector<float> a = episodes[e]["first_chunk"], b = w[e]["first_chunk"];
           REQUIRE(a.size() == b.size());
           CHECK(test::rel_error(a.data(), b.data(), a.size()) < 1e-4);
@@ -152,7 +173,6 @@ TEST_CASE("schedulers: every committed scheduler replays its recorded closed-loo
           ++replayed;
           continue;
         }
-#endif
         CHECK(episodes[e]["calls"] == w[e]["calls"]);
         // The decisions, call by call.
         CHECK(episodes[e]["levels"].dump() == w[e]["levels"].dump());

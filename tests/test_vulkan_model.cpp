@@ -13,6 +13,7 @@
 #include "tests/golden_check.h"
 #include "tests/head_reuse_check.h"
 #include "tests/safety_helpers.h"
+#include "tests/state_since_vision_check.h"
 #include "tools/evla/alloc_counter.h"
 #include "tools/evla/trace.h"
 
@@ -332,4 +333,33 @@ EVLA_VK_TEST("vulkan: a traced step has the device's dispatches inside their seg
     CHECK(profile.events().size() > 20);
   }
   CHECK(ctx.validation_message_count() == 0);
+}
+
+EVLA_VK_TEST("vulkan: head.state_since_vision feeds the head the change since the frames as the CPU does") {
+  Scope s;
+  for (const char* golden : {"golden_flow", "golden_ddim"}) {
+    INFO(std::string(golden));
+    test::TempDir d("vk-since-vision");
+    test::write_since_vision_pair(golden, d.str("flag"), d.str("plain"), 21);
+    PolicyOptions cpu;
+    cpu.threads = 2;
+    auto host = Policy::load(d.str("flag"), cpu);
+    auto device = Policy::load(d.str("flag"), on_vulkan());
+    auto plain = Policy::load(d.str("plain"), on_vulkan());
+    const auto h = test::run_since_vision_steps(*host, true);
+    const auto v = test::run_since_vision_steps(*device, true);  // checks the device's input too
+    const auto p = test::run_since_vision_steps(*plain, false);
+    // On the device as on the CPU: fresh frames add nothing, reused ones reach the head.
+    CHECK(test::rel_error(v[0].data(), p[0].data(), p[0].size()) < 1e-6);
+    CHECK(test::rel_error(v[2].data(), p[2].data(), p[2].size()) < 1e-6);
+    CHECK(test::rel_error(v[1].data(), p[1].data(), p[1].size()) > 1e-3);
+    // Random weights on a synthetic observation: ddim_dit's ten steps amplify the device's
+    // rounding to about 1e-5 of the CPU's already at the fresh step (flow_dit: 1e-7).
+    for (size_t t = 0; t < h.size(); ++t) {
+      INFO("step " << t);
+      const double e = test::rel_error(v[t].data(), h[t].data(), h[t].size());
+      CHECK(e < 1e-4);
+      MESSAGE(std::string(golden) << " step " << t << ": device vs CPU " << e);
+    }
+  }
 }

@@ -45,9 +45,10 @@ int run_info() {
   std::printf("llm        width %d, %d layers, %d heads / %d kv heads x %d, mlp %d, vocab %d, <= %d text tokens\n",
               c.llm.width, c.llm.layers, c.llm.heads, c.llm.kv_heads, c.llm.head_dim, c.llm.mlp,
               m.vocab_size(), c.llm.max_text_tokens);
-  std::printf("head       %s, width %d, %d blocks, %d heads, mlp %d, %d steps, horizon %d x %d, state %d\n",
+  std::printf("head       %s, width %d, %d blocks, %d heads, mlp %d, %d steps, horizon %d x %d, state %d%s\n",
               head_type_name(c.head.type), c.head.width, c.head.layers, c.head.heads, c.head.mlp,
-              c.head.steps, c.head.horizon, c.head.action_dim, c.head.state_dim);
+              c.head.steps, c.head.horizon, c.head.action_dim, c.head.state_dim,
+              c.head.state_since_vision ? " (+ its change since vision)" : "");
   std::printf("tokens     %d (vision %d + text %d)\n", m.tokens(), c.vision_tokens(), c.llm.max_text_tokens);
   std::printf("\n%-14s %12s %14s %8s\n", "module", "parameters", "MFLOP/step", "share");
   auto row = [&](const char* n, int64_t p, double f) {

@@ -75,6 +75,8 @@ def make_config(args, norm):
         p["image"]["cameras"] = 2
     p["head"]["type"] = args.head
     p["head"]["steps"] = args.steps or DEFAULT_STEPS[args.head]
+    if args.state_since_vision:
+        p["head"]["state_since_vision"] = True
     cfg = {"format": vm.FORMAT, "name": args.name}
     for k in ("image", "vision", "llm", "head"):
         cfg[k] = p[k]
@@ -173,6 +175,10 @@ class Batcher:
             image_rows = np.maximum(rows - back, self.episode_first[d.episode[rows]])
         images = torch.from_numpy(d.images[image_rows]).to(self.device)
         state_n = self.model.normalize_state(torch.from_numpy(d.state[rows]).to(self.device))
+        if self.model.cfg["head"]["state_since_vision"]:
+            # What the runtime feeds the head: the state now and its change since the frames.
+            then_n = self.model.normalize_state(torch.from_numpy(d.state[image_rows]).to(self.device))
+            state_n = vm.state_input(self.model.cfg["head"], state_n, state_n - then_n)
         act_n = self.model.normalize_actions(torch.from_numpy(d.chunks[rows]).to(self.device))
         t = torch.from_numpy(d.text[rows]).to(self.device)
         return images, self.ids[t], self.mask[t], state_n, act_n
@@ -360,6 +366,10 @@ def main():
     ap.add_argument("--stale-max", type=int, default=3, metavar="S",
                     help="largest image staleness in records for --stale-prob (default 3: backbone "
                          "level 4's window at one call per tick)")
+    ap.add_argument("--state-since-vision", action="store_true",
+                    help="head.state_since_vision: the head also sees the state's change since the "
+                         "camera frames (the scheduler's reused z_bar; docs/MODEL.md). Meant with "
+                         "--stale-prob; from an --init model without it, the new input starts at zero")
     ap.add_argument("--init-keep-norm", action="store_true",
                     help="with --init: keep the init model's state/action normalisation instead of "
                          "recomputing it from --data (a fine-tune then starts from the same outputs)")
@@ -430,12 +440,22 @@ def main():
         from safetensors_io import load_file
         tensors, _ = load_file(os.path.join(args.init, "model.safetensors"))
         sd = model.state_dict()
-        bad = [k for k in sd if k not in tensors or tuple(tensors[k].shape) != tuple(sd[k].shape)]
+        widened = "head.state_enc.fc1.weight"  # --state-since-vision from a model without it
+        S = cfg["head"]["state_dim"]
+        widen = (args.state_since_vision and widened in tensors and
+                 tuple(tensors[widened].shape) == (sd[widened].shape[0], S))
+        bad = [k for k in sd if k not in tensors or
+               (tuple(tensors[k].shape) != tuple(sd[k].shape) and not (widen and k == widened))]
         if bad or len(tensors) != len(sd):
             raise SystemExit(f"--init {args.init}: architecture differs ({bad[:5]})")
         with torch.no_grad():
             for k, v in sd.items():
-                v.copy_(torch.from_numpy(tensors[k]))
+                if widen and k == widened:
+                    # New columns zero: the widened model computes what the init model did.
+                    v.zero_()
+                    v[:, :S].copy_(torch.from_numpy(tensors[k]))
+                else:
+                    v.copy_(torch.from_numpy(tensors[k]))
         print(f"initialised from {args.init}", flush=True)
     if args.init_backbone:
         init_backbone(model, words, args.init_backbone)
@@ -532,8 +552,10 @@ def main():
         if not args.no_augment:
             images = augment(images, aug_gen, shift=shifts)
         if args.state_dropout > 0:
+            # The state only; its change since the frames (--state-since-vision) is kept.
             keep = torch.rand(state_n.shape[0], 1, generator=aug_gen) >= args.state_dropout
-            state_n = state_n * keep.to(state_n.device, state_n.dtype)
+            S = model.cfg["head"]["state_dim"]
+            state_n = torch.cat([state_n[:, :S] * keep.to(state_n.device, state_n.dtype), state_n[:, S:]], dim=1)
         z, tm = model.backbone(images, ids, mask)
         prep = model.prepare_batch(z, state_n, tm)
         loss = head_loss(model, prep, act_n, args.head_repeats, snr_weight_cap=args.snr_weight_cap,

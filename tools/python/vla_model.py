@@ -44,12 +44,14 @@ _SCHEMA = {
     "head": {"type": str, "width": int, "layers": int, "heads": int, "mlp": int, "eps": float,
              "steps": int, "horizon": int, "action_dim": int, "state_dim": int,
              "train_timesteps": int, "beta_start": float, "beta_end": float,
-             "cfg_scale": float, "clip_sample": float, "noise_scale": float, "pool": str},
+             "cfg_scale": float, "clip_sample": float, "noise_scale": float, "pool": str,
+             "state_since_vision": bool},
     "normalization": {"state_mean": list, "state_std": list, "action_mean": list,
                       "action_std": list},
 }
 HEAD_DEFAULTS = {"train_timesteps": 1000, "beta_start": 1e-4, "beta_end": 0.02,
-                 "cfg_scale": 1.0, "clip_sample": 0.0, "noise_scale": 1.0, "pool": "mean"}
+                 "cfg_scale": 1.0, "clip_sample": 0.0, "noise_scale": 1.0, "pool": "mean",
+                 "state_since_vision": False}
 HEAD_TYPES = ("flow_dit", "ddim_dit")
 HEAD_POOLS = ("mean", "last")  # ddim_dit condition: mean of z over the tokens, or the last token's z
 
@@ -103,6 +105,9 @@ def validate_config(cfg, source="config.json"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                     err(f"{sec}.{k}", f"must be a finite number, got {v!r}")
                 v = float(v)
+            elif typ is bool:
+                if not isinstance(v, bool):
+                    err(f"{sec}.{k}", f"must be true or false, got {v!r}")
             elif typ is str:
                 if not isinstance(v, str):
                     err(f"{sec}.{k}", "must be a string")
@@ -495,13 +500,30 @@ class ActionEncoderFlow(nn.Module):
         return self.w3(F.silu(self.w2(h)))
 
 
+def state_input_dim(c):
+    """Width of the head's state input: the state, and with head.state_since_vision its change
+    since the camera frames the backbone encoded (docs/MODEL.md, "State since vision")."""
+    return 2 * c["state_dim"] if c["state_since_vision"] else c["state_dim"]
+
+
+def state_input(c, state_n, since_vision_n=None):
+    """The head's state input from the normalised state [.., S]; with head.state_since_vision
+    the second half is since_vision_n (state now minus state at the frames' time, normalised),
+    zero when not given (the frames are the current ones). An input already 2 S wide is kept."""
+    if not c["state_since_vision"] or state_n.shape[-1] == 2 * c["state_dim"]:
+        return state_n
+    if since_vision_n is None:
+        since_vision_n = torch.zeros_like(state_n)
+    return torch.cat([state_n, since_vision_n], dim=-1)
+
+
 class FlowHead(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         c, Dl = cfg["head"], cfg["llm"]["width"]
         D, A, S, K = c["width"], c["action_dim"], c["state_dim"], c["horizon"]
         self.c = c
-        self.state_enc = SiluMLP(S, D, D)
+        self.state_enc = SiluMLP(state_input_dim(c), D, D)
         self.time_mlp = SiluMLP(D, D, D)
         self.action_enc = ActionEncoderFlow(A, D)
         self.pos_embed = nn.Parameter(torch.zeros(1 + K, D))
@@ -511,7 +533,7 @@ class FlowHead(nn.Module):
 
     def prepare(self, z, state_n, key_mask=None):
         kv = {b: blk.cross_attn.kv(z) for b, blk in enumerate(self.blocks) if blk.is_cross}
-        return {"s_tok": self.state_enc(state_n), "kv": kv, "key_mask": key_mask}
+        return {"s_tok": self.state_enc(state_input(self.c, state_n)), "kv": kv, "key_mask": key_mask}
 
     def velocity(self, x, tau, prep):
         """x [B, K, A], tau tensor [B] (= 1000 t) -> v [B, K, A]."""
@@ -549,7 +571,7 @@ class DdimHead(nn.Module):
         D, A, S, K = c["width"], c["action_dim"], c["state_dim"], c["horizon"]
         self.c = c
         self.cond_proj = nn.Linear(Dl, D)
-        self.state_enc = SiluMLP(S, D, D)
+        self.state_enc = SiluMLP(state_input_dim(c), D, D)
         # Always present in files written by these tools (required by the runtime only when
         # cfg_scale != 1).
         self.null_cond = nn.Parameter(torch.zeros(D))
@@ -574,7 +596,7 @@ class DdimHead(nn.Module):
         else:
             w = key_mask.to(z.dtype)[:, :, None]
             pooled = (z * w).sum(1) / w.sum(1)
-        cbase = self.cond_proj(pooled) + self.state_enc(state_n)
+        cbase = self.cond_proj(pooled) + self.state_enc(state_input(self.c, state_n))
         return {"cbase": cbase, "cnull": self.null_cond}
 
     def eps(self, x, tau, cond_base):
