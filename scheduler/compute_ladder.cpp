@@ -125,6 +125,7 @@ void ComputeLadder::begin_step(std::span<const float> state, std::span<const Ima
   }
   rec_.scheduler_seconds += seconds_since(t0);
   xi_.progress = static_cast<float>(t_) / static_cast<float>(max_steps_);
+  xi_.age = static_cast<float>(since_full_) / 4.f;
   xi_.rho = last_rho_;
 }
 

@@ -70,7 +70,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     }
     if (!std::isfinite(v))
       throw Error("scheduler '" + spec + "': '" + kv +
-                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh)");
+                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full)");
     if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
       p.rho[key[3] - '1'] = v;
@@ -82,6 +82,12 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.trans_reuse[key[2] - '1'] = v;
     } else if (key == "grip_b") {
       p.grip_reuse = v;
+    } else if (key == "b_max") {
+      if (v != std::floor(v) || v < 0.f || v > 4.f) throw Error("scheduler '" + spec + "': b_max must be an integer 0..4");
+      p.max_backbone = static_cast<int>(v);
+    } else if (key == "age_full") {
+      if (v <= 0.f) throw Error("scheduler '" + spec + "': age_full must be > 0 (steps since the full backbone / 4)");
+      p.age_full = v;
     } else if (key == "img_fresh") {
       p.img_fresh = v;
     } else if (key == "grip") {
@@ -94,7 +100,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.trans_smooth = v;
     } else {
       throw Error("scheduler '" + spec + "': unknown threshold key '" + key +
-                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh)");
+                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full)");
     }
   }
   for (int j = 1; j < 4; ++j)

@@ -56,7 +56,8 @@ Decision StridePolicy::decide(const Signals&, const ActionMask& m) {
 Decision ThresholdPolicy::teacher(const Signals& xi) const {
   Decision d;
   const float img = std::max(xi.img_front, xi.img_wrist);
-  for (int j = 4; j >= 1; --j)
+  if (xi.age >= p_.age_full) return {0, 0};
+  for (int j = p_.max_backbone; j >= 1; --j)
     if (xi.rho >= p_.rho[j - 1] && img <= p_.img[j - 1] && xi.v_trans >= p_.trans_reuse[j - 1] &&
         xi.v_grip <= p_.grip_reuse) {
       d.backbone = j;

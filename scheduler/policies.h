@@ -79,6 +79,10 @@ struct ThresholdParams {
   // v_grip <= grip_reuse (no backbone reuse while the gripper moves).
   float trans_reuse[4] = {0.f, 0.f, 0.f, 0.f};
   float grip_reuse = INFINITY;
+  // Periodic refresh (ours, off by default): the backbone level is at most max_backbone, and a
+  // cached backbone of age >= age_full (Signals::age) gives a full step (lB = 0, lH = 0).
+  int max_backbone = 4;
+  float age_full = INFINITY;
 };
 class ThresholdPolicy : public SchedulingPolicy {
  public:

@@ -1,6 +1,6 @@
 // Scheduler signals xi_t = [rho, v_grip, v_trans, v_rot, p] (DESIGN.md, "Scheduler signals"), and
 // ours: the image change of camera 0 and of the other cameras since the anchor frame
-// (scheduler/image_change.h).
+// (scheduler/image_change.h), and the age of the cached backbone.
 #pragma once
 #include <cmath>
 #include <cstdint>
@@ -21,14 +21,18 @@ struct Signals {
   float progress = 0.f; // t / T_max
   float img_front = 0.f;  // largest per-patch change of camera 0 since the anchor frame, 0..1
   float img_wrist = 0.f;  // the same, largest over the other cameras (the wrist camera)
+  // Steps since the last full backbone (lB = 0) before this one, / 4 (the longest reuse window):
+  // 0 when the previous step computed it. What a periodic refresh (stride-K) keys on.
+  float age = 0.f;
   bool finite() const {
     return std::isfinite(rho) && std::isfinite(v_grip) && std::isfinite(v_trans) &&
-           std::isfinite(v_rot) && std::isfinite(progress) && std::isfinite(img_front) && std::isfinite(img_wrist);
+           std::isfinite(v_rot) && std::isfinite(progress) && std::isfinite(img_front) &&
+           std::isfinite(img_wrist) && std::isfinite(age);
   }
-  static constexpr int kSize = 7;
+  static constexpr int kSize = 8;
   void to_array(float* out) const {
     out[0] = rho; out[1] = v_grip; out[2] = v_trans; out[3] = v_rot; out[4] = progress;
-    out[5] = img_front; out[6] = img_wrist;
+    out[5] = img_front; out[6] = img_wrist; out[7] = age;
   }
 };
 

@@ -137,6 +137,69 @@ TEST_CASE("threshold: tr1..tr4 gate backbone reuse on travel speed, grip_b on gr
   CHECK_THROWS_AS(parse_threshold_params("tr1=2,tr2=1", "t"), Error);
 }
 
+TEST_CASE("threshold: b_max caps the backbone level, age_full gives a full step at that age") {
+  ThresholdPolicy t(parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0,b_max=3,age_full=0.5,trans_smooth=0", "t"));
+  Signals xi;
+  xi.rho = 1.f;
+  const struct { float age, v_trans; int lb, lh; } rows[] = {
+      {0.f, 0.5f, 3, 1}, {0.25f, 0.5f, 3, 1}, {0.49f, 0.5f, 3, 1}, {0.5f, 0.5f, 0, 0}, {0.75f, 0.f, 0, 0}};
+  for (const auto& r : rows) {
+    xi.age = r.age;
+    xi.v_trans = r.v_trans;
+    CAPTURE(r.age);
+    CHECK(t.teacher(xi).backbone == r.lb);
+    CHECK(t.teacher(xi).head == r.lh);
+  }
+  CHECK(ThresholdPolicy(parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0", "t")).teacher(xi).backbone == 4);
+  CHECK(ThresholdPolicy(parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0,b_max=0", "t")).teacher(xi).backbone == 0);
+  for (const char* bad : {"b_max=5", "b_max=2.5", "b_max=-1", "age_full=0", "age_full=-1"})
+    CHECK_THROWS_AS(parse_threshold_params(bad, "t"), Error);
+  // In closed loop on a model: the teacher as a scheduler is stride-3.
+  PolicyOptions opt;
+  opt.threads = 1;
+  auto policy = Policy::load(test::data_path("golden_flow"), opt);
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = policy->make_chunk();
+  auto a = make_scheduling_policy("threshold:rho1=0,rho2=0,rho3=0,rho4=0,b_max=3,age_full=0.5");
+  auto b = make_scheduling_policy("stride-3");
+  ScheduledPolicy sa(*policy, *a);
+  sa.reset(1, 100);
+  std::vector<int> la;
+  for (int i = 0; i < 9; ++i) {
+    sa.step(obs.view(), chunk);
+    la.push_back(sa.record().decision.backbone);
+  }
+  ScheduledPolicy sb(*policy, *b);
+  sb.reset(1, 100);
+  for (int i = 0; i < 9; ++i) {
+    sb.step(obs.view(), chunk);
+    CHECK(sb.record().decision.backbone == la[i]);
+  }
+}
+
+TEST_CASE("scheduler: the age counts the steps since the last full backbone, / 4") {
+  PolicyOptions opt;
+  opt.threads = 1;
+  auto policy = Policy::load(test::data_path("golden_flow"), opt);
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = policy->make_chunk();
+  for (const char* spec : {"stride-3", "stride-2", "full"}) {
+    INFO(spec);
+    auto p = make_scheduling_policy(spec);
+    ScheduledPolicy s(*policy, *p);
+    s.reset(1, 100);
+    const int k = spec[0] == 's' ? spec[7] - '0' : 1;
+    for (int t = 0; t < 9; ++t) {
+      s.step(obs.view(), chunk);
+      // Step t of a full-every-k schedule: the last full backbone was at t - t % k (t itself
+      // when t % k == 0, then the previous one at t - k); the age is measured before deciding.
+      const int since = t == 0 ? 0 : (t % k == 0 ? k - 1 : t % k - 1);
+      CHECK(s.record().xi.age == doctest::Approx(since / 4.0));
+      CHECK(s.record().decision.backbone == (t % k == 0 ? 0 : (k == 1 ? 0 : std::min(k, 4))));
+    }
+  }
+}
+
 TEST_CASE("scheduler: the image change is measured against the frame of the last full backbone") {
   PolicyOptions opt;
   opt.threads = 1;

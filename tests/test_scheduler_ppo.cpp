@@ -4,6 +4,7 @@
 
 #include <cmath>
 
+#include "runtime/safetensors.h"
 #include "scheduler/learned.h"
 #include "scheduler/ppo/maskable_ppo.h"
 #include "test_helpers.h"
@@ -168,4 +169,31 @@ TEST_CASE("ppo: scheduler weights round-trip through safetensors and decide iden
   ActionMask all;
   CHECK(original.decide(a, all).backbone == original.decide(b, all).backbone);
   evla::test::check_error_mentions([&] { FeatureSubset::parse("cka,colour"); }, {"colour"});
+  CHECK(FeatureSubset::parse("speed,age").name() == "speed,age");
+  CHECK(FeatureSubset::parse("age").use[7]);
+}
+
+TEST_CASE("ppo: scheduler files with fewer inputs (before the image or age features) load zero-padded") {
+  // The committed tiny-gr00t-wrist scheduler has 7 inputs (xi before the age), tiny-gr00t's 5.
+  for (const char* model : {"tiny-gr00t-wrist", "tiny-gr00t"}) {
+    INFO(model);
+    const std::string path = evla::test::source_dir() + "/models/" + model + "/scheduler.safetensors";
+    const evla::SafeTensors st = evla::SafeTensors::open(path);
+    const int64_t n_in = st.info("sched.pi.0.weight").shape[1];
+    REQUIRE(n_in < Signals::kSize);
+    ActorCritic ac = ActorCritic::load(path);
+    const int in = ac.pi.sizes()[0], hidden = ac.pi.sizes()[1];
+    REQUIRE(in == Signals::kSize);
+    const float* w = ac.pi.params().data() + ac.pi.weight_offset(0);
+    evla::Tensor file_w = st.get("sched.pi.0.weight", {hidden, n_in});
+    for (int o = 0; o < hidden; ++o)
+      for (int i = 0; i < in; ++i)
+        CHECK(w[int64_t(o) * in + i] == (i < n_in ? file_w.data[int64_t(o) * n_in + i] : 0.f));
+    CHECK_FALSE(ac.features.use[7]);  // the age is outside its subset: zeroed at the input too
+    Signals xi;
+    xi.age = 0.75f;
+    float x[Signals::kSize];
+    ac.input(xi, x);
+    CHECK(x[7] == 0.f);
+  }
 }

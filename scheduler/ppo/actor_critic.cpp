@@ -20,7 +20,8 @@ FeatureSubset FeatureSubset::parse(const std::string& spec) {
     else if (w == "speed") f.use[1] = f.use[2] = f.use[3] = true;
     else if (w == "progress") f.use[4] = true;
     else if (w == "image") f.use[5] = f.use[6] = true;
-    else throw Error("--obs '" + spec + "': unknown feature '" + w + "' (expected cka, speed, progress, image)");
+    else if (w == "age") f.use[7] = true;
+    else throw Error("--obs '" + spec + "': unknown feature '" + w + "' (expected cka, speed, progress, image, age)");
     if (q == std::string::npos) break;
     p = q + 1;
   }
@@ -33,6 +34,7 @@ std::string FeatureSubset::name() const {
   if (use[1] || use[2] || use[3]) s += std::string(s.empty() ? "" : ",") + "speed";
   if (use[4]) s += std::string(s.empty() ? "" : ",") + "progress";
   if (use[5] || use[6]) s += std::string(s.empty() ? "" : ",") + "image";
+  if (use[7]) s += std::string(s.empty() ? "" : ",") + "age";
   return s;
 }
 
@@ -92,7 +94,6 @@ void ActorCritic::save(const std::string& path, const std::string& metadata_json
 }
 
 ActorCritic ActorCritic::load(const std::string& path) {
-  constexpr int kLegacyInputs = 5;
   SafeTensors st = SafeTensors::open(path);
   auto it = st.metadata().find("hidden");
   if (it == st.metadata().end()) throw Error(path + ": not a scheduler file (no 'hidden' metadata)");
@@ -106,15 +107,19 @@ ActorCritic ActorCritic::load(const std::string& path) {
     for (int l = 0; l < m.layers(); ++l) {
       const int in = m.sizes()[l], out = m.sizes()[l + 1];
       const std::string wname = prefix + "." + std::to_string(l) + ".weight";
-      // Files written before the image features have kLegacyInputs input columns: the missing
-      // columns are zero (those features are outside the file's subset, zeroed at the input).
-      const bool legacy = l == 0 && st.has(wname) && st.info(wname).shape == std::vector<int64_t>{out, kLegacyInputs};
-      Tensor w = st.get(wname, {out, legacy ? kLegacyInputs : in});
+      // Files written before the image features (5 inputs) or the age (7) have fewer input
+      // columns: the missing ones are zero (those features are outside the file's subset,
+      // zeroed at the input).
+      int64_t legacy = 0;
+      if (l == 0 && st.has(wname))
+        for (int64_t n : {5, 7})
+          if (n < in && st.info(wname).shape == std::vector<int64_t>{out, n}) legacy = n;
+      Tensor w = st.get(wname, {out, legacy ? legacy : in});
       Tensor b = st.get(prefix + "." + std::to_string(l) + ".bias", {out});
       float* dst = m.params().data() + m.weight_offset(l);
       if (legacy) {
         for (int o = 0; o < out; ++o)
-          for (int i = 0; i < in; ++i) dst[int64_t(o) * in + i] = i < kLegacyInputs ? w.data[int64_t(o) * kLegacyInputs + i] : 0.f;
+          for (int i = 0; i < in; ++i) dst[int64_t(o) * in + i] = i < legacy ? w.data[int64_t(o) * legacy + i] : 0.f;
       } else {
         std::copy(w.data, w.data + int64_t(in) * out, dst);
       }

@@ -14,11 +14,11 @@ namespace evla::sched {
 
 constexpr int kLogits = kBackboneLevels + kHeadLevels;
 
-// Which of xi = [rho, v_grip, v_trans, v_rot, progress, img_front, img_wrist] the scheduler sees.
+// Which of xi = [rho, v_grip, v_trans, v_rot, progress, img_front, img_wrist, age] the scheduler sees.
 struct FeatureSubset {
-  std::array<bool, Signals::kSize> use{true, true, true, true, true, false, false};
-  // "cka,speed,progress,image" style: cka -> rho; speed -> the three speeds; progress -> p;
-  // image -> both image changes.
+  std::array<bool, Signals::kSize> use{true, true, true, true, true, false, false, false};
+  // "cka,speed,progress,image,age" style: cka -> rho; speed -> the three speeds; progress -> p;
+  // image -> both image changes; age -> the cached backbone's age.
   static FeatureSubset parse(const std::string& spec);
   std::string name() const;
 };

@@ -24,6 +24,7 @@ nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode
           {"progress", num(r.xi.progress)},
           {"img_front", num(r.xi.img_front)},
           {"img_wrist", num(r.xi.img_wrist)},
+          {"age", num(r.xi.age)},
           {"forced_full", r.forced_full},
           {"in_window", r.in_window},
           {"flops", r.flops},
