@@ -174,10 +174,34 @@ TEST_CASE("ppo: scheduler weights round-trip through safetensors and decide iden
 }
 
 TEST_CASE("ppo: scheduler files with fewer inputs (before the image or age features) load zero-padded") {
-  // The committed tiny-gr00t-wrist scheduler has 7 inputs (xi before the age), tiny-gr00t's 5.
-  for (const char* model : {"tiny-gr00t-wrist", "tiny-gr00t"}) {
-    INFO(model);
-    const std::string path = evla::test::source_dir() + "/models/" + model + "/scheduler.safetensors";
+  // Files of 5 inputs (xi before the image features; the committed tiny-gr00t scheduler) and of 7
+  // (before the age), written here by cutting a saved network's first layers.
+  evla::test::TempDir dir("sched-legacy");
+  std::vector<std::string> paths = {evla::test::source_dir() + "/models/tiny-gr00t/scheduler.safetensors"};
+  for (int n : {5, 7}) {
+    ActorCritic net(16, 40 + n);
+    net.features = FeatureSubset::parse(n == 5 ? "cka,speed,progress" : "cka,speed,progress,image");
+    net.save(dir.str("full.safetensors"));
+    const evla::SafeTensors st = evla::SafeTensors::open(dir.str("full.safetensors"));
+    std::vector<evla::NamedTensor> cut;
+    for (const std::string& name : st.names()) {
+      const auto& shape = st.info(name).shape;
+      evla::Tensor t = st.get(name, shape);
+      evla::NamedTensor nt{name, shape, std::vector<float>(t.data, t.data + t.numel())};
+      if (name == "sched.pi.0.weight" || name == "sched.vf.0.weight") {
+        nt.shape[1] = n;
+        nt.data.clear();
+        for (int64_t o = 0; o < shape[0]; ++o)
+          for (int i = 0; i < n; ++i) nt.data.push_back(t.data[o * shape[1] + i]);
+      }
+      cut.push_back(nt);
+    }
+    const std::string path = dir.str("in" + std::to_string(n) + ".safetensors");
+    evla::write_safetensors(path, cut, st.metadata());
+    paths.push_back(path);
+  }
+  for (const std::string& path : paths) {
+    INFO(path);
     const evla::SafeTensors st = evla::SafeTensors::open(path);
     const int64_t n_in = st.info("sched.pi.0.weight").shape[1];
     REQUIRE(n_in < Signals::kSize);
