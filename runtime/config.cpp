@@ -16,6 +16,7 @@
 #include <string>
 #include <vector>
 
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 
 namespace evla {
@@ -34,8 +35,9 @@ class Parser {
  public:
   explicit Parser(const std::string& src) : src_(src) {}
 
+  // Field and message are bounded and made printable: both can carry keys and strings of the file.
   [[noreturn]] void fail(const std::string& field, const std::string& msg) const {
-    throw Error(src_ + ": " + field + ": " + msg);
+    throw Error(src_ + ": " + excerpt(field, 160) + ": " + excerpt(msg, 600));
   }
 
   // Checks `v` is an object whose keys are all in `allowed`; names the first unknown key.
@@ -71,7 +73,7 @@ class Parser {
     const std::string f = join(path, key);
     if (!v->is_number_integer()) fail(f, "expected an integer, found " + describe(*v));
     if (v->is_number_unsigned() && v->get<uint64_t>() > static_cast<uint64_t>(kMaxInt))
-      fail(f, v->dump() + " is too large (at most " + std::to_string(kMaxInt) + ")");
+      fail(f, json_excerpt(*v) + " is too large (at most " + std::to_string(kMaxInt) + ")");
     const int64_t x = v->get<int64_t>();
     if (x < min_value) fail(f, std::to_string(x) + " must be at least " + std::to_string(min_value));
     if (x > kMaxInt) fail(f, std::to_string(x) + " is too large (at most " + std::to_string(kMaxInt) + ")");
@@ -83,7 +85,7 @@ class Parser {
     const double d = v.get<double>();
     const float x = static_cast<float>(d);
     if (!std::isfinite(d) || !std::isfinite(x))
-      fail(f, v.dump() + " is not a finite single-precision number");
+      fail(f, json_excerpt(v) + " is not a finite single-precision number");
     return x;
   }
 
@@ -123,9 +125,7 @@ class Parser {
 
   static std::string describe(const json& v) {
     if (v.is_null()) return "null";
-    std::string d = v.dump();
-    if (d.size() > 40) d = d.substr(0, 37) + "...";
-    return std::string(v.type_name()) + " " + d;
+    return std::string(v.type_name()) + " " + json_excerpt(v, 40);
   }
 
  private:
@@ -162,21 +162,23 @@ const char* head_type_name(HeadType t) {
 ModelConfig parse_config(const std::string& json_text, const std::string& source) {
   Parser p(source);
 
-  // Duplicate keys are errors (nlohmann would silently keep the last one).
-  struct Frame { std::set<std::string> keys; std::string path, last_key; };
+  // Nesting is bounded before parsing: later uses of the value (copies, dumps) recurse.
+  check_json_depth(json_text, source);
+  // Duplicate keys are errors (nlohmann would silently keep the last one). Each open object keeps
+  // its keys and the key being parsed; a dotted path is built only for the error.
+  struct Frame { std::set<std::string> keys; std::string last_key; };
   std::vector<Frame> frames;
   std::string dup;
   json::parser_callback_t cb = [&](int, json::parse_event_t ev, json& parsed) {
     if (ev == json::parse_event_t::object_start) {
-      std::string path;
-      if (!frames.empty()) path = Parser::join(frames.back().path, frames.back().last_key);
-      frames.push_back({{}, path, {}});
+      frames.push_back({});
     } else if (ev == json::parse_event_t::object_end) {
       if (!frames.empty()) frames.pop_back();
     } else if (ev == json::parse_event_t::key && !frames.empty()) {
       Frame& f = frames.back();
       f.last_key = parsed.get<std::string>();
-      if (!f.keys.insert(f.last_key).second && dup.empty()) dup = Parser::join(f.path, f.last_key);
+      if (!f.keys.insert(f.last_key).second && dup.empty())
+        for (const Frame& g : frames) dup = Parser::join(dup, g.last_key);
     }
     return true;
   };
@@ -184,7 +186,7 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
   try {
     j = json::parse(json_text, cb, /*allow_exceptions=*/true, /*ignore_comments=*/false);
   } catch (const json::exception& e) {
-    throw Error(source + ": malformed JSON: " + e.what());
+    throw Error(source + ": malformed JSON: " + excerpt(e.what(), 300));
   }
   if (!dup.empty()) p.fail(dup, "key appears twice");
 
@@ -349,22 +351,19 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
       p.fail("head.beta_end", s.str());
     }
   }
-  const int64_t tokens = static_cast<int64_t>(c.image.cameras) * (c.image.height / c.vision.patch) *
-                             (c.image.width / c.vision.patch) +
-                         c.llm.max_text_tokens;
-  if (tokens > kMaxTokens)
-    p.fail("image", std::to_string(tokens) + " LLM tokens (vision + max_text_tokens) exceed the limit " +
-                        std::to_string(kMaxTokens));
+  // Each factor is at most kMaxInt, so the product is checked (three of them overflow int64).
+  int64_t tokens = 0;
+  const int64_t rows = c.image.height / c.vision.patch, cols = c.image.width / c.vision.patch;
+  if (!checked_mul(c.image.cameras, rows, tokens) || !checked_mul(tokens, cols, tokens) ||
+      (tokens += c.llm.max_text_tokens) > kMaxTokens)
+    p.fail("image", std::to_string(c.image.cameras) + " camera(s) x " + std::to_string(rows) + " x " +
+                        std::to_string(cols) + " patches + " + std::to_string(c.llm.max_text_tokens) +
+                        " text tokens exceed the limit of " + std::to_string(kMaxTokens) + " LLM tokens");
   return c;
 }
 
 ModelConfig load_config(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) throw Error(path + ": cannot open the config file");
-  std::ostringstream ss;
-  ss << f.rdbuf();
-  if (f.bad()) throw Error(path + ": cannot read the config file");
-  return parse_config(ss.str(), path);
+  return parse_config(read_regular_file(path, "config file", kMaxConfigBytes), path);
 }
 
 std::string config_to_json(const ModelConfig& c) {

@@ -19,6 +19,7 @@
 #include <sstream>
 #include <utility>
 
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 
 static_assert(std::endian::native == std::endian::little,
@@ -48,13 +49,18 @@ const char* dtype_name(DType t) {
   return "?";
 }
 
+// Names and messages carry the header's strings: bounded and printable.
 [[noreturn]] void fail_file(const std::string& file, const std::string& msg) {
-  throw Error(file + ": " + msg);
+  throw Error(file + ": " + excerpt(msg, 600));
 }
 [[noreturn]] void fail_tensor(const std::string& file, const std::string& tensor,
                               const std::string& msg) {
-  throw Error(file + ": tensor '" + tensor + "': " + msg);
+  throw Error(file + ": tensor '" + excerpt(tensor, 120) + "': " + excerpt(msg, 600));
 }
+
+// A tensor with no elements still has an extent (the product of its non-zero dimensions) that
+// loops over rows or columns walk: [2^40, 0] would spin for hours on nothing.
+constexpr uint64_t kMaxEmptyExtent = uint64_t{1} << 24;
 
 uint64_t read_u64_le(const uint8_t* p) {
   uint64_t v = 0;
@@ -175,7 +181,8 @@ SafeTensors& SafeTensors::operator=(SafeTensors&& o) noexcept {
 SafeTensors SafeTensors::open(const std::string& path) {
   SafeTensors st;
   st.path_ = path;
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  // O_NONBLOCK: opening a FIFO must not wait for a writer; the mode check below refuses it.
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NONBLOCK);
   if (fd < 0) fail_file(path, "cannot open weights file: " + errno_str());
   struct stat sb {};
   if (::fstat(fd, &sb) != 0) {
@@ -263,10 +270,12 @@ void SafeTensors::parse(const std::string& src) {
     return true;
   };
   json h;
+  // Nesting is bounded before parsing: later uses of the value (copies, dumps) recurse.
+  check_json_depth(std::string_view(hbeg, static_cast<size_t>(n)), src + ": header");
   try {
     h = json::parse(hbeg, hend, cb, /*allow_exceptions=*/true, /*ignore_comments=*/false);
   } catch (const json::exception& e) {
-    fail_file(src, std::string("malformed JSON header: ") + e.what());
+    fail_file(src, std::string("malformed JSON header: ") + excerpt(e.what(), 300));
   }
   if (!h.is_object())
     fail_file(src, std::string("header is not a JSON object (found ") + h.type_name() + ")");
@@ -311,24 +320,28 @@ void SafeTensors::parse(const std::string& src) {
     auto s = v.find("shape");
     if (s == v.end()) fail_tensor(src, name, "missing field 'shape'");
     if (!s->is_array()) fail_tensor(src, name, "field 'shape' is not an array");
-    uint64_t numel = 1;
+    uint64_t numel = 1, extent = 1;
     bool overflow = false;
     for (const json& dim : *s) {
       if (dim.is_number_integer() && !dim.is_number_unsigned() && dim.get<int64_t>() < 0)
         fail_tensor(src, name, "negative dimension " + std::to_string(dim.get<int64_t>()) +
-                                   " in shape " + s->dump());
+                                   " in shape " + json_excerpt(*s, 80));
       if (!dim.is_number_unsigned())
-        fail_tensor(src, name, "shape " + s->dump() + " has a non-integer dimension");
+        fail_tensor(src, name, "shape " + json_excerpt(*s, 80) + " has a non-integer dimension");
       const uint64_t u = dim.get<uint64_t>();
       if (u > static_cast<uint64_t>(std::numeric_limits<int64_t>::max()))
         fail_tensor(src, name, "dimension " + std::to_string(u) + " too large");
       ti.shape.push_back(static_cast<int64_t>(u));
       if (u != 0 && numel > std::numeric_limits<uint64_t>::max() / u) overflow = true;
       numel *= u;
+      if (u != 0) extent = extent > kMaxEmptyExtent ? extent : extent * std::min<uint64_t>(u, kMaxEmptyExtent + 1);
     }
     const uint64_t esz = dtype_size(ti.dtype);
     if (overflow || numel > std::numeric_limits<uint64_t>::max() / esz)
       fail_tensor(src, name, "shape " + shape_str(ti.shape) + " overflows the byte count");
+    if (numel == 0 && extent > kMaxEmptyExtent)
+      fail_tensor(src, name, "shape " + shape_str(ti.shape) + " has no elements but an extent of more than " +
+                                 std::to_string(kMaxEmptyExtent) + " (the product of its non-zero dimensions)");
     const uint64_t nbytes = numel * esz;
     // data_offsets
     auto o = v.find("data_offsets");

@@ -5,15 +5,22 @@
 #include <algorithm>
 #include <condition_variable>
 #include <cstdint>
+#include <exception>
 #include <mutex>
+#include <string>
 #include <thread>
 #include <vector>
+
+#include "runtime/error.h"
 
 namespace evla {
 
 class ThreadPool {
  public:
-  // threads <= 0 means hardware concurrency.
+  // threads <= 0 means hardware concurrency; more than kMaxThreads is an Error. When a thread
+  // cannot be started (out of memory or processes), the ones already started are stopped and
+  // joined, and an Error says which thread failed.
+  static constexpr int kMaxThreads = 1024;
   explicit ThreadPool(int threads = 1);
   ~ThreadPool();
   ThreadPool(const ThreadPool&) = delete;
@@ -36,6 +43,7 @@ class ThreadPool {
   using Thunk = void (*)(void*, int64_t, int64_t);
   void run(int64_t n, int parts, Thunk thunk, void* ctx);
   void worker_loop(int index);
+  void shutdown();
 
   std::vector<std::thread> workers_;
   std::mutex mutex_;
@@ -54,17 +62,42 @@ class ThreadPool {
 
 inline ThreadPool::ThreadPool(int threads) {
   if (threads <= 0) threads = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
-  for (int i = 1; i < threads; ++i) workers_.emplace_back([this, i] { worker_loop(i); });
+  if (threads > kMaxThreads)
+    throw Error("thread pool: " + std::to_string(threads) + " threads requested, at most " +
+                std::to_string(kMaxThreads));
+  std::string failure;
+  try {
+    workers_.reserve(static_cast<size_t>(threads - 1));
+    for (int i = 1; i < threads; ++i) {
+      try {
+        workers_.emplace_back([this, i] { worker_loop(i); });
+      } catch (const std::exception& e) {
+        failure = "thread pool: cannot start thread " + std::to_string(i + 1) + " of " +
+                  std::to_string(threads) + ": " + e.what();
+        break;
+      }
+    }
+  } catch (const std::exception& e) {
+    failure = std::string("thread pool: ") + e.what();
+  }
+  if (failure.empty()) return;
+  // The destructor does not run for a throwing constructor: stop and join the started workers
+  // before the members they wait on are destroyed.
+  shutdown();
+  throw Error(failure);
 }
 
-inline ThreadPool::~ThreadPool() {
+inline void ThreadPool::shutdown() {
   {
     std::lock_guard<std::mutex> lock(mutex_);
     stop_ = true;
   }
   wake_.notify_all();
   for (auto& t : workers_) t.join();
+  workers_.clear();
 }
+
+inline ThreadPool::~ThreadPool() { shutdown(); }
 
 inline void thread_pool_chunk(int64_t n, int parts, int i, int64_t* b, int64_t* e) {
   *b = n * i / parts;

@@ -6,6 +6,7 @@
 #include <iostream>
 #include <sstream>
 
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 
 namespace evla {
@@ -29,20 +30,8 @@ bool valid_entry(const std::string& w) {
   return true;
 }
 
-std::string printable(const std::string& w) {
-  std::string r;
-  for (unsigned char c : w) {
-    if (c >= 0x20 && c < 0x7f) {
-      r.push_back(static_cast<char>(c));
-    } else {
-      static const char* hex = "0123456789abcdef";
-      r += "\\x";
-      r.push_back(hex[c >> 4]);
-      r.push_back(hex[c & 15]);
-    }
-  }
-  return r;
-}
+// Bounded and without control bytes: words come from the file.
+std::string printable(const std::string& w) { return excerpt(w, 80); }
 
 }  // namespace
 
@@ -76,12 +65,7 @@ Tokenizer Tokenizer::from_words(const std::vector<std::string>& words, const std
 }
 
 Tokenizer Tokenizer::load(const std::string& vocab_path) {
-  std::ifstream f(vocab_path, std::ios::binary);
-  if (!f) throw Error(vocab_path + ": cannot open the vocabulary file");
-  std::ostringstream ss;
-  ss << f.rdbuf();
-  if (f.bad()) throw Error(vocab_path + ": cannot read the vocabulary file");
-  return from_text(ss.str(), vocab_path);
+  return from_text(read_regular_file(vocab_path, "vocabulary file", kMaxVocabBytes), vocab_path);
 }
 
 Tokenizer Tokenizer::from_text(const std::string& text, const std::string& source) {

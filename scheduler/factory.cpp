@@ -2,6 +2,7 @@
 
 #include <cmath>
 
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 #include "scheduler/learned.h"
 
@@ -26,19 +27,20 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
     if (arg.empty()) throw Error("scheduler 'learned' needs a weights file: learned:FILE.safetensors");
     return LearnedPolicy::load(arg);
   }
+  // Numbers in a spec go through the one checked parser (whole string, range-checked).
   if (head == "random") {
-    float p = 0.5f;
-    if (!arg.empty()) {
-      try { p = std::stof(arg); } catch (...) { throw Error("scheduler '" + spec + "': p must be a number in [0, 1]"); }
-      if (!(p >= 0.f && p <= 1.f)) throw Error("scheduler '" + spec + "': p must be in [0, 1]");
+    double p = 0.5;
+    if (colon != std::string::npos) {
+      if (!try_parse_float(arg, p)) throw Error("scheduler '" + excerpt(spec) + "': p must be a number in [0, 1]");
+      if (!(p >= 0.0 && p <= 1.0)) throw Error("scheduler '" + excerpt(spec) + "': p must be in [0, 1]");
     }
-    return std::make_unique<RandomPolicy>(p);
+    return std::make_unique<RandomPolicy>(static_cast<float>(p));
   }
   if (head.rfind("stride-", 0) == 0) {
-    int k = 0;
-    try { k = std::stoi(head.substr(7)); } catch (...) {}
-    if (k < 1) throw Error("scheduler '" + spec + "': stride-K needs K >= 1");
-    return std::make_unique<StridePolicy>(k);
+    int64_t k = 0;
+    if (!try_parse_int(std::string_view(head).substr(7), k) || k < 1 || k > (1 << 20) || colon != std::string::npos)
+      throw Error("scheduler '" + excerpt(spec) + "': stride-K needs K >= 1 (a decimal integer up to 2^20, nothing after it)");
+    return std::make_unique<StridePolicy>(static_cast<int>(k));
   }
   if (head == "force-llm-full" || head == "force-ah-full") {
     auto inner = make_scheduling_policy(arg.empty() ? "threshold" : arg);
@@ -46,7 +48,7 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
                                                                    ? ForceFullPolicy::Backbone
                                                                    : ForceFullPolicy::Head);
   }
-  throw Error("unknown scheduler '" + spec + "'; expected one of: " + list());
+  throw Error("unknown scheduler '" + excerpt(spec) + "'; expected one of: " + list());
 }
 
 ThresholdParams parse_threshold_params(const std::string& args, const std::string& spec) {
@@ -59,17 +61,13 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     pos = end + 1;
     const size_t eq = kv.find('=');
     const std::string key = kv.substr(0, eq);
-    float v = NAN;
-    if (eq != std::string::npos) {
-      try {
-        size_t used = 0;
-        v = std::stof(kv.substr(eq + 1), &used);
-        if (used != kv.size() - eq - 1) v = NAN;
-      } catch (...) {
-      }
-    }
+    double parsed = NAN;
+    if (eq == std::string::npos || !try_parse_float(std::string_view(kv).substr(eq + 1), parsed) ||
+        std::fabs(parsed) > 3.0e38)
+      parsed = NAN;
+    const float v = static_cast<float>(parsed);
     if (!std::isfinite(v))
-      throw Error("scheduler '" + spec + "': '" + kv +
+      throw Error("scheduler '" + excerpt(spec) + "': '" + excerpt(kv) +
                   "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh)");
     if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
@@ -93,7 +91,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     } else if (key == "trans_smooth") {
       p.trans_smooth = v;
     } else {
-      throw Error("scheduler '" + spec + "': unknown threshold key '" + key +
+      throw Error("scheduler '" + excerpt(spec) + "': unknown threshold key '" + excerpt(key) +
                   "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh)");
     }
   }

@@ -6,6 +6,7 @@
 #include <nlohmann/json.hpp>
 #include <sstream>
 
+#include "runtime/json_depth.h"
 #include "sim/types.h"
 
 namespace evla::sim {
@@ -187,6 +188,9 @@ RecordedEpisode parse_episode(const EpisodeFiles& files, const std::string& dir)
   const std::string jpath = (fs::path(dir) / "episode.json").string();
   auto jt = files.find("episode.json");
   if (jt == files.end()) fail(jpath, "missing (not a folder written by evla sim --record?)");
+  // Nesting is bounded before parsing (the same 64 levels as the runtime's files).
+  if (const size_t at = evla::json_depth_exceeded(std::string_view(reinterpret_cast<const char*>(jt->second.data()), jt->second.size()), 64); at != std::string_view::npos)
+    fail(jpath, "JSON nested deeper than 64 levels (at byte " + std::to_string(at) + ")");
   nlohmann::json j = nlohmann::json::parse(jt->second.begin(), jt->second.end(), nullptr, false);
   if (j.is_discarded() || !j.is_object()) fail(jpath, "not a JSON object");
   RecordedEpisode e;

@@ -32,7 +32,7 @@ TEST_CASE("scheduler bad input: malformed specs name themselves and the valid ch
   CHECK(has(error_of("stride-0"), "'stride-0': stride-K needs K >= 1"));
   CHECK(has(error_of("stride-x"), "'stride-x': stride-K needs K >= 1"));
   CHECK(has(error_of("random:1.5"), "'random:1.5': p must be in [0, 1]"));
-  CHECK(has(error_of("random:nan"), "'random:nan': p must be in [0, 1]"));
+  CHECK(has(error_of("random:nan"), "'random:nan': p must be a number in [0, 1]"));
   CHECK(has(error_of("random:abc"), "'random:abc': p must be a number"));
   CHECK(has(error_of("learned"), "needs a weights file"));
   CHECK(has(error_of("force-llm-full:gpt"), "unknown scheduler 'gpt'"));

@@ -8,6 +8,7 @@
 #include <set>
 
 #include "kernels/kernels.h"
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 
 namespace evla::cpu {
@@ -27,6 +28,12 @@ class Ctx {
 
   ThreadPool& pool() { return pool_; }
   [[noreturn]] void fail(const std::string& msg) const { throw Error("run-op " + op_ + ": " + msg); }
+
+  // Limits of the attributes (docs/RUN_OP.md): counts and sizes keep every product in int64,
+  // scalars keep the kernels' arithmetic finite.
+  static constexpr int64_t kMaxHeads = 1 << 16, kMaxDim = 1 << 20, kMaxPos = 1 << 24;
+  static constexpr double kMaxScalar = 1e6;
+  static constexpr double kMinEps = 1e-30;
 
   bool has(const std::string& name) const { return in_.count(name) != 0; }
   // A 2-D view: 1-D [n] becomes [1, n]; more dims fold the leading ones (contiguous only).
@@ -64,29 +71,37 @@ class Ctx {
     used_at_.insert(key);
     return &it->second;
   }
-  double num(const std::string& key, double def, bool required = false) {
+  // Every number goes through the one checked parser: the whole string, finite, in [lo, hi].
+  double num(const std::string& key, double def, double lo, double hi, bool required = false) {
     const std::string* v = attr(key);
     if (!v) {
       if (required) fail("missing attribute '" + key + "'");
       return def;
     }
-    char* end = nullptr;
-    const double d = std::strtod(v->c_str(), &end);
-    if (v->empty() || *end != '\0' || !std::isfinite(d))
-      fail("attribute '" + key + "' = '" + *v + "' is not a finite number");
-    return d;
+    try {
+      return parse_float(*v, "attribute '" + key + "'", lo, hi);
+    } catch (const Error& e) {
+      fail(e.what());
+    }
   }
-  int64_t integer(const std::string& key, int64_t def, bool required = false) {
-    const double d = num(key, static_cast<double>(def), required);
-    if (d != std::floor(d)) fail("attribute '" + key + "' must be an integer");
-    return static_cast<int64_t>(d);
+  int64_t integer(const std::string& key, int64_t def, int64_t lo, int64_t hi, bool required = false) {
+    const std::string* v = attr(key);
+    if (!v) {
+      if (required) fail("missing attribute '" + key + "'");
+      return def;
+    }
+    try {
+      return parse_int(*v, "attribute '" + key + "'", lo, hi);
+    } catch (const Error& e) {
+      fail(e.what());
+    }
   }
   bool flag(const std::string& key, bool def) {
     const std::string* v = attr(key);
     if (!v) return def;
     if (*v == "1" || *v == "true") return true;
     if (*v == "0" || *v == "false") return false;
-    fail("attribute '" + key + "' = '" + *v + "' must be 0, 1, true or false");
+    fail("attribute '" + key + "' = '" + excerpt(*v) + "' must be 0, 1, true or false");
   }
 
   void check_leftovers() const {
@@ -140,7 +155,7 @@ Epilogue parse_epilogue(Ctx& c) {
   if (!e || *e == "none") return Epilogue::None;
   if (*e == "gelu") return Epilogue::Gelu;
   if (*e == "silu") return Epilogue::Silu;
-  c.fail("attribute 'epilogue' = '" + *e + "' must be none, gelu or silu");
+  c.fail("attribute 'epilogue' = '" + excerpt(*e) + "' must be none, gelu or silu");
 }
 
 // Output "out" starting as a copy of input "y" when accumulating, else zeros.
@@ -167,17 +182,21 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
        }},
       {"attention", [](Ctx& c) {
          AttentionShape s;
-         s.heads = static_cast<int>(c.integer("heads", 0, true));
-         s.kv_heads = static_cast<int>(c.integer("kv_heads", s.heads));
+         s.heads = static_cast<int>(c.integer("heads", 0, 1, Ctx::kMaxHeads, true));
+         s.kv_heads = static_cast<int>(c.integer("kv_heads", s.heads, 1, s.heads));
+         if (s.heads % s.kv_heads != 0)
+           c.fail("attribute 'heads' (" + std::to_string(s.heads) + ") must be a multiple of 'kv_heads' (" +
+                  std::to_string(s.kv_heads) + ")");
          s.causal = c.flag("causal", false);
-         s.scale = static_cast<float>(c.num("scale", 0.0));
+         s.scale = static_cast<float>(c.num("scale", 0.0, 0.0, Ctx::kMaxScalar));
          Tensor q, k, v;
          if (c.has("qkv")) {
            Tensor qkv = c.t2("qkv");
-           if (s.heads <= 0 || qkv.cols() % (s.heads + 2 * s.kv_heads) != 0)
+           const int64_t parts = int64_t{s.heads} + 2 * int64_t{s.kv_heads};
+           if (qkv.cols() % parts != 0)
              c.fail("qkv has " + std::to_string(qkv.cols()) +
                     " columns, not a multiple of heads + 2*kv_heads");
-           s.head_dim = static_cast<int>(c.integer("head_dim", qkv.cols() / (s.heads + 2 * s.kv_heads)));
+           s.head_dim = static_cast<int>(c.integer("head_dim", qkv.cols() / parts, 1, Ctx::kMaxDim));
            const int64_t qw = int64_t{s.heads} * s.head_dim, kw = int64_t{s.kv_heads} * s.head_dim;
            c.expect("qkv", qkv, qkv.rows(), qw + 2 * kw);
            q = qkv.col_slice(0, qw);
@@ -187,9 +206,9 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
            q = c.t2("q");
            k = c.t2("k");
            v = c.t2("v");
-           if (s.heads <= 0 || q.cols() % s.heads != 0)
+           if (q.cols() % s.heads != 0)
              c.fail("q has " + std::to_string(q.cols()) + " columns, not a multiple of heads");
-           s.head_dim = static_cast<int>(c.integer("head_dim", q.cols() / s.heads));
+           s.head_dim = static_cast<int>(c.integer("head_dim", q.cols() / s.heads, 1, Ctx::kMaxDim));
          }
          OpTensor out = make({q.rows(), q.cols()});
          Tensor o = view(out);
@@ -199,7 +218,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
       {"rmsnorm", [](Ctx& c) {
          Tensor x = c.t2("x");
          const float* w = c.vec("w", x.cols());
-         const float eps = static_cast<float>(c.num("eps", 1e-6));
+         const float eps = static_cast<float>(c.num("eps", 1e-6, Ctx::kMinEps, 1.0));
          OpTensor out = make({x.rows(), x.cols()});
          Tensor y = view(out);
          rmsnorm(c.pool(), x, w, eps, y);
@@ -209,7 +228,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
          Tensor x = c.t2("x");
          const float* w = c.opt_vec("w", x.cols());
          const float* b = c.opt_vec("b", x.cols());
-         const float eps = static_cast<float>(c.num("eps", 1e-6));
+         const float eps = static_cast<float>(c.num("eps", 1e-6, Ctx::kMinEps, 1.0));
          OpTensor out = make({x.rows(), x.cols()});
          Tensor y = view(out);
          layernorm(c.pool(), x, w, b, eps, y);
@@ -219,7 +238,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
          Tensor x = c.t2("x");
          const float* sh = c.vec("shift", x.cols());
          const float* sc = c.vec("scale", x.cols());
-         const float eps = static_cast<float>(c.num("eps", 1e-6));
+         const float eps = static_cast<float>(c.num("eps", 1e-6, Ctx::kMinEps, 1.0));
          OpTensor out = make({x.rows(), x.cols()});
          Tensor y = view(out);
          adaln_modulate(c.pool(), x, sh, sc, eps, y);
@@ -227,12 +246,13 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
        }},
       {"rope", [](Ctx& c) {
          Tensor x = c.t2("x");
-         const int heads = static_cast<int>(c.integer("heads", 0, true));
-         if (heads <= 0 || x.cols() % heads != 0)
+         const int heads = static_cast<int>(c.integer("heads", 0, 1, Ctx::kMaxHeads, true));
+         if (x.cols() % heads != 0)
            c.fail("x has " + std::to_string(x.cols()) + " columns, not a multiple of heads");
-         const int hd = static_cast<int>(c.integer("head_dim", x.cols() / heads));
-         const float theta = static_cast<float>(c.num("theta", 10000.0));
-         const int pos0 = static_cast<int>(c.integer("pos0", 0));
+         const int hd = static_cast<int>(c.integer("head_dim", x.cols() / heads, 1, Ctx::kMaxDim));
+         // theta < 1 makes the inverse frequencies grow with the dimension (and <= 0 has no log).
+         const float theta = static_cast<float>(c.num("theta", 10000.0, 1.0, 1e12));
+         const int pos0 = static_cast<int>(c.integer("pos0", 0, 0, Ctx::kMaxPos));
          OpTensor out = copy_of(x);
          Tensor y = view(out);
          rope(c.pool(), y, heads, hd, theta, pos0);
@@ -295,7 +315,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
              c.fail("tensor 'image' holds " + std::to_string(p) + ", not an integer in 0..255");
            pix[static_cast<size_t>(i)] = static_cast<uint8_t>(p);
          }
-         const int patch = static_cast<int>(c.integer("patch", 0, true));
+         const int patch = static_cast<int>(c.integer("patch", 0, 1, 1 << 16, true));
          Tensor w = c.t2("w"), pos = c.t2("pos");
          const float* b = c.opt_vec("b", w.rows());
          const int H = static_cast<int>(img.shape[0]), W = static_cast<int>(img.shape[1]);
@@ -308,8 +328,8 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
          return OpOutputs{{"out", std::move(out)}};
        }},
       {"timestep_embedding", [](Ctx& c) {
-         const float t = static_cast<float>(c.num("t", 0.0, true));
-         const int64_t dim = c.integer("dim", 0, true);
+         const float t = static_cast<float>(c.num("t", 0.0, -Ctx::kMaxScalar, Ctx::kMaxScalar, true));
+         const int64_t dim = c.integer("dim", 0, 2, Ctx::kMaxDim, true);
          if (dim <= 0 || dim % 2) c.fail("attribute 'dim' must be even and positive");
          OpTensor out = make({dim});
          timestep_embedding(t, static_cast<int>(dim), out.data.data());
@@ -319,16 +339,18 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
          Tensor x = c.raw("x");
          OpTensor out = copy_any(x);
          const float* v = c.vec("v", x.numel());
-         euler_step(out.data.data(), v, static_cast<float>(c.num("dt", 0.0, true)), x.numel());
+         euler_step(out.data.data(), v, static_cast<float>(c.num("dt", 0.0, -Ctx::kMaxScalar, Ctx::kMaxScalar, true)),
+                    x.numel());
          return OpOutputs{{"out", std::move(out)}};
        }},
       {"ddim_step", [](Ctx& c) {
          Tensor x = c.raw("x");
          OpTensor out = copy_any(x);
          const float* e = c.vec("eps", x.numel());
-         const float a = static_cast<float>(c.num("alpha_bar", 0.0, true));
-         const float ap = static_cast<float>(c.num("alpha_bar_prev", 0.0, true));
-         const float clip = static_cast<float>(c.num("clip", 0.0));
+         // alpha_bar in (0, 1]: the step divides by sqrt(alpha_bar) and takes sqrt(1 - alpha_bar).
+         const float a = static_cast<float>(c.num("alpha_bar", 0.0, Ctx::kMinEps, 1.0, true));
+         const float ap = static_cast<float>(c.num("alpha_bar_prev", 0.0, Ctx::kMinEps, 1.0, true));
+         const float clip = static_cast<float>(c.num("clip", 0.0, 0.0, Ctx::kMaxScalar));
          ddim_step(out.data.data(), e, a, ap, clip, x.numel());
          return OpOutputs{{"out", std::move(out)}};
        }},

@@ -4,6 +4,7 @@
 #include <limits>
 #include <nlohmann/json.hpp>
 
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 #include "runtime/safetensors.h"
 
@@ -96,10 +97,10 @@ ActorCritic ActorCritic::load(const std::string& path) {
   SafeTensors st = SafeTensors::open(path);
   auto it = st.metadata().find("hidden");
   if (it == st.metadata().end()) throw Error(path + ": not a scheduler file (no 'hidden' metadata)");
-  int hidden = 0;
-  try { hidden = std::stoi(it->second); } catch (...) {}
-  if (hidden < 1 || hidden > 4096) throw Error(path + ": metadata 'hidden' must be 1..4096");
-  ActorCritic ac(hidden, 0);
+  int64_t hidden = 0;
+  if (!try_parse_int(it->second, hidden) || hidden < 1 || hidden > 4096)
+    throw Error(path + ": metadata 'hidden' must be 1..4096 (a decimal integer), not '" + excerpt(it->second) + "'");
+  ActorCritic ac(static_cast<int>(hidden), 0);
   auto f = st.metadata().find("features");
   ac.features = FeatureSubset::parse(f == st.metadata().end() ? "cka,speed,progress" : f->second);
   auto get = [&](const std::string& prefix, Mlp& m) {

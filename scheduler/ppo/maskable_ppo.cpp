@@ -4,6 +4,7 @@
 #include <cmath>
 #include <numeric>
 
+#include "runtime/error.h"
 #include "runtime/noise.h"
 
 namespace evla::sched {
@@ -13,7 +14,32 @@ uint64_t Rng64::next() {
   return s_;
 }
 
+// Every loop bound and step size of the update comes from here: a zero batch would never advance.
+static void validate(const PpoConfig& c) {
+  auto count = [](const char* name, int v, int hi) {
+    if (v < 1 || v > hi)
+      throw Error(std::string("PPO ") + name + ": " + std::to_string(v) + " must be in [1, " + std::to_string(hi) + "]");
+  };
+  count("n_steps (--n-steps)", c.n_steps, 1 << 24);
+  count("batch_size (--batch-size)", c.batch_size, 1 << 24);
+  count("epochs (--epochs)", c.epochs, 100000);
+  auto in = [](const char* name, float v, float lo, float hi) {
+    if (!(v >= lo && v <= hi))
+      throw Error(std::string("PPO ") + name + ": " + std::to_string(v) + " must be finite and in [" +
+                  std::to_string(lo) + ", " + std::to_string(hi) + "]");
+  };
+  in("lr (--lr)", c.lr, 0.f, 1.f);
+  in("ent_coef (--ent-coef)", c.ent_coef, 0.f, 100.f);
+  in("gamma", c.gamma, 0.f, 1.f);
+  in("gae_lambda", c.gae_lambda, 0.f, 1.f);
+  in("clip", c.clip, 0.f, 10.f);
+  in("vf_coef", c.vf_coef, 0.f, 100.f);
+  in("max_grad_norm", c.max_grad_norm, 0.f, 1e6f);
+  in("adam_eps", c.adam_eps, 1e-12f, 1.f);
+}
+
 MaskablePpo::MaskablePpo(ActorCritic& net, PpoConfig cfg) : net_(net), cfg_(cfg) {
+  validate(cfg_);
   m_pi_.assign(net.pi.param_count(), 0.f);
   v_pi_ = m_pi_;
   m_vf_.assign(net.vf.param_count(), 0.f);

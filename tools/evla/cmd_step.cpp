@@ -3,6 +3,7 @@
 #include <cstdio>
 #include <memory>
 
+#include "runtime/checked_input.h"
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 
@@ -39,8 +40,8 @@ int run_step() {
                                                   : load_observation(args.observation);
   const auto& c = policy->model().config();
   std::printf("evla step: model %s (%s head), %d threads, backend %s, instruction \"%s\"\n",
-              c.name.c_str(), head_type_name(c.head.type), policy->pool().size(),
-              policy->backend_name().c_str(), obs.instruction.c_str());
+              excerpt(c.name).c_str(), head_type_name(c.head.type), policy->pool().size(),
+              policy->backend_name().c_str(), excerpt(obs.instruction, 200).c_str());
   StepTiming t;
   if (args.trace.empty() && args.scheduler.empty()) {
     t = time_steps(*policy, obs, args.steps, args.warmup);

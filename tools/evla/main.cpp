@@ -4,6 +4,7 @@
 #include <cstdio>
 
 #include "runtime/error.h"
+#include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 
 int main(int argc, char** argv) {
@@ -11,6 +12,7 @@ int main(int argc, char** argv) {
   app.require_subcommand(1);
   app.set_version_flag("--version", "evla 0.1.0");
   for (auto& cmd : evla::tool::commands()) cmd.add(app);
+  evla::tool::check_numeric_options(app);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {

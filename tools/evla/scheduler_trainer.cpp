@@ -6,6 +6,7 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 #include "runtime/safetensors.h"
 #include "scheduler/factory.h"
@@ -68,7 +69,18 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
     net = sched::ActorCritic::load(o.resume);
     SafeTensors st = SafeTensors::open(o.resume);
     auto it = st.metadata().find("info");
-    if (it != st.metadata().end()) start_iteration = nlohmann::json::parse(it->second).value("iteration", 0);
+    if (it != st.metadata().end()) {
+      check_json_depth(it->second, o.resume + ": metadata 'info'");
+      try {
+        const nlohmann::json info = nlohmann::json::parse(it->second);
+        const nlohmann::json iteration = info.is_object() ? info.value("iteration", nlohmann::json(0)) : nlohmann::json();
+        if (!iteration.is_number_integer() || iteration.get<int64_t>() < 0 || iteration.get<int64_t>() > (1 << 30))
+          throw Error(o.resume + ": metadata 'info': 'iteration' must be an integer in [0, 2^30]");
+        start_iteration = iteration.get<int>();
+      } catch (const nlohmann::json::exception& e) {
+        throw Error(o.resume + ": metadata 'info' is not JSON: " + excerpt(e.what(), 200));
+      }
+    }
   } else if (!o.init.empty()) {
     net = sched::ActorCritic::load(o.init);  // stage 2 starts from stage 1
   } else {

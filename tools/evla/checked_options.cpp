@@ -1,0 +1,42 @@
+#include "tools/evla/checked_options.h"
+
+#include <cmath>
+#include <string>
+
+#include "runtime/checked_input.h"
+
+namespace evla::tool {
+
+namespace {
+
+// CLI11 names an option's value type INT, UINT or FLOAT (for vectors too).
+CLI::Validator number_check(const std::string& type) {
+  return CLI::Validator(
+      [type](std::string& s) -> std::string {
+        if (type == "FLOAT") {
+          double v = 0;
+          // Finite and within float range: a float option must not turn into inf.
+          if (!try_parse_float(s, v) || std::fabs(v) > 3.4e38)
+            return "'" + excerpt(s) + "' is not a finite decimal number";
+          return "";
+        }
+        int64_t v = 0;
+        if (!try_parse_int(s, v)) return "'" + excerpt(s) + "' is not a decimal integer (or out of range)";
+        if (type == "UINT" && v < 0) return "'" + excerpt(s) + "' must not be negative";
+        s = std::to_string(v);  // CLI11 converts with base 0: "010" would otherwise be 8
+        return "";
+      },
+      "", "checked " + type);
+}
+
+}  // namespace
+
+void check_numeric_options(CLI::App& app) {
+  for (CLI::Option* o : app.get_options()) {
+    const std::string t = o->get_type_name();
+    if (t == "INT" || t == "UINT" || t == "FLOAT") o->transform(number_check(t));
+  }
+  for (CLI::App* sub : app.get_subcommands([](CLI::App*) { return true; })) check_numeric_options(*sub);
+}
+
+}  // namespace evla::tool
