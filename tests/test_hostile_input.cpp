@@ -1,0 +1,602 @@
+// Hostile input (issue 31, docs/ROBUSTNESS.md "Hostile input"): crafted files, attributes and
+// flags that once crashed, hung or grew memory without bound. Every case expects an evla::Error
+// (sim::SimError for recordings) naming the file, field or attribute, and nothing else.
+#include <doctest/doctest.h>
+
+#include <fcntl.h>
+#include <sys/resource.h>
+#include <sys/stat.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <CLI/CLI.hpp>
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <future>
+#include <limits>
+#include <list>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <tuple>
+#include <vector>
+
+#include "kernels/cpu/op_registry.h"
+#include "runtime/checked_input.h"
+#include "runtime/config.h"
+#include "runtime/error.h"
+#include "runtime/policy.h"
+#include "runtime/random_model.h"
+#include "runtime/safetensors.h"
+#include "runtime/thread_pool.h"
+#include "runtime/tokenizer.h"
+#include "scheduler/factory.h"
+#include "scheduler/ppo/maskable_ppo.h"
+#include "sim/episode_reader.h"
+#include "sim/types.h"
+#include "test_helpers.h"
+#include "tools/evla/checked_options.h"
+#include "tools/evla/model_source.h"
+
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+#define EVLA_TEST_SANITIZED 1
+#endif
+#if defined(__has_feature)
+#if __has_feature(address_sanitizer) || __has_feature(thread_sanitizer)
+#define EVLA_TEST_SANITIZED 1
+#endif
+#endif
+
+using namespace evla;
+
+namespace {
+
+// The message of the evla::Error that fn throws; fails the check on no error or another type.
+template <class Fn>
+std::string error_of(Fn&& fn) {
+  try {
+    fn();
+  } catch (const Error& e) {
+    return e.what();
+  } catch (const std::exception& e) {
+    FAIL_CHECK("expected evla::Error, got another exception: " << e.what());
+    return "";
+  }
+  FAIL_CHECK("expected an evla::Error, nothing was thrown");
+  return "";
+}
+
+bool has(const std::string& s, const std::string& part) { return s.find(part) != std::string::npos; }
+
+std::string le64(uint64_t n) {
+  std::string s(8, '\0');
+  for (int i = 0; i < 8; ++i) s[i] = static_cast<char>((n >> (8 * i)) & 0xff);
+  return s;
+}
+std::string st_file(const std::string& header, const std::string& data = "") {
+  return le64(header.size()) + header + data;
+}
+void write_bytes(const std::string& path, const std::string& bytes) {
+  std::ofstream f(path, std::ios::binary | std::ios::trunc);
+  f.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+}
+SafeTensors st_from(const std::string& bytes, const std::string& src) {
+  return SafeTensors::from_bytes(reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size(), src);
+}
+
+std::string nested(const std::string& open, const std::string& close, int depth, const std::string& inner) {
+  std::string s;
+  s.reserve((open.size() + close.size()) * depth + inner.size());
+  for (int i = 0; i < depth; ++i) s += open;
+  s += inner;
+  for (int i = 0; i < depth; ++i) s += close;
+  return s;
+}
+
+const char* kValidConfig = R"({
+  "format": "evla-vla-1", "name": "tiny",
+  "image": {"height": 16, "width": 16, "cameras": 1},
+  "vision": {"patch": 8, "width": 32, "layers": 1, "heads": 2, "mlp": 64, "eps": 1e-6},
+  "llm": {"width": 32, "layers": 2, "heads": 2, "kv_heads": 1, "head_dim": 16, "mlp": 64,
+          "rope_theta": 10000, "eps": 1e-6, "max_text_tokens": 4},
+  "head": {"type": "flow_dit", "width": 32, "layers": 1, "heads": 2, "mlp": 64, "eps": 1e-6,
+           "steps": 2, "horizon": 4, "action_dim": 7, "state_dim": 8}
+})";
+
+// The valid config with the JSON text at `pointer` replaced by `raw` (raw text, not a value, so
+// that it can be nested deeper than nlohmann itself would build in a test).
+std::string config_with_raw(const std::string& pointer, const std::string& raw) {
+  nlohmann::json j = nlohmann::json::parse(kValidConfig);
+  j[nlohmann::json::json_pointer(pointer)] = "@@RAW@@";
+  std::string s = j.dump();
+  s.replace(s.find("\"@@RAW@@\""), 9, raw);
+  return s;
+}
+
+// Peak resident memory growth (bytes) of fn, run in a forked child (the parent's peak does not
+// hide it); -1 when it cannot be measured (no /proc/self/clear_refs). The child must not throw.
+template <class Fn>
+long long peak_rss_growth(Fn&& fn) {
+  int fds[2];
+  if (pipe(fds) != 0) return -1;
+  const pid_t pid = fork();
+  if (pid == 0) {
+    close(fds[0]);
+    auto hwm = [] {
+      std::ifstream f("/proc/self/status");
+      std::string line;
+      while (std::getline(f, line))
+        if (line.rfind("VmHWM:", 0) == 0) return std::stoll(line.substr(6)) * 1024;
+      return -1LL;
+    };
+    auto rss = [] {
+      std::ifstream f("/proc/self/status");
+      std::string line;
+      while (std::getline(f, line))
+        if (line.rfind("VmRSS:", 0) == 0) return std::stoll(line.substr(6)) * 1024;
+      return -1LL;
+    };
+    long long r = -1;
+    {
+      std::ofstream c("/proc/self/clear_refs");
+      c << "5";  // resets VmHWM to the current RSS
+    }
+    const long long before = rss();
+    if (before >= 0 && hwm() <= before + (1 << 20)) {
+      fn();
+      r = hwm() - before;
+    }
+    if (write(fds[1], &r, sizeof(r)) != sizeof(r)) _exit(2);
+    _exit(0);
+  }
+  close(fds[1]);
+  long long r = -1;
+  if (read(fds[0], &r, sizeof(r)) != sizeof(r)) r = -1;
+  close(fds[0]);
+  int status = 0;
+  waitpid(pid, &status, 0);
+  return r;
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------
+// Class 1: deep nesting (once a stack overflow in json::dump on an error path).
+
+TEST_CASE("hostile input: deep JSON nesting in a config is refused naming the file, at every depth and field") {
+  for (int depth : {65, 1000, 100000}) {
+    for (const char* ptr : {"/name", "/format", "/image", "/llm/width", "/head/type", "/normalization"}) {
+      for (const auto& [open, close] : {std::pair{"[", "]"}, std::pair{"{\"a\":", "}"}}) {
+        INFO("depth " << depth << " at " << ptr << " with " << open);
+        const std::string msg = error_of([&] { parse_config(config_with_raw(ptr, nested(open, close, depth, "1")), "deep.json"); });
+        CHECK(has(msg, "deep.json"));
+        CHECK(has(msg, "nested deeper than 64"));
+        CHECK(msg.size() < 400);
+      }
+    }
+  }
+  // The top level itself, and an unterminated nest (the scan refuses it before the parser).
+  CHECK(has(error_of([] { parse_config(nested("[", "]", 200000, ""), "top.json"); }), "nested deeper than 64"));
+  CHECK(has(error_of([] { parse_config(std::string(300000, '['), "open.json"); }), "open.json: JSON nested deeper"));
+  // Brackets inside strings do not count; 63 levels inside a field are a type error, not a depth error.
+  const std::string in_string = config_with_raw("/name", "\"" + std::string(1000, '[') + "\"");
+  CHECK(parse_config(in_string, "s.json").name == std::string(1000, '['));
+  const std::string shallow = error_of([] { parse_config(config_with_raw("/name", nested("[", "]", 63, "1")), "shallow.json"); });
+  CHECK(has(shallow, "name: expected a string"));
+  CHECK(!has(shallow, "nested deeper"));
+}
+
+TEST_CASE("hostile input: deep JSON nesting in safetensors headers is refused (weights, observation, scheduler, run-op input)") {
+  test::TempDir td("hostile-deep");
+  const std::vector<std::string> headers = {
+      R"({"t":{"dtype":"F32","shape":)" + nested("[", "]", 100000, "1") + R"(,"data_offsets":[0,4]}})",
+      R"({"t":{"dtype":"F32","shape":[1],"data_offsets":)" + nested("[", "]", 5000, "0") + "}}",
+      R"({"__metadata__":)" + nested("{\"k\":", "}", 70, "\"v\"") + "}",
+      R"({"t":)" + nested("[", "]", 65, "") + "}",
+      nested("[", "]", 100000, ""),
+  };
+  for (size_t i = 0; i < headers.size(); ++i) {
+    INFO("header " << i);
+    const std::string bytes = st_file(headers[i], std::string(4, '\0'));
+    const std::string m1 = error_of([&] { st_from(bytes, "mem.safetensors"); });
+    CHECK(has(m1, "mem.safetensors: header: JSON nested deeper than 64"));
+    const std::string path = td.str("deep" + std::to_string(i) + ".safetensors");
+    write_bytes(path, bytes);
+    CHECK(has(error_of([&] { SafeTensors::open(path); }), path));
+    // The same file as an observation (evla step --observation), a scheduler and a run-op input.
+    CHECK(has(error_of([&] { tool::load_observation(path); }), "nested deeper than 64"));
+    CHECK(has(error_of([&] { sched::make_scheduling_policy("learned:" + path); }), "nested deeper than 64"));
+    CHECK(has(error_of([&] { SafeTensors::open(path); }), "nested deeper than 64"));
+  }
+}
+
+TEST_CASE("hostile input: deep JSON nesting in a recording's episode.json is a SimError naming the file") {
+  for (int depth : {65, 100000}) {
+    for (const std::string& text : {nested("[", "]", depth, ""), "{\"task\":" + nested("{\"a\":", "}", depth, "1") + "}"}) {
+      sim::EpisodeFiles files;
+      files["episode.json"] = std::vector<uint8_t>(text.begin(), text.end());
+      try {
+        sim::parse_episode(files, "rec");
+        FAIL_CHECK("accepted");
+      } catch (const sim::SimError& e) {
+        CHECK(has(e.what(), "episode.json"));
+        CHECK(has(e.what(), "nested deeper than 64"));
+      }
+    }
+  }
+}
+
+TEST_CASE("hostile input: error messages carry bounded, printable excerpts of the input") {
+  const std::string huge(1 << 20, 'x');
+  const std::string ansi = "\x1b[31mred\x1b[0m";
+  // Config: a huge string, a huge key, a huge array value, an escape sequence.
+  for (const std::string& text :
+       {config_with_raw("/format", "\"" + huge + "\""), config_with_raw("/image/" + huge, "1"),
+        config_with_raw("/name", "[" + std::string(200000, '1') + "]"),
+        config_with_raw("/head/type", "\"" + ansi + "\""), config_with_raw("/llm/" + ansi, "1"),
+        std::string(kValidConfig) + huge}) {
+    const std::string msg = error_of([&] { parse_config(text, "big.json"); });
+    CHECK(has(msg, "big.json"));
+    CHECK(msg.size() < 1200);
+    CHECK(!has(msg, "\x1b"));
+  }
+  // Safetensors: a huge tensor name, a huge dtype, a shape with a million dimensions, escapes.
+  std::string dims = "[";
+  for (int i = 0; i < 1000000; ++i) dims += i ? ",-1" : "-1";
+  dims += "]";
+  for (const std::string& header :
+       {R"({")" + huge + R"(":{"dtype":"F64","shape":[1],"data_offsets":[0,8]}})",
+        R"({"t":{"dtype":")" + huge + R"(","shape":[1],"data_offsets":[0,8]}})",
+        R"({"t":{"dtype":"F32","shape":)" + dims + R"(,"data_offsets":[0,8]}})",
+        R"({"t":{"dtype":"F32","shape":[1.5],"data_offsets":[0,8]},"pad":")" + huge + R"("})",
+        R"({"t)" + std::string("\\u001b[2J") + R"(":{"dtype":"X","shape":[1],"data_offsets":[0,8]}})",
+        R"({"t":{"dtype":"F32","shape":[1],"data_offsets":[0,8]}, "x": tru)" + huge + "}"}) {
+    const std::string msg = error_of([&] { st_from(st_file(header, std::string(8, '\0')), "big.safetensors"); });
+    CHECK(has(msg, "big.safetensors"));
+    CHECK(msg.size() < 1200);
+    CHECK(!has(msg, "\x1b"));
+  }
+  // Scheduler specs.
+  const std::string msg = error_of([&] { sched::make_scheduling_policy(huge + ansi); });
+  CHECK(msg.size() < 1200);
+  CHECK(!has(msg, "\x1b"));
+  CHECK(excerpt(ansi) == "\\x1b[31mred\\x1b[0m");
+  CHECK(excerpt(huge, 10) == "xxxxxxxxxx... (1048576 bytes)");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class 2: quadratic memory on nested objects (the duplicate-key check copied the path per level).
+
+TEST_CASE("hostile input: nested objects with long keys parse in memory linear in the input") {
+  // 60 levels (under the depth limit), keys of 256 KiB: 15 MiB of text. Copying the dotted path
+  // at every level held 60 * 61 / 2 keys = 470 MiB.
+  const std::string key(256 * 1024, 'k');
+  std::string text;
+  for (int i = 0; i < 60; ++i) text += "{\"" + key + std::to_string(i) + "\":";
+  text += "1";
+  for (int i = 0; i < 60; ++i) text += "}";
+  for (bool duplicate : {false, true}) {
+    INFO("duplicate key at the bottom: " << duplicate);
+    std::string t = text;
+    if (duplicate) t.insert(t.size() - 60, ",\"" + key + "59\":2");
+    const long long growth = peak_rss_growth([&] {
+      try {
+        parse_config(t, "nest.json");
+      } catch (const Error&) {
+      }
+    });
+    if (growth < 0) {
+      MESSAGE("peak RSS cannot be measured here (no /proc/self/clear_refs)");
+    } else {
+      CHECK(growth < 200ll * 1024 * 1024);
+    }
+    const std::string msg = error_of([&] { parse_config(t, "nest.json"); });
+    CHECK(has(msg, "nest.json"));
+    CHECK(has(msg, duplicate ? "key appears twice" : "unknown key"));
+    CHECK(msg.size() < 1200);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class 3: one checked number parser for attributes, specs and flags.
+
+TEST_CASE("hostile input: the checked number parser takes whole decimal strings in range only") {
+  int64_t i = 0;
+  double d = 0;
+  for (const char* bad : {"", " 1", "1 ", "+1", "0x10", "1e3", "64abc", "1.0", "--1", "9223372036854775808",
+                          "-9223372036854775809", "4294967298x", "\xef\xbc\x91"})
+    CHECK_MESSAGE(!try_parse_int(bad, i), bad);
+  CHECK(try_parse_int("-9223372036854775808", i));
+  CHECK(i == std::numeric_limits<int64_t>::min());
+  CHECK(try_parse_int("010", i));
+  CHECK(i == 10);
+  for (const char* bad : {"", "nan", "inf", "-inf", "1e400", "0x1p3", "0.5abc", " 0.5", "0.5 ", "+0.5", "1,5", "."})
+    CHECK_MESSAGE(!try_parse_float(bad, d), bad);
+  CHECK(try_parse_float("-2.5e-3", d));
+  CHECK(d == -2.5e-3);
+  CHECK(has(error_of([] { parse_int("4294967298", "heads", 1, 65536); }), "heads: 4294967298 must be in [1, 65536]"));
+  CHECK(has(error_of([] { parse_int("99999999999999999999", "n", 0, 10); }), "n: '99999999999999999999' is out of range"));
+  CHECK(has(error_of([] { parse_int("7z", "--hidden", 0, 10); }), "--hidden: '7z' is not an integer"));
+  CHECK(has(error_of([] { parse_float("0.5abc", "p", 0, 1); }), "p: '0.5abc' is not a finite number"));
+}
+
+TEST_CASE("hostile input: run-op attributes are parsed whole and range-checked, naming the attribute") {
+  ThreadPool pool(1);
+  std::list<std::vector<float>> keep;  // stable addresses
+  auto tensor = [&](std::initializer_list<int64_t> shape) {
+    int64_t n = 1;
+    for (int64_t s : shape) n *= s;
+    keep.emplace_back(static_cast<size_t>(n), 0.25f);
+    return Tensor(keep.back().data(), shape);
+  };
+  const cpu::OpInputs qkv{{"qkv", tensor({3, 32})}};
+  const cpu::OpInputs qkv_split{{"q", tensor({3, 16})}, {"k", tensor({3, 8})}, {"v", tensor({3, 8})}};
+  const cpu::OpInputs rope_in{{"x", tensor({3, 16})}};
+  const cpu::OpInputs norm_in{{"x", tensor({3, 16})}, {"w", tensor({16})}};
+  const cpu::OpInputs ln_in{{"x", tensor({3, 16})}};
+  const cpu::OpInputs ada_in{{"x", tensor({3, 16})}, {"shift", tensor({16})}, {"scale", tensor({16})}};
+  const cpu::OpInputs step_in{{"x", tensor({4})}, {"v", tensor({4})}};
+  const cpu::OpInputs ddim_in{{"x", tensor({4})}, {"eps", tensor({4})}};
+  struct Case {
+    const char* op;
+    const cpu::OpInputs* in;
+    cpu::OpAttrs attrs;
+    const char* attr;
+  };
+  const std::vector<Case> cases = {
+      {"attention", &qkv, {{"heads", "2"}, {"kv_heads", "-1"}}, "kv_heads"},
+      {"attention", &qkv, {{"heads", "2"}, {"kv_heads", "0"}}, "kv_heads"},
+      {"attention", &qkv, {{"heads", "2"}, {"kv_heads", "3"}}, "kv_heads"},
+      {"attention", &qkv, {{"heads", "3"}, {"kv_heads", "2"}}, "kv_heads"},
+      {"attention", &qkv, {{"heads", "4294967298"}}, "heads"},
+      {"attention", &qkv, {{"heads", "-4294967294"}}, "heads"},
+      {"attention", &qkv, {{"heads", "2"}, {"kv_heads", "1"}, {"head_dim", "8589934600"}}, "head_dim"},
+      {"attention", &qkv_split, {{"heads", "2abc"}}, "heads"},
+      {"attention", &qkv_split, {{"heads", "0x2"}}, "heads"},
+      {"attention", &qkv_split, {{"heads", " 2"}}, "heads"},
+      {"attention", &qkv_split, {{"heads", "2"}, {"scale", "nan"}}, "scale"},
+      {"attention", &qkv_split, {{"heads", "2"}, {"scale", "-1"}}, "scale"},
+      {"rope", &rope_in, {{"heads", "2"}, {"theta", "0"}}, "theta"},
+      {"rope", &rope_in, {{"heads", "2"}, {"theta", "-10000"}}, "theta"},
+      {"rope", &rope_in, {{"heads", "2"}, {"theta", "inf"}}, "theta"},
+      {"rope", &rope_in, {{"heads", "2"}, {"pos0", "-1"}}, "pos0"},
+      {"rope", &rope_in, {{"heads", "2"}, {"pos0", "1e9"}}, "pos0"},
+      {"rope", &rope_in, {{"heads", "4294967298"}}, "heads"},
+      {"rmsnorm", &norm_in, {{"eps", "-1e-6"}}, "eps"},
+      {"rmsnorm", &norm_in, {{"eps", "0"}}, "eps"},
+      {"layernorm", &ln_in, {{"eps", "1e-6x"}}, "eps"},
+      {"adaln_modulate", &ada_in, {{"eps", "-0.5"}}, "eps"},
+      {"timestep_embedding", nullptr, {{"t", "1e300"}, {"dim", "16"}}, "t"},
+      {"timestep_embedding", nullptr, {{"t", "inf"}, {"dim", "16"}}, "t"},
+      {"timestep_embedding", nullptr, {{"t", "1"}, {"dim", "4294967312"}}, "dim"},
+      {"timestep_embedding", nullptr, {{"t", "1"}, {"dim", "0"}}, "dim"},
+      {"euler_step", &step_in, {{"dt", "1e300"}}, "dt"},
+      {"ddim_step", &ddim_in, {{"alpha_bar", "0"}, {"alpha_bar_prev", "0.5"}}, "alpha_bar"},
+      {"ddim_step", &ddim_in, {{"alpha_bar", "0.5"}, {"alpha_bar_prev", "1.5"}}, "alpha_bar_prev"},
+  };
+  const cpu::OpInputs none;
+  for (const Case& c : cases) {
+    std::string attrs;
+    for (const auto& [k, v] : c.attrs) attrs += k + "=" + v + " ";
+    INFO(c.op << " " << attrs);
+    const std::string msg = error_of([&] { cpu::run_named_op(c.op, c.in ? *c.in : none, c.attrs, pool); });
+    CHECK(has(msg, std::string("run-op ") + c.op));
+    CHECK(has(msg, std::string("'") + c.attr + "'"));
+  }
+  // The same ops with attributes in range run and give finite outputs.
+  for (const auto& [op, in, attrs] : std::vector<std::tuple<const char*, const cpu::OpInputs*, cpu::OpAttrs>>{
+           {"attention", &qkv, {{"heads", "2"}, {"kv_heads", "1"}}},
+           {"rope", &rope_in, {{"heads", "2"}, {"theta", "1"}, {"pos0", "16777216"}}},
+           {"rmsnorm", &norm_in, {{"eps", "1e-30"}}},
+           {"timestep_embedding", &none, {{"t", "1000000"}, {"dim", "16"}}}}) {
+    INFO(op);
+    cpu::OpOutputs out = cpu::run_named_op(op, *in, attrs, pool);
+    for (const auto& [name, t] : out)
+      for (float v : t.data) REQUIRE(std::isfinite(v));
+  }
+}
+
+TEST_CASE("hostile input: scheduler specs take whole numbers only") {
+  for (const char* spec : {"random:0.5abc", "random:0x1p-1", "random: 0.5", "random:", "random:inf", "stride-3xyz",
+                           "stride-+3", "stride- 3", "stride-4294967297", "stride-3:x", "stride-0x3",
+                           "threshold:rho1=0.5abc", "threshold:rho1=1e99", "threshold:grip=nan",
+                           "threshold:rho1= 0.5", "force-llm-full:stride-2x"}) {
+    INFO(spec);
+    const std::string msg = error_of([&] { sched::make_scheduling_policy(spec); });
+    CHECK(has(msg, "scheduler '"));
+  }
+  CHECK(sched::make_scheduling_policy("random:0.25") != nullptr);
+  CHECK(sched::make_scheduling_policy("stride-3") != nullptr);
+  CHECK(sched::make_scheduling_policy("threshold:rho1=0.5,grip=-0.25e-1") != nullptr);
+}
+
+TEST_CASE("hostile input: every numeric command-line option goes through the checked parser") {
+  int n = 0;
+  unsigned u = 0;
+  int64_t big = 0;
+  float f = 0;
+  double d = 0;
+  std::vector<int> list;
+  auto parse = [&](std::vector<std::string> argv) -> std::string {
+    CLI::App app{"t"};
+    auto* sub = app.add_subcommand("sub", "");
+    sub->add_option("--n", n);
+    sub->add_option("--u", u);
+    sub->add_option("--big", big);
+    sub->add_option("--f", f);
+    sub->add_option("--d", d);
+    sub->add_option("--list", list);
+    tool::check_numeric_options(app);
+    std::vector<std::string> args = {"sub"};
+    args.insert(args.end(), argv.begin(), argv.end());
+    std::reverse(args.begin(), args.end());  // CLI11 takes the arguments reversed
+    try {
+      app.parse(args);
+    } catch (const CLI::ParseError& e) {
+      return std::string("error: ") + e.what();
+    }
+    return "";
+  };
+  for (const std::vector<std::string>& bad :
+       std::vector<std::vector<std::string>>{{"--n", "64abc"}, {"--n", "0x40"}, {"--n", " 8"}, {"--n", "8 "},
+                                             {"--n", "4294967298"}, {"--n", "1e3"}, {"--u", "-1"},
+                                             {"--big", "99999999999999999999"}, {"--f", "nan"}, {"--f", "1e39"},
+                                             {"--f", "0.5abc"}, {"--d", "inf"}, {"--d", "-1e400"},
+                                             {"--list", "1", "2x"}}) {
+    INFO(bad[0] << " " << bad.back());
+    CHECK(has(parse(bad), "error:"));
+  }
+  CHECK(parse({"--n", "010", "--u", "7", "--big", "-9000000000", "--f", "0.25", "--d", "-1e30", "--list", "1", "2"}) == "");
+  CHECK(n == 10);  // decimal, not octal
+  CHECK(u == 7);
+  CHECK(big == -9000000000LL);
+  CHECK(f == 0.25f);
+  CHECK(d == -1e30);
+  CHECK(list == std::vector<int>{1, 2});
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class 4: hangs.
+
+TEST_CASE("hostile input: empty tensors with a huge extent are refused at load, for every op's input") {
+  for (const std::string& shape : {"[1099511627776,0]", "[0,1099511627776]", "[1048576,1048576,0]",
+                                   "[33554432,0,1]", "[0,4294967296,4294967296]"}) {
+    INFO(shape);
+    const std::string bytes = st_file(R"({"x":{"dtype":"F32","shape":)" + shape + R"(,"data_offsets":[0,0]}})");
+    const std::string msg = error_of([&] { st_from(bytes, "zw.safetensors"); });
+    CHECK(has(msg, "zw.safetensors: tensor 'x'"));
+    CHECK(has(msg, "no elements"));
+  }
+  // Empty tensors of a small extent still load and run through the row-wise ops at once.
+  ThreadPool pool(2);
+  const std::string bytes = st_file(R"({"x":{"dtype":"F32","shape":[16777216,0],"data_offsets":[0,0]},)"
+                                    R"("y":{"dtype":"F32","shape":[16777216,0],"data_offsets":[0,0]},)"
+                                    R"("w":{"dtype":"F32","shape":[0],"data_offsets":[0,0]},)"
+                                    R"("gate":{"dtype":"F32","shape":[0],"data_offsets":[0,0]}})");
+  SafeTensors st = st_from(bytes, "small.safetensors");
+  const auto t0 = std::chrono::steady_clock::now();
+  cpu::run_named_op("rmsnorm", {{"x", st.get("x")}, {"w", st.get("w")}}, {}, pool);
+  cpu::run_named_op("gated_residual", {{"x", st.get("x")}, {"y", st.get("y")}, {"gate", st.get("gate")}}, {}, pool);
+  CHECK(has(error_of([&] { cpu::run_named_op("rope", {{"x", st.get("x")}}, {{"heads", "1"}}, pool); }), "rope"));
+  CHECK(std::chrono::steady_clock::now() - t0 < std::chrono::seconds(30));
+}
+
+TEST_CASE("hostile input: PPO settings that would never advance are refused naming the flag") {
+  sched::ActorCritic net(8, 1);
+  for (auto [field, set] : std::vector<std::pair<const char*, void (*)(sched::PpoConfig&)>>{
+           {"--batch-size", [](sched::PpoConfig& c) { c.batch_size = 0; }},
+           {"--batch-size", [](sched::PpoConfig& c) { c.batch_size = -5; }},
+           {"--n-steps", [](sched::PpoConfig& c) { c.n_steps = 0; }},
+           {"--epochs", [](sched::PpoConfig& c) { c.epochs = 0; }},
+           {"--lr", [](sched::PpoConfig& c) { c.lr = NAN; }},
+           {"--ent-coef", [](sched::PpoConfig& c) { c.ent_coef = INFINITY; }}}) {
+    INFO(field);
+    sched::PpoConfig cfg;
+    set(cfg);
+    CHECK(has(error_of([&] { sched::MaskablePpo ppo(net, cfg); }), field));
+  }
+}
+
+TEST_CASE("hostile input: config, vocabulary and weights must be regular files (FIFO, /dev/zero, directory, oversized)") {
+  test::TempDir td("hostile-files");
+  const std::string fifo = td.str("fifo");
+  REQUIRE(mkfifo(fifo.c_str(), 0600) == 0);
+  const std::string zero = td.str("zero");
+  std::filesystem::create_symlink("/dev/zero", zero);
+  const std::string dir = td.str("dir");
+  std::filesystem::create_directory(dir);
+  const std::string huge_cfg = td.str("huge.json");
+  { std::ofstream(huge_cfg) << " "; }
+  REQUIRE(truncate(huge_cfg.c_str(), static_cast<off_t>(kMaxConfigBytes) + 1) == 0);  // sparse
+  const std::string huge_vocab = td.str("huge.txt");
+  { std::ofstream(huge_vocab) << " "; }
+  REQUIRE(truncate(huge_vocab.c_str(), static_cast<off_t>(kMaxVocabBytes) + 1) == 0);
+
+  // Each load runs in another thread: a hang shows as a failed check (the FIFO is then opened
+  // for writing so that the thread ends).
+  auto within = [&](auto fn) -> std::string {
+    auto fut = std::async(std::launch::async, [&] { return error_of(fn); });
+    if (fut.wait_for(std::chrono::seconds(20)) != std::future_status::ready) {
+      FAIL_CHECK("the load hung");
+      const int fd = ::open(fifo.c_str(), O_WRONLY | O_NONBLOCK);
+      if (fd >= 0) ::close(fd);
+    }
+    return fut.get();
+  };
+  for (const std::string& p : {fifo, zero, dir}) {
+    INFO(p);
+    CHECK(has(within([&] { load_config(p); }), p + ": the config file is not a regular file"));
+    CHECK(has(within([&] { Tokenizer::load(p); }), p + ": the vocabulary file is not a regular file"));
+    const std::string w = within([&] { SafeTensors::open(p); });
+    CHECK(has(w, p));
+    CHECK((has(w, "not a regular file") || has(w, "cannot open")));
+  }
+  CHECK(has(within([&] { load_config(huge_cfg); }), "more than the limit"));
+  CHECK(has(within([&] { Tokenizer::load(huge_vocab); }), "more than the limit"));
+
+  // A model directory whose files are such links fails naming the file.
+  ModelConfig c = parse_config(kValidConfig, "tiny.json");
+  const std::string model = td.str("model");
+  write_random_model(c, model, 1);
+  for (const char* name : {"config.json", "vocab.txt", "model.safetensors"}) {
+    INFO(name);
+    const std::string m2 = td.str(std::string("m-") + name);
+    std::filesystem::copy(model, m2);
+    std::filesystem::remove(m2 + "/" + name);
+    std::filesystem::create_symlink("/dev/zero", m2 + "/" + name);
+    const std::string msg = within([&] { Policy::load(m2); });
+    CHECK(has(msg, m2 + "/" + name));
+    CHECK(has(msg, "not a regular file"));
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class 5: a thread that cannot be created mid-constructor.
+
+TEST_CASE("hostile input: a thread pool whose threads cannot all start fails cleanly") {
+  CHECK(has(error_of([] { ThreadPool p(ThreadPool::kMaxThreads + 1); }), "at most 1024"));
+#ifdef EVLA_TEST_SANITIZED
+  MESSAGE("the address-space limit part is skipped under sanitizers (it breaks their shadow memory)");
+#else
+  // In a child: limit the address space to the current use plus 64 MiB, then ask for 200
+  // threads (8 MiB stacks). Exit 0: an Error naming the thread; 3: no error; killed or other
+  // status: a crash; no exit within 20 s: a deadlock.
+  for (int threads : {200, 1000}) {
+    INFO(threads << " threads");
+    const pid_t pid = fork();
+    if (pid == 0) {
+      std::ifstream f("/proc/self/statm");
+      long long pages = 0;
+      f >> pages;
+      struct rlimit rl {};
+      rl.rlim_cur = rl.rlim_max = static_cast<rlim_t>(pages) * sysconf(_SC_PAGESIZE) + (64ll << 20);
+      if (setrlimit(RLIMIT_AS, &rl) != 0) _exit(4);
+      try {
+        ThreadPool p(threads);
+      } catch (const Error& e) {
+        _exit(std::strstr(e.what(), "cannot start thread") ? 0 : 5);
+      } catch (...) {
+        _exit(6);
+      }
+      _exit(3);
+    }
+    REQUIRE(pid > 0);
+    int status = 0;
+    bool done = false;
+    for (int i = 0; i < 200 && !done; ++i) {
+      done = waitpid(pid, &status, WNOHANG) == pid;
+      if (!done) usleep(100000);
+    }
+    if (!done) {
+      kill(pid, SIGKILL);
+      waitpid(pid, &status, 0);
+    }
+    CHECK_MESSAGE(done, "the constructor deadlocked");
+    CHECK(WIFEXITED(status));
+    CHECK(WEXITSTATUS(status) == 0);
+  }
+#endif
+}
