@@ -6,6 +6,7 @@
 #include <filesystem>
 #include <nlohmann/json.hpp>
 
+#include "runtime/output_file.h"
 #include "sim/expert.h"
 #include "sim/record.h"
 
@@ -48,6 +49,8 @@ void validate(const BatchOptions& o) {
     fs::path jp(o.json);
     std::string parent = jp.has_parent_path() ? jp.parent_path().string() : std::string(".");
     ensure_writable_dir(parent);
+    const std::string why = evla::output_path_problem(o.json);
+    if (!why.empty()) throw SimError("--json '" + o.json + "': " + why);
   }
 }
 
@@ -206,11 +209,8 @@ BatchSummary run_batch(const BatchOptions& o, std::FILE* progress, std::FILE* re
     j["device_profile"] = o.profile;
     j["image_size"] = o.image_size;
     j["out"] = o.out;
-    std::FILE* f = std::fopen(o.json.c_str(), "wb");
-    if (!f) throw SimError("cannot write summary '" + o.json + "'");
-    std::string s = j.dump(2) + "\n";
-    std::fwrite(s.data(), 1, s.size(), f);
-    std::fclose(f);
+    const std::string why = evla::write_whole_file(o.json, j.dump(2) + "\n");
+    if (!why.empty()) throw SimError("cannot write summary '" + o.json + "': " + why);
   }
   return sum;
 }

@@ -11,6 +11,8 @@
 #define STB_IMAGE_WRITE_IMPLEMENTATION
 #include <stb_image_write.h>
 
+#include "runtime/output_file.h"
+
 namespace evla::sim {
 
 namespace fs = std::filesystem;
@@ -121,11 +123,8 @@ void write_episode(const std::string& dir, const EpisodeResult& r, const RecordI
   ensure_writable_dir(dir);
   {
     std::string p = (fs::path(dir) / "episode.json").string();
-    std::FILE* f = std::fopen(p.c_str(), "wb");
-    if (!f) throw SimError("cannot write '" + p + "': " + std::strerror(errno));
-    std::string s = episode_json(r, info) + "\n";
-    std::fwrite(s.data(), 1, s.size(), f);
-    std::fclose(f);
+    const std::string why = evla::write_whole_file(p, episode_json(r, info) + "\n");
+    if (!why.empty()) throw SimError("cannot write '" + p + "': " + why);
   }
   if (!npy) return;
   const size_t T = r.steps.size();

@@ -28,6 +28,7 @@
 #include "runtime/checked_input.h"
 #include "runtime/config.h"
 #include "runtime/error.h"
+#include "runtime/output_file.h"
 #include "runtime/policy.h"
 #include "runtime/random_model.h"
 #include "runtime/safetensors.h"
@@ -35,7 +36,10 @@
 #include "runtime/tokenizer.h"
 #include "scheduler/factory.h"
 #include "scheduler/ppo/maskable_ppo.h"
+#include "sim/batch.h"
 #include "sim/episode_reader.h"
+#include "sim/record.h"
+#include "sim/runner.h"
 #include "sim/types.h"
 #include "test_helpers.h"
 #include "tools/evla/checked_options.h"
@@ -599,4 +603,150 @@ TEST_CASE("hostile input: a thread pool whose threads cannot all start fails cle
     CHECK(WEXITSTATUS(status) == 0);
   }
 #endif
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class 6: random models for --config in a private folder, names sanitised, no planted links.
+
+namespace {
+// Sets TMPDIR for the scope (fs::temp_directory_path reads it on every call).
+struct ScopedTmpdir {
+  std::string old;
+  bool had = false;
+  explicit ScopedTmpdir(const std::string& dir) {
+    if (const char* t = std::getenv("TMPDIR")) {
+      had = true;
+      old = t;
+    }
+    setenv("TMPDIR", dir.c_str(), 1);
+  }
+  ~ScopedTmpdir() {
+    if (had)
+      setenv("TMPDIR", old.c_str(), 1);
+    else
+      unsetenv("TMPDIR");
+  }
+};
+bool empty_dir(const std::string& d) { return std::filesystem::is_empty(d); }
+}  // namespace
+
+TEST_CASE("hostile input: --config writes random weights only inside a private temp folder") {
+  namespace fs = std::filesystem;
+  test::TempDir td("hostile-tmp");
+  const std::string tmp = td.str("tmp");
+  fs::create_directories(tmp);
+  const std::string victim = td.str("victim");
+  fs::create_directories(victim);
+  ScopedTmpdir scoped(tmp);
+  const std::string root = tmp + "/evla-" + std::to_string(geteuid());
+
+  for (const std::string& name : {std::string("a/../../x"), std::string("../../../../victim"), std::string("/abs/path"),
+                                  std::string(".."), std::string("\x1b[2J/.."), std::string(300, '/')}) {
+    INFO(excerpt(name));
+    nlohmann::json j = nlohmann::json::parse(kValidConfig);
+    j["name"] = name;
+    const std::string cfg = td.str("cfg.json");
+    { std::ofstream(cfg) << j.dump(); }
+    const std::string dir = tool::ModelSource{"", cfg, 7}.resolve();
+    CHECK(fs::path(dir).parent_path() == fs::path(root));
+    const std::string base = fs::path(dir).filename().string();
+    CHECK(base.find('/') == std::string::npos);
+    CHECK(base.rfind("random-", 0) == 0);
+    CHECK(base.size() <= 7 + 64 + 2);
+    CHECK(fs::exists(dir + "/model.safetensors"));
+    // Nothing escaped: TMPDIR holds only the private folder, the folder above only td's entries.
+    std::vector<std::string> in_tmp;
+    for (const auto& e : fs::directory_iterator(tmp)) in_tmp.push_back(e.path().filename().string());
+    CHECK(in_tmp == std::vector<std::string>{"evla-" + std::to_string(geteuid())});
+    for (const auto& e : fs::directory_iterator(root)) CHECK(e.path().filename().string().rfind("random-", 0) == 0);
+    CHECK(empty_dir(victim));
+  }
+  CHECK(tool::sanitize_name("a/../../x") == "a_.._.._x");
+  CHECK(tool::sanitize_name("") == "model");
+  CHECK(tool::sanitize_name(".hidden") == "_hidden");
+
+  // The random model loads, and a second resolve replaces it in place.
+  nlohmann::json j = nlohmann::json::parse(kValidConfig);
+  const std::string cfg = td.str("tiny.json");
+  { std::ofstream(cfg) << j.dump(); }
+  const std::string d1 = tool::ModelSource{"", cfg, 3}.resolve();
+  const std::string d2 = tool::ModelSource{"", cfg, 3}.resolve();
+  CHECK(d1 == d2);
+  CHECK(Policy::load(d1) != nullptr);
+
+  // A link planted at the old predictable path is never followed.
+  fs::create_directory_symlink(victim, tmp + "/evla-random-tiny-5");
+  tool::ModelSource{"", cfg, 5}.resolve();
+  CHECK(empty_dir(victim));
+  // A planted link (or a foreign or open folder) in place of the private folder is refused.
+  fs::remove_all(root);
+  fs::create_directory_symlink(victim, root);
+  CHECK(has(error_of([&] { tool::ModelSource{"", cfg, 5}.resolve(); }), "refusing to use it"));
+  CHECK(empty_dir(victim));
+  fs::remove(root);
+  fs::create_directory(root);
+  fs::permissions(root, fs::perms::all);
+  CHECK(has(error_of([&] { tool::ModelSource{"", cfg, 5}.resolve(); }), "refusing to use it"));
+  fs::permissions(root, fs::perms::owner_all);
+  CHECK(fs::exists(tool::ModelSource{"", cfg, 5}.resolve() + "/config.json"));
+  // A link planted inside the private folder (only this user can) is replaced, not followed.
+  fs::remove_all(root + "/random-tiny-6");
+  fs::create_directory_symlink(victim, root + "/random-tiny-6");
+  const std::string d6 = tool::ModelSource{"", cfg, 6}.resolve();
+  CHECK(!fs::is_symlink(d6));
+  CHECK(empty_dir(victim));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class 7: output writes checked, output paths checked before long runs.
+
+TEST_CASE("hostile input: output files report write failures and unwritable paths") {
+  test::TempDir td0("hostile-out0");
+  CHECK(has(write_whole_file("/dev/full", std::string(100000, 'x')), "No space left on device"));
+  CHECK(write_whole_file("/dev/null", "ok").empty());
+  CHECK(has(write_whole_file(td0.str("missing/x.json"), "x"), "cannot open for writing"));
+  test::TempDir td("hostile-out");
+  const std::string file = td.str("file");
+  { std::ofstream(file) << "x"; }
+  for (const std::string& bad : {td0.str("missing/x.json"), file + "/x.json", td.str(), std::string("")}) {
+    INFO(bad);
+    CHECK(!output_path_problem(bad).empty());
+    if (!bad.empty()) CHECK(has(error_of([&] { tool::check_output_path("--json", bad); }), "--json '" + bad + "'"));
+  }
+  CHECK(output_path_problem(td.str("new.json")).empty());
+  CHECK(output_path_problem("/dev/full").empty());  // writable: the final write reports the full disk
+  CHECK(output_path_problem("relative.json").empty());
+
+  // A recorded episode and a simulation summary on a full disk fail naming the file.
+  sim::EpisodeResult r;
+  r.task = "pick_place";
+  const std::string ep = td.str("ep");
+  std::filesystem::create_directories(ep);
+  std::filesystem::create_symlink("/dev/full", ep + "/episode.json");
+  try {
+    sim::write_episode(ep, r, sim::RecordInfo{}, false);
+    FAIL_CHECK("a full disk was not reported");
+  } catch (const sim::SimError& e) {
+    CHECK(has(e.what(), "episode.json"));
+    CHECK(has(e.what(), "No space left on device"));
+  }
+  sim::BatchOptions o;
+  o.task = "pick_place";
+  o.episodes = 1;
+  o.max_ticks = 2;
+  o.frame_episodes = 0;
+  o.quiet = true;
+  o.out = td.str("simout");
+  // (A missing folder of --json is created, as before; a file in its place is an error.)
+  for (const auto& [json, named] : {std::pair{std::string("/dev/full"), std::string("/dev/full")},
+                                    std::pair{file + "/s.json", file}}) {
+    INFO(json);
+    o.json = json;
+    try {
+      sim::run_batch(o, nullptr, nullptr);
+      FAIL_CHECK("the summary write failure was not reported");
+    } catch (const sim::SimError& e) {
+      CHECK(has(e.what(), named));
+    }
+  }
 }

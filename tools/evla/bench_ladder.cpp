@@ -45,7 +45,8 @@ std::string resolve_cached(const ModelSource& src, bool* reused) {
   if (src.config_path.empty()) return src.resolve();
   namespace fs = std::filesystem;
   ModelConfig c = load_config(src.config_path);
-  fs::path dir = fs::temp_directory_path() / ("evla-random-" + c.name + "-" + std::to_string(src.weights_seed));
+  // The folder is in the private temp root (model_source.h): only this user writes there.
+  const fs::path dir = random_model_path(c, src.weights_seed);
   const std::string stamp = config_to_json(c) + "\nseed " + std::to_string(src.weights_seed) + "\n";
   const fs::path marker = dir / "evla-bench-complete";
   {
@@ -57,12 +58,7 @@ std::string resolve_cached(const ModelSource& src, bool* reused) {
       return dir.string();
     }
   }
-  std::error_code ec;
-  fs::remove(marker, ec);
-  write_random_model(c, dir.string(), src.weights_seed);
-  std::ofstream f(marker);
-  f << stamp;
-  return dir.string();
+  return publish_random_model(c, src.weights_seed, stamp);
 }
 
 namespace {

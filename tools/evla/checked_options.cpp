@@ -4,6 +4,8 @@
 #include <string>
 
 #include "runtime/checked_input.h"
+#include "runtime/error.h"
+#include "runtime/output_file.h"
 
 namespace evla::tool {
 
@@ -37,6 +39,12 @@ void check_numeric_options(CLI::App& app) {
     if (t == "INT" || t == "UINT" || t == "FLOAT") o->transform(number_check(t));
   }
   for (CLI::App* sub : app.get_subcommands([](CLI::App*) { return true; })) check_numeric_options(*sub);
+}
+
+void check_output_path(const std::string& flag, const std::string& path) {
+  if (path.empty()) return;
+  const std::string why = output_path_problem(path);
+  if (!why.empty()) throw Error(flag + " '" + path + "': cannot write there: " + why);
 }
 
 }  // namespace evla::tool

@@ -10,4 +10,9 @@ namespace evla::tool {
 // Call after all options are added and before parsing.
 void check_numeric_options(CLI::App& app);
 
+// Before a long run: throws Error("<flag> '<path>': <reason>") when `path` (not empty) cannot be
+// written (missing or read-only folder, a folder, a read-only file). The run's final write is
+// still checked (a full disk shows only then).
+void check_output_path(const std::string& flag, const std::string& path);
+
 }  // namespace evla::tool

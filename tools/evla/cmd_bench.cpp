@@ -7,10 +7,12 @@
 #include <nlohmann/json.hpp>
 
 #include "runtime/error.h"
+#include "runtime/output_file.h"
 #include "scheduler/factory.h"
 #include "tools/evla/bench_kernels.h"
 #include "tools/evla/bench_ladder.h"
 #include "tools/evla/bench_registry.h"
+#include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 #include "tools/evla/model_source.h"
 #include "tools/evla/step_timing.h"
@@ -34,6 +36,7 @@ int run_bench_step() {
   for (const auto& m : step_args.models) sources.push_back(ModelSource{m, "", 1});
   for (const auto& c : step_args.configs) sources.push_back(ModelSource{"", c, 1});
   const sched::ProbeMode probe = sched::parse_probe_mode(step_args.probe);
+  check_output_path("--json", step_args.json);
   if (sources.empty())
     throw Error("bench step: give --model DIR and/or --config FILE (e.g. tools/python/configs/tiny-flow.json)");
   nlohmann::json out = nlohmann::json::array();
@@ -97,9 +100,8 @@ int run_bench_step() {
     }
   }
   if (!step_args.json.empty()) {
-    std::ofstream f(step_args.json);
-    f << out.dump(2) << "\n";
-    if (!f) throw Error(step_args.json + ": cannot write");
+    const std::string why = write_whole_file(step_args.json, out.dump(2) + "\n");
+    if (!why.empty()) throw Error(step_args.json + ": " + why);
   }
   return 0;
 }

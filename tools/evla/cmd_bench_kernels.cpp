@@ -6,8 +6,10 @@
 #include <fstream>
 
 #include "runtime/error.h"
+#include "runtime/output_file.h"
 #include "tools/evla/bench_kernels.h"
 #include "tools/evla/bench_registry.h"
+#include "tools/evla/checked_options.h"
 #ifdef EVLA_HAVE_VULKAN
 #include "kernels/vulkan/bench.h"
 #include "kernels/vulkan/context.h"
@@ -74,6 +76,7 @@ KernelBenchReport run_vulkan() {
 }
 
 int run() {
+  check_output_path("--json", args.json);
   KernelBenchReport rep;
   if (args.backend == "vulkan") {
     rep = run_vulkan();
@@ -92,9 +95,8 @@ int run() {
   }
   print_kernel_bench(stdout, rep);
   if (!args.json.empty()) {
-    std::ofstream f(args.json);
-    f << kernel_bench_json(rep).dump(2) << "\n";
-    if (!f) throw Error(args.json + ": cannot write");
+    const std::string why = write_whole_file(args.json, kernel_bench_json(rep).dump(2) + "\n");
+    if (!why.empty()) throw Error(args.json + ": " + why);
   }
   return 0;
 }

@@ -8,12 +8,14 @@
 #include <nlohmann/json.hpp>
 
 #include "runtime/error.h"
+#include "runtime/output_file.h"
 #include "scheduler/factory.h"
 #include "sim/batch.h"
 #include "sim/record.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"
 #include "tools/evla/backend_args.h"
+#include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 #include "tools/evla/eval_trace.h"
 #include "tools/evla/trace.h"
@@ -98,6 +100,9 @@ void write_episode_plots(const std::string& task, const sim::EpisodeResult& er, 
 int run_eval() {
   if (args.episodes < 1) throw Error("--episodes must be >= 1");
   if (args.plot_episodes < 0) throw Error("--plot-episodes must be >= 0");
+  // Output files are checked before the evaluation runs (they are written at its end).
+  check_output_path("--json", args.json);
+  check_output_path("--markdown", args.markdown);
   if (!args.plot.empty()) sim::ensure_writable_dir(args.plot);
   if (args.label_every_tick && args.record_expert.empty())
     throw Error("--label-every-tick labels recordings: it needs --record-expert DIR");
@@ -282,9 +287,8 @@ int run_eval() {
                         {"profile", args.profile}, {"episodes_per_task", args.episodes}, {"seed", args.seed},
                         {"execute_actions", args.execute_actions}, {"ensemble", sim::ensemble_name(ensemble)}, {"replan_on_grip", args.replan_on_grip}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
   if (!args.json.empty()) {
-    std::ofstream f(args.json);
-    f << doc.dump(2) << "\n";
-    if (!f) throw Error(args.json + ": cannot write");
+    const std::string why = write_whole_file(args.json, doc.dump(2) + "\n");
+    if (!why.empty()) throw Error(args.json + ": " + why);
   }
   if (calls) {
     calls->close();
@@ -297,11 +301,12 @@ int run_eval() {
   }
   if (plots) std::printf("evla eval: %d schedule timelines and rollout contact sheets in %s\n", plots, args.plot.c_str());
   if (!args.markdown.empty()) {
-    std::ofstream f(args.markdown);
+    std::ostringstream f;
     f << "Model `" << c.name << "`, scheduler `" << args.scheduler << "`, " << args.episodes
       << " episodes per task from seed " << args.seed << ", variant " << args.variant << ", latency "
       << args.latency << ", noise scale " << policy->noise_scale() << ".\n\n" << md;
-    if (!f) throw Error(args.markdown + ": cannot write");
+    const std::string why = write_whole_file(args.markdown, f.str());
+    if (!why.empty()) throw Error(args.markdown + ": " + why);
   }
   return 0;
 }

@@ -13,6 +13,8 @@
 
 #include "runtime/checksum.h"
 #include "runtime/error.h"
+#include "runtime/output_file.h"
+#include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 #include "tools/evla/soak.h"
 
@@ -75,6 +77,7 @@ int run_soak_cmd() {
     return 0;
   }
   opt.progress = !quiet;
+  check_output_path("--json", json_path);  // before the soak, not after it
   std::printf("evla soak: model %s, scheduler %s, backend %s, %lld steps (warm-up %lld), tasks %s, threads %d\n",
               opt.model.c_str(), resolve_soak_scheduler(opt.scheduler, opt.model).c_str(), opt.backend.backend.c_str(),
               (long long)opt.steps, (long long)opt.warmup, opt.tasks.c_str(), opt.threads);
@@ -125,9 +128,8 @@ int run_soak_cmd() {
                         {"rerun_checksum", checksum_hex(r.rerun_checksum)},
                         {"fresh_process_checksum", no_verify ? std::string() : checksum_hex(fresh)},
                         {"wall_s", r.wall_s}, {"mean_step_ms", r.mean_step_ms}, {"pass", ok}};
-    std::ofstream f(json_path);
-    f << j.dump(2) << "\n";
-    if (!f) throw Error(json_path + ": cannot write");
+    const std::string why = write_whole_file(json_path, j.dump(2) + "\n");
+    if (!why.empty()) throw Error(json_path + ": " + why);
   }
   return ok ? 0 : 1;
 }

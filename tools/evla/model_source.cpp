@@ -1,7 +1,14 @@
 #include "tools/evla/model_source.h"
 
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <cerrno>
 #include <cmath>
+#include <cstdlib>
+#include <cstring>
 #include <filesystem>
+#include <fstream>
 
 #include "runtime/error.h"
 #include "runtime/noise.h"
@@ -22,12 +29,68 @@ std::string ModelSource::resolve() const {
     throw Error("give either --model or --config, not both");
   if (!model_dir.empty()) return model_dir;
   if (config_path.empty()) throw Error("no model: give --model DIR or --config FILE");
-  ModelConfig c = load_config(config_path);
+  return publish_random_model(load_config(config_path), weights_seed);
+}
+
+std::string private_temp_root() {
   namespace fs = std::filesystem;
-  fs::path dir = fs::temp_directory_path() /
-                 ("evla-random-" + c.name + "-" + std::to_string(weights_seed));
-  write_random_model(c, dir.string(), weights_seed);
-  return dir.string();
+  std::error_code ec;
+  fs::path base = fs::temp_directory_path(ec);
+  if (ec) base = "/tmp";
+  const std::string root = (base / ("evla-" + std::to_string(::geteuid()))).string();
+  if (::mkdir(root.c_str(), 0700) != 0 && errno != EEXIST)
+    throw Error(root + ": cannot create the private temp folder: " + std::strerror(errno));
+  struct stat sb {};
+  if (::lstat(root.c_str(), &sb) != 0)
+    throw Error(root + ": cannot stat the private temp folder: " + std::strerror(errno));
+  if (S_ISLNK(sb.st_mode) || !S_ISDIR(sb.st_mode) || sb.st_uid != ::geteuid() || (sb.st_mode & 077) != 0)
+    throw Error(root + ": refusing to use it as the private temp folder: it must be a directory (not a "
+                       "symlink) owned by this user with no group or other access (mode 0700)");
+  return root;
+}
+
+std::string sanitize_name(const std::string& name) {
+  std::string r;
+  for (char ch : name.substr(0, 64)) {
+    const bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') ||
+                    ch == '.' || ch == '_' || ch == '-';
+    r += ok ? ch : '_';
+  }
+  if (r.empty()) r = "model";
+  if (r[0] == '.') r[0] = '_';
+  return r;
+}
+
+std::string random_model_path(const ModelConfig& c, uint64_t seed) {
+  return private_temp_root() + "/random-" + sanitize_name(c.name) + "-" + std::to_string(seed);
+}
+
+std::string publish_random_model(const ModelConfig& c, uint64_t seed, const std::string& marker_text) {
+  namespace fs = std::filesystem;
+  const std::string final_dir = random_model_path(c, seed);
+  std::string tmpl = private_temp_root() + "/.partial-XXXXXX";
+  if (!::mkdtemp(tmpl.data())) throw Error(tmpl + ": mkdtemp failed: " + std::strerror(errno));
+  const std::string tmp = tmpl;
+  std::error_code ec;
+  try {
+    write_random_model(c, tmp, seed);
+    if (!marker_text.empty()) {
+      std::ofstream f(fs::path(tmp) / "evla-bench-complete");
+      f << marker_text;
+      f.flush();
+      if (!f) throw Error(tmp + "/evla-bench-complete: cannot write");
+    }
+    // remove_all removes a link itself, never what it points to; rename replaces nothing that
+    // is left, so the folder appears whole.
+    fs::remove_all(final_dir, ec);
+    if (ec) throw Error(final_dir + ": cannot remove the previous random model: " + ec.message());
+    if (::rename(tmp.c_str(), final_dir.c_str()) != 0)
+      throw Error(final_dir + ": cannot move the random model into place: " + std::strerror(errno));
+  } catch (...) {
+    fs::remove_all(tmp, ec);
+    throw;
+  }
+  return final_dir;
 }
 
 OwnedObservation synthetic_observation(const Policy& p, uint64_t seed) {

@@ -42,6 +42,20 @@ struct OwnedObservation {
   Observation view() const { return Observation{views, state, instruction}; }
 };
 
+// Random models for --config live in a private folder, TMPDIR/evla-<uid> (created with mode 0700;
+// refused when it is a symlink, another user's, or open to group or others), so nobody else can
+// plant a link at a path evla writes. Returns that folder.
+std::string private_temp_root();
+// A config name as a path component: [A-Za-z0-9._-] kept, every other byte '_', no leading '.',
+// at most 64 bytes ("a/../../x" -> "a_.._.._x").
+std::string sanitize_name(const std::string& name);
+// The folder of the random model of `c` and `seed`: private_temp_root()/random-<name>-<seed>.
+std::string random_model_path(const ModelConfig& c, uint64_t seed);
+// Writes the random model into a fresh mkdtemp folder in the private root (with `marker_text`
+// in evla-bench-complete when not empty) and then moves it to random_model_path: a reader never
+// sees a half-written model. Returns the final folder.
+std::string publish_random_model(const ModelConfig& c, uint64_t seed, const std::string& marker_text = "");
+
 // A deterministic synthetic observation matching the model's config.
 OwnedObservation synthetic_observation(const Policy& p, uint64_t seed);
 // An observation from a safetensors file (tests/data/golden_*/io.safetensors layout:
