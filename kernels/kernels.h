@@ -10,6 +10,10 @@
 
 namespace evla::cpu {
 
+// The largest attention head_dim the CPU kernel takes (its tiles live on the stack); configs are
+// checked against it at load (runtime/config.cpp).
+inline constexpr int kMaxAttentionHeadDim = 256;
+
 enum class Epilogue : uint8_t { None, Gelu, Silu };
 
 // y = epilogue(x W^T + b) (+ y if accumulate: residual add fused after the epilogue).

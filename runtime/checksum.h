@@ -9,4 +9,9 @@ namespace evla {
 uint64_t file_checksum(const std::string& path);
 std::string checksum_hex(uint64_t c);
 
+// When <dir>/checksum.txt exists: it must be a regular file holding the 16 hex digits of
+// file_checksum(<dir>/model.safetensors) (whitespace around them allowed), else an Error naming
+// the file and both checksums. No checksum.txt: nothing is checked (random and shape models).
+void verify_model_checksum(const std::string& dir);
+
 }  // namespace evla

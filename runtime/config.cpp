@@ -16,6 +16,7 @@
 #include <string>
 #include <vector>
 
+#include "kernels/kernels.h"
 #include "runtime/checked_input.h"
 #include "runtime/error.h"
 
@@ -309,6 +310,13 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
                              " must be even (the sinusoidal timestep embedding has cos and sin halves)");
   if (c.llm.head_dim % 2 != 0)
     p.fail("llm.head_dim", std::to_string(c.llm.head_dim) + " must be even (RoPE rotates halves)");
+  // The attention kernel's limit, checked here rather than at the first step.
+  for (const auto& [field, hd] : {std::pair{"llm.head_dim", c.llm.head_dim},
+                                  std::pair{"vision.width", c.vision.width / c.vision.heads},
+                                  std::pair{"head.width", c.head.width / c.head.heads}})
+    if (hd > cpu::kMaxAttentionHeadDim)
+      p.fail(field, "gives an attention head_dim of " + std::to_string(hd) + ", more than the kernels' limit " +
+                        std::to_string(cpu::kMaxAttentionHeadDim));
   if (c.llm.layers < 2)
     p.fail("llm.layers", std::to_string(c.llm.layers) +
                              " must be at least 2 (layer 0 and the last layer are distinct)");

@@ -6,6 +6,7 @@
 #include <filesystem>
 
 #include "kernels/kernels.h"
+#include "runtime/checksum.h"
 #include "runtime/error.h"
 #include "runtime/noise.h"
 #include "runtime/vulkan_graph.h"
@@ -30,6 +31,7 @@ std::unique_ptr<Policy> Policy::load(const std::string& dir, const PolicyOptions
   p->backend_ = "cpu";
   cpu::init_blas_single_thread();
   p->pool_ = std::make_unique<ThreadPool>(options.threads);
+  if (options.verify_checksum) verify_model_checksum(dir);
   p->model_ = load_model(dir, *p->pool_);
   const std::string vocab = (fs::path(dir) / "vocab.txt").string();
   p->tok_ = Tokenizer::load(vocab);

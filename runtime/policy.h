@@ -33,6 +33,8 @@ struct PolicyOptions {
   // share one context under the validation layer this way. A context has one queue and one
   // fence: policies that share it must step from one thread (one policy per thread otherwise).
   vk::Context* vulkan_context = nullptr;
+  // Verify model.safetensors against <dir>/checksum.txt when that file exists (--no-checksum).
+  bool verify_checksum = true;
 };
 
 class Policy {

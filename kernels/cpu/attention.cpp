@@ -39,7 +39,7 @@ namespace {
 
 constexpr int kBK = 64;            // keys per tile
 constexpr int kBQ = 64;            // query rows per work item
-constexpr int kMaxHeadDim = 256;   // stack buffers are sized for this
+constexpr int kMaxHeadDim = kMaxAttentionHeadDim;  // stack buffers are sized for this
 constexpr int64_t kVInPlaceMaxKeys = 128;  // P V reads V unpacked up to this many keys
 
 struct Views {

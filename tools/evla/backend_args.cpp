@@ -11,6 +11,8 @@ void BackendArgs::add_options(CLI::App* c) {
   c->add_flag("--vulkan-f16", f16, "Vulkan: linear weights stored as F16 (F32 arithmetic; needs 16-bit storage)");
   c->add_flag("--vulkan-validation", validation,
               "Vulkan: enable the Khronos validation layer (Debian vulkan-validationlayers)");
+  c->add_flag("--no-checksum", no_checksum,
+              "do not verify model.safetensors against the model's checksum.txt");
 }
 
 void BackendArgs::apply(PolicyOptions& o) const {
@@ -18,6 +20,7 @@ void BackendArgs::apply(PolicyOptions& o) const {
   o.vulkan_device = device;
   o.vulkan_f16 = f16;
   o.vulkan_validation = validation;
+  o.verify_checksum = !no_checksum;
 }
 
 std::vector<std::string> BackendArgs::argv() const {
@@ -25,6 +28,7 @@ std::vector<std::string> BackendArgs::argv() const {
   if (device >= 0) a.insert(a.end(), {"--device", std::to_string(device)});
   if (f16) a.push_back("--vulkan-f16");
   if (validation) a.push_back("--vulkan-validation");
+  if (no_checksum) a.push_back("--no-checksum");
   return a;
 }
 

@@ -14,6 +14,7 @@ struct BackendArgs {
   std::string backend = "cpu";
   int device = -1;  // Vulkan device index (evla devices lists them); -1: EVLA_VULKAN_DEVICE or ranked
   bool f16 = false, validation = false;
+  bool no_checksum = false;  // --no-checksum: skip checksum.txt (not soak's --no-verify)
 
   void add_options(CLI::App* c);
   void apply(PolicyOptions& o) const;

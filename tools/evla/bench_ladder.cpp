@@ -45,6 +45,9 @@ std::string resolve_cached(const ModelSource& src, bool* reused) {
   if (src.config_path.empty()) return src.resolve();
   namespace fs = std::filesystem;
   ModelConfig c = load_config(src.config_path);
+  check_memory_limit(c, src.config_path,
+                     src.memory_limit_mib > 0 ? static_cast<double>(src.memory_limit_mib) * 1048576.0
+                                              : physical_memory_bytes());
   // The folder is in the private temp root (model_source.h): only this user writes there.
   const fs::path dir = random_model_path(c, src.weights_seed);
   const std::string stamp = config_to_json(c) + "\nseed " + std::to_string(src.weights_seed) + "\n";

@@ -5,6 +5,7 @@
 
 #include <cerrno>
 #include <cmath>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
@@ -14,6 +15,7 @@
 #include "runtime/noise.h"
 #include "runtime/random_model.h"
 #include "runtime/safetensors.h"
+#include "runtime/weights.h"
 
 namespace evla::tool {
 
@@ -22,6 +24,9 @@ void ModelSource::add_options(CLI::App* app) {
   app->add_option("--config", config_path,
                   "a config.json: run it with random weights (shape benchmarks)");
   app->add_option("--weights-seed", weights_seed, "seed of the random weights for --config");
+  app->add_option("--memory-limit", memory_limit_mib,
+                  "MiB: refuse a --config whose weights need more (default: the physical memory)")
+      ->check(CLI::NonNegativeNumber);
 }
 
 std::string ModelSource::resolve() const {
@@ -29,7 +34,74 @@ std::string ModelSource::resolve() const {
     throw Error("give either --model or --config, not both");
   if (!model_dir.empty()) return model_dir;
   if (config_path.empty()) throw Error("no model: give --model DIR or --config FILE");
-  return publish_random_model(load_config(config_path), weights_seed);
+  const ModelConfig c = load_config(config_path);
+  // Before any allocation: a config of huge layers or widths fails here, naming the field.
+  check_memory_limit(c, config_path,
+                     memory_limit_mib > 0 ? static_cast<double>(memory_limit_mib) * 1048576.0 : physical_memory_bytes());
+  return publish_random_model(c, weights_seed);
+}
+
+MemoryEstimate estimate_model_memory(const ModelConfig& c, int vocab_size) {
+  // Parameters of the config with few layers, then each segment's per-layer count: no
+  // allocation, and no loop over a huge layer count.
+  static float dummy = 0.f;
+  auto params = [&](int lv, int ll, int lh) {
+    ModelConfig m = c;
+    m.vision.layers = lv;
+    m.llm.layers = ll;
+    m.head.layers = lh;
+    double n = 0;
+    TensorGetter count = [&](const std::string&, const std::vector<int64_t>& shape) {
+      double k = 1;
+      for (int64_t d : shape) k *= static_cast<double>(d);
+      n += k;
+      return Tensor(&dummy, {1});
+    };
+    bind_weights_with(count, m, vocab_size, c.head.type == HeadType::DdimDit);
+    return n;
+  };
+  const double base = params(1, 2, 1);
+  struct Part {
+    double bytes;
+    std::string what;
+  };
+  auto per_layer = [&](const char* seg, int layers, double per, int width, int mlp) {
+    char buf[256];
+    std::snprintf(buf, sizeof(buf), "%s.layers (%d) x %.1f MiB per layer (%s.width %d, %s.mlp %d)", seg, layers,
+                  4 * per / 1048576.0, seg, width, seg, mlp);
+    return Part{4 * per * layers, buf};
+  };
+  const double pv = params(2, 2, 1) - base, pl = params(1, 3, 1) - base, ph = params(1, 2, 2) - base;
+  const Part parts[] = {
+      per_layer("vision", c.vision.layers, pv, c.vision.width, c.vision.mlp),
+      per_layer("llm", c.llm.layers, pl, c.llm.width, c.llm.mlp),
+      per_layer("head", c.head.layers, ph, c.head.width, c.head.mlp),
+      {4 * (base - pv - 2 * pl - ph),
+       "image (" + std::to_string(c.image.height) + "x" + std::to_string(c.image.width) +
+           ": the patch and position embeddings, vision.width " + std::to_string(c.vision.width) + ")"},
+  };
+  MemoryEstimate e;
+  const Part* top = &parts[0];
+  for (const Part& p : parts) {
+    e.bytes += p.bytes;
+    if (p.bytes > top->bytes) top = &p;
+  }
+  e.driver = top->what;
+  return e;
+}
+
+void check_memory_limit(const ModelConfig& c, const std::string& source, double limit_bytes) {
+  const MemoryEstimate e = estimate_model_memory(c, static_cast<int>(default_vocabulary().size()));
+  if (e.bytes <= limit_bytes) return;
+  char buf[160];
+  std::snprintf(buf, sizeof(buf), ": the weights need about %.1f GiB, more than the memory limit %.1f GiB (--memory-limit); most of it: ",
+                e.bytes / 1073741824.0, limit_bytes / 1073741824.0);
+  throw Error(source + buf + e.driver);
+}
+
+double physical_memory_bytes() {
+  const long pages = ::sysconf(_SC_PHYS_PAGES), page = ::sysconf(_SC_PAGESIZE);
+  return pages > 0 && page > 0 ? static_cast<double>(pages) * static_cast<double>(page) : 1e300;
 }
 
 std::string private_temp_root() {
@@ -139,6 +211,8 @@ OwnedObservation load_observation(const std::string& path) {
   }
   for (size_t i = 0; i < o.pixels.size(); ++i) o.views[i].data = o.pixels[i].data();
   if (o.pixels.empty()) throw Error(path + ": no tensor 'input.image.0'");
+  if (!st.has("input.state"))
+    throw Error(path + ": observation: no tensor 'input.state' (the robot state, [state_dim])");
   Tensor s = st.get("input.state");
   o.state.assign(s.data, s.data + s.numel());
   auto it = st.metadata().find("instruction");

@@ -16,6 +16,7 @@ struct ModelSource {
   std::string model_dir;    // --model
   std::string config_path;  // --config (random weights, seed --weights-seed)
   uint64_t weights_seed = 1;
+  int64_t memory_limit_mib = 0;  // --memory-limit (0: the machine's physical memory)
   void add_options(CLI::App* app);
   // Resolves to a model directory (writing a random one under the temp dir for --config).
   std::string resolve() const;
@@ -55,6 +56,19 @@ std::string random_model_path(const ModelConfig& c, uint64_t seed);
 // in evla-bench-complete when not empty) and then moves it to random_model_path: a reader never
 // sees a half-written model. Returns the final folder.
 std::string publish_random_model(const ModelConfig& c, uint64_t seed, const std::string& marker_text = "");
+
+// The weights' memory of a config, counted from its tensor shapes before anything is allocated
+// (4 bytes per parameter: a lower bound of what writing and running the model takes), and the
+// part that dominates it, named by its config fields.
+struct MemoryEstimate {
+  double bytes = 0;
+  std::string driver;  // e.g. "llm.layers (4096) x 288.0 MiB per layer (llm.width 8192, llm.mlp 22016)"
+};
+MemoryEstimate estimate_model_memory(const ModelConfig& c, int vocab_size);
+// Throws Error("<source>: <driver field>: ...") when the estimate exceeds `limit_bytes`.
+void check_memory_limit(const ModelConfig& c, const std::string& source, double limit_bytes);
+// The machine's physical memory in bytes (the default --memory-limit).
+double physical_memory_bytes();
 
 // A deterministic synthetic observation matching the model's config.
 OwnedObservation synthetic_observation(const Policy& p, uint64_t seed);
