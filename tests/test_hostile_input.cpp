@@ -26,6 +26,7 @@
 
 #include "kernels/cpu/op_registry.h"
 #include "runtime/checked_input.h"
+#include "runtime/checksum.h"
 #include "runtime/config.h"
 #include "runtime/error.h"
 #include "runtime/output_file.h"
@@ -42,6 +43,8 @@
 #include "sim/runner.h"
 #include "sim/types.h"
 #include "test_helpers.h"
+#include "runtime/weights.h"
+#include "tools/evla/backend_args.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/model_source.h"
 
@@ -749,4 +752,152 @@ TEST_CASE("hostile input: output files report write failures and unwritable path
       CHECK(has(e.what(), named));
     }
   }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class 8: validation that once failed late or silently.
+
+TEST_CASE("hostile input: the LLM token count is checked without overflow") {
+  struct Case {
+    int cameras, height, width, patch;
+  };
+  for (const Case& k : {Case{16777216, 16777216, 16777216, 1}, Case{1, 16777216, 16777216, 1},
+                        Case{16777216, 8, 8, 8}, Case{4096, 4096, 4096, 2}, Case{2, 1024, 1024, 1}}) {
+    INFO(k.cameras << " cameras " << k.height << "x" << k.width << " patch " << k.patch);
+    nlohmann::json j = nlohmann::json::parse(kValidConfig);
+    j["image"] = {{"height", k.height}, {"width", k.width}, {"cameras", k.cameras}};
+    j["vision"]["patch"] = k.patch;
+    const std::string msg = error_of([&] { parse_config(j.dump(), "tok.json"); });
+    CHECK(has(msg, "tok.json: image:"));
+    CHECK(has(msg, "exceed the limit"));
+  }
+}
+
+TEST_CASE("hostile input: attention head dims beyond the kernels' limit are refused at load, naming the field") {
+  auto with = [](const std::string& ptr, int v, const std::string& ptr2 = "", int v2 = 0) {
+    nlohmann::json j = nlohmann::json::parse(kValidConfig);
+    j[nlohmann::json::json_pointer(ptr)] = v;
+    if (!ptr2.empty()) j[nlohmann::json::json_pointer(ptr2)] = v2;
+    return j.dump();
+  };
+  CHECK(has(error_of([&] { parse_config(with("/llm/head_dim", 258), "hd.json"); }), "hd.json: llm.head_dim: gives an attention head_dim of 258"));
+  CHECK(has(error_of([&] { parse_config(with("/llm/head_dim", 4096), "hd.json"); }), "llm.head_dim"));
+  CHECK(has(error_of([&] { parse_config(with("/vision/width", 1028, "/vision/heads", 2), "hd.json"); }), "vision.width: gives an attention head_dim of 514"));
+  CHECK(has(error_of([&] { parse_config(with("/head/width", 1040, "/head/heads", 2), "hd.json"); }), "head.width: gives an attention head_dim of 520"));
+  CHECK(parse_config(with("/llm/head_dim", 256), "ok.json").llm.head_dim == 256);
+}
+
+TEST_CASE("hostile input: a config's weights are estimated before allocation and refused above the limit, naming the field") {
+  const ModelConfig small = parse_config(kValidConfig, "tiny.json");
+  // The estimate counts exactly the tensors random weights write.
+  const int vocab = static_cast<int>(default_vocabulary().size());
+  double want = 0;
+  for (const NamedTensor& t : random_weights(small, vocab, 1)) want += 4.0 * static_cast<double>(t.data.size());
+  CHECK(tool::estimate_model_memory(small, vocab).bytes == want);
+  for (const char* ddim : {"flow_dit", "ddim_dit"}) {
+    nlohmann::json j = nlohmann::json::parse(kValidConfig);
+    j["head"]["type"] = ddim;
+    j["vision"]["layers"] = 3;
+    j["llm"]["layers"] = 5;
+    j["head"]["layers"] = 4;
+    const ModelConfig c = parse_config(j.dump(), "c.json");
+    double w = 0;
+    for (const NamedTensor& t : random_weights(c, vocab, 1)) w += 4.0 * static_cast<double>(t.data.size());
+    CHECK(tool::estimate_model_memory(c, vocab).bytes == w);
+  }
+  // Huge layer counts, widths and images: refused at once, the field that drives it named.
+  struct Case {
+    const char* ptr;
+    int value;
+    const char* field;
+  };
+  for (const Case& k : {Case{"/llm/layers", 16777216, "llm.layers (16777216)"}, Case{"/vision/layers", 1000000, "vision.layers"},
+                        Case{"/head/layers", 1000000, "head.layers"}, Case{"/llm/mlp", 16777216, "llm.layers (2)"},
+                        Case{"/head/mlp", 16777216, "head.layers (1)"}}) {
+    INFO(k.ptr);
+    nlohmann::json j = nlohmann::json::parse(kValidConfig);
+    j[nlohmann::json::json_pointer(k.ptr)] = k.value;
+    const ModelConfig c = parse_config(j.dump(), "huge.json");
+    const auto t0 = std::chrono::steady_clock::now();
+    const std::string msg = error_of([&] { tool::check_memory_limit(c, "huge.json", 1073741824.0); });
+    CHECK(std::chrono::steady_clock::now() - t0 < std::chrono::seconds(5));
+    CHECK(has(msg, "huge.json: the weights need about"));
+    CHECK(has(msg, "--memory-limit"));
+    CHECK(has(msg, k.field));
+  }
+  // Through --config: nothing is written when the limit refuses it.
+  test::TempDir td("hostile-mem");
+  ScopedTmpdir scoped(td.str());
+  nlohmann::json j = nlohmann::json::parse(kValidConfig);
+  j["llm"]["layers"] = 100000;
+  j["llm"]["width"] = 4096;
+  j["llm"]["mlp"] = 16384;
+  const std::string cfg = td.str("big.json");
+  { std::ofstream(cfg) << j.dump(); }
+  tool::ModelSource src{"", cfg, 1};
+  CHECK(has(error_of([&] { src.resolve(); }), "llm.layers (100000)"));
+  src.memory_limit_mib = 1;
+  CHECK(has(error_of([&] { src.resolve(); }), "more than the memory limit of 1 MiB"));
+  const std::string root = td.str("evla-" + std::to_string(geteuid()));
+  CHECK((!std::filesystem::exists(root) || empty_dir(root)));
+  tool::ModelSource ok{"", cfg, 1};
+  nlohmann::json j2 = nlohmann::json::parse(kValidConfig);
+  { std::ofstream(cfg) << j2.dump(); }
+  ok.memory_limit_mib = 1;  // the tiny model fits in 1 MiB
+  CHECK(std::filesystem::exists(ok.resolve() + "/model.safetensors"));
+}
+
+TEST_CASE("hostile input: an observation file without input.state says so") {
+  test::TempDir td("hostile-obs");
+  const std::string p = td.str("obs.safetensors");
+  write_safetensors(p, {{"input.image.0", {2, 2, 3}, std::vector<float>(12, 7.f)}}, {{"instruction", "pick"}});
+  const std::string msg = error_of([&] { tool::load_observation(p); });
+  CHECK(has(msg, p + ": observation: no tensor 'input.state'"));
+  CHECK(!has(msg, "missing from the weights file"));
+}
+
+TEST_CASE("hostile input: checksum.txt is verified at load; --no-checksum skips it") {
+  namespace fs = std::filesystem;
+  test::TempDir td("hostile-sum");
+  const std::string model = td.str("m");
+  fs::copy(test::source_dir() + "/models/tiny-gr00t", model);
+  for (const auto& e : fs::directory_iterator(model))
+    if (e.path().filename().string().rfind("scheduler", 0) == 0 || e.path().extension() == ".jsonl") fs::remove(e.path());
+  CHECK(Policy::load(model) != nullptr);  // the committed checksum matches
+  // One flipped bit in the data area (the header still parses).
+  {
+    std::fstream f(model + "/model.safetensors", std::ios::in | std::ios::out | std::ios::binary);
+    f.seekg(-5, std::ios::end);
+    char ch = 0;
+    f.read(&ch, 1);
+    ch ^= 0x10;
+    f.seekp(-5, std::ios::end);
+    f.write(&ch, 1);
+  }
+  const std::string msg = error_of([&] { Policy::load(model); });
+  CHECK(has(msg, model + "/model.safetensors: checksum"));
+  CHECK(has(msg, "checksum.txt"));
+  PolicyOptions skip;
+  skip.verify_checksum = false;
+  CHECK(Policy::load(model, skip) != nullptr);
+  // The flag parses and reaches the options.
+  tool::BackendArgs ba;
+  CLI::App app{"t"};
+  ba.add_options(&app);
+  app.parse(std::vector<std::string>{"--no-checksum"});
+  PolicyOptions o;
+  ba.apply(o);
+  CHECK(!o.verify_checksum);
+  const std::vector<std::string> av = ba.argv();
+  CHECK(std::find(av.begin(), av.end(), "--no-checksum") != av.end());
+  // A malformed or non-regular checksum.txt is an error; none at all is not checked.
+  for (const std::string& text : {std::string("xyz"), std::string(""), std::string(10000, 'a')}) {
+    { std::ofstream(model + "/checksum.txt") << text; }
+    CHECK(has(error_of([&] { Policy::load(model); }), "checksum.txt"));
+  }
+  fs::remove(model + "/checksum.txt");
+  fs::create_symlink("/dev/zero", model + "/checksum.txt");
+  CHECK(has(error_of([&] { Policy::load(model); }), "not a regular file"));
+  fs::remove(model + "/checksum.txt");
+  CHECK(Policy::load(model) != nullptr);
 }

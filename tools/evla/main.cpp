@@ -2,6 +2,7 @@
 // through register_command (tools/evla/command.h), so adding one touches no other file.
 #include <CLI/CLI.hpp>
 #include <cstdio>
+#include <new>
 
 #include "runtime/error.h"
 #include "tools/evla/checked_options.h"
@@ -23,6 +24,10 @@ int main(int argc, char** argv) {
       if (cmd.selected && cmd.selected->parsed()) return cmd.run();
   } catch (const evla::Error& e) {
     std::fprintf(stderr, "evla: error: %s\n", e.what());
+    return 1;
+  } catch (const std::bad_alloc&) {
+    // Sizes from a --config are estimated up front (--memory-limit); this is what remains.
+    std::fprintf(stderr, "evla: error: out of memory (std::bad_alloc); a --config's weights are checked against --memory-limit, other sizes are not\n");
     return 1;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "evla: error: %s\n", e.what());

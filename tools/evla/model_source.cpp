@@ -94,8 +94,8 @@ void check_memory_limit(const ModelConfig& c, const std::string& source, double 
   const MemoryEstimate e = estimate_model_memory(c, static_cast<int>(default_vocabulary().size()));
   if (e.bytes <= limit_bytes) return;
   char buf[160];
-  std::snprintf(buf, sizeof(buf), ": the weights need about %.1f GiB, more than the memory limit %.1f GiB (--memory-limit); most of it: ",
-                e.bytes / 1073741824.0, limit_bytes / 1073741824.0);
+  std::snprintf(buf, sizeof(buf), ": the weights need about %.1f GiB, more than the memory limit of %.0f MiB (--memory-limit); most of it: ",
+                e.bytes / 1073741824.0, limit_bytes / 1048576.0);
   throw Error(source + buf + e.driver);
 }
 
