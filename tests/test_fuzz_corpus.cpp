@@ -27,7 +27,8 @@ struct Target {
 const Target kTargets[] = {{"safetensors", evla::fuzz::safetensors},
                            {"config", evla::fuzz::config},
                            {"tokenizer", evla::fuzz::tokenizer},
-                           {"episode", evla::fuzz::episode}};
+                           {"episode", evla::fuzz::episode},
+                           {"run_op", evla::fuzz::run_op}};
 
 std::vector<uint8_t> read_bytes(const fs::path& p) {
   std::ifstream f(p, std::ios::binary);

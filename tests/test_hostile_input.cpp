@@ -123,8 +123,9 @@ std::string config_with_raw(const std::string& pointer, const std::string& raw) 
   return s;
 }
 
-// Peak resident memory growth (bytes) of fn, run in a forked child (the parent's peak does not
-// hide it); -1 when it cannot be measured (no /proc/self/clear_refs). The child must not throw.
+// Peak resident memory growth (bytes) of fn, run in a forked child whose peak is reset first
+// (/proc/self/clear_refs), so the parent's earlier peak does not hide it; -1 when it cannot be
+// measured. The child must not throw.
 template <class Fn>
 long long peak_rss_growth(Fn&& fn) {
   int fds[2];
@@ -151,8 +152,9 @@ long long peak_rss_growth(Fn&& fn) {
       std::ofstream c("/proc/self/clear_refs");
       c << "5";  // resets VmHWM to the current RSS
     }
-    const long long before = rss();
-    if (before >= 0 && hwm() <= before + (1 << 20)) {
+    // After the reset the peak is the current size; a peak far above it means no reset.
+    const long long now = rss(), before = hwm();
+    if (now >= 0 && before >= 0 && before <= now + (16 << 20)) {
       fn();
       r = hwm() - before;
     }

@@ -7,14 +7,17 @@
 #pragma once
 #include <algorithm>
 #include <cstdint>
+#include <cmath>
 #include <cstring>
 #include <stdexcept>
 #include <string>
 #include <vector>
 
+#include "kernels/cpu/op_registry.h"
 #include "runtime/config.h"
 #include "runtime/error.h"
 #include "runtime/safetensors.h"
+#include "runtime/thread_pool.h"
 #include "runtime/tokenizer.h"
 #include "sim/episode_reader.h"
 #include "sim/types.h"
@@ -128,6 +131,55 @@ inline Outcome episode(const uint8_t* data, size_t size) {
       throw PropertyViolation("episode image size");
     return Outcome::Accepted;
   } catch (const sim::SimError&) {
+    return Outcome::Rejected;
+  }
+}
+
+// evla run-op's attribute and tensor handling (kernels/cpu/op_registry.h). Input: one byte choosing
+// the op, the attributes as "key=value" lines, the 4 bytes "\n--\n", then a safetensors file with
+// the op's input tensors. A rejection is an Error (the attribute parser, the safetensors reader,
+// the op's shape checks); an accepted op's outputs hold as many values as their shapes say.
+// Inputs over 2^16 values are rejected unrun, to keep each run short.
+inline Outcome run_op(const uint8_t* data, size_t size) {
+  if (size == 0) return Outcome::Rejected;
+  static const std::vector<std::string> ops = cpu::op_names();
+  const std::string op = ops[data[0] % ops.size()];
+  const std::string rest(reinterpret_cast<const char*>(data) + 1, size - 1);
+  const size_t sep = rest.find("\n--\n");
+  const std::string attr_text = rest.substr(0, sep);
+  const std::string file = sep == std::string::npos ? std::string() : rest.substr(sep + 4);
+  try {
+    cpu::OpAttrs attrs;
+    size_t pos = 0;
+    while (pos < attr_text.size()) {
+      size_t nl = attr_text.find('\n', pos);
+      if (nl == std::string::npos) nl = attr_text.size();
+      const std::string line = attr_text.substr(pos, nl - pos);
+      pos = nl + 1;
+      const size_t eq = line.find('=');
+      if (eq == std::string::npos || eq == 0 || attrs.count(line.substr(0, eq))) return Outcome::Rejected;
+      attrs[line.substr(0, eq)] = line.substr(eq + 1);
+    }
+    SafeTensors st;
+    cpu::OpInputs inputs;
+    int64_t total = 0;
+    if (!file.empty()) {
+      st = SafeTensors::from_bytes(reinterpret_cast<const uint8_t*>(file.data()), file.size(), "fuzz/in.safetensors");
+      for (const std::string& n : st.names()) {
+        inputs[n] = st.get(n);
+        total += inputs[n].numel();
+        if (total > (1 << 16)) return Outcome::Rejected;
+      }
+    }
+    static ThreadPool pool(1);
+    const cpu::OpOutputs out = cpu::run_named_op(op, inputs, attrs, pool);
+    for (const auto& [name, t] : out) {
+      int64_t n = 1;
+      for (int64_t d : t.shape) n *= d;
+      if (n != static_cast<int64_t>(t.data.size())) throw PropertyViolation("run-op output '" + name + "': shape and size differ");
+    }
+    return Outcome::Accepted;
+  } catch (const Error&) {
     return Outcome::Rejected;
   }
 }

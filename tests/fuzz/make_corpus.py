@@ -42,7 +42,36 @@ def f32(*v):
     return struct.pack("<%df" % len(v), *v)
 
 
+# evla run-op (tests/fuzz/harness.h run_op): op index byte (cpu::op_names() order), attribute
+# lines, "\n--\n", a safetensors file of the inputs.
+RUN_OPS = ["linear", "attention", "rmsnorm", "layernorm", "adaln_modulate", "rope", "gelu_tanh", "silu",
+           "swiglu_mlp", "gelu_mlp", "gated_residual", "add", "patch_embed", "timestep_embedding", "euler_step",
+           "ddim_step", "linear_cka", "centred_gram", "cka_with_anchor"]
+
+
+def run_op_input(op, attrs, tensors):
+    return (bytes([RUN_OPS.index(op)]) + "\n".join("%s=%s" % kv for kv in attrs).encode() + b"\n--\n" +
+            (safetensors(tensors) if tensors else b""))
+
+
+def ramp(n, scale=0.1):
+    return f32(*[scale * ((i * 7) % 11 - 5) for i in range(n)])
+
+
+def run_op_seeds():
+    put("run_op", "attention_qkv", run_op_input("attention", [("heads", "2"), ("kv_heads", "1"), ("causal", "1")],
+                                                [("qkv", "F32", [3, 32], ramp(96))]))
+    put("run_op", "rmsnorm", run_op_input("rmsnorm", [("eps", "1e-5")], [("x", "F32", [3, 8], ramp(24)), ("w", "F32", [8], ramp(8))]))
+    put("run_op", "rope", run_op_input("rope", [("heads", "2"), ("theta", "500000"), ("pos0", "3")], [("x", "F32", [4, 16], ramp(64))]))
+    put("run_op", "timestep_embedding", run_op_input("timestep_embedding", [("t", "250"), ("dim", "16")], []))
+    put("run_op", "ddim_step", run_op_input("ddim_step", [("alpha_bar", "0.3"), ("alpha_bar_prev", "0.6"), ("clip", "1")],
+                                            [("x", "F32", [7], ramp(7)), ("eps", "F32", [7], ramp(7, 0.2))]))
+    put("run_op", "gated_residual", run_op_input("gated_residual", [], [("x", "F32", [2, 4], ramp(8)), ("y", "F32", [2, 4], ramp(8)),
+                                                                        ("gate", "F32", [4], ramp(4))]))
+
+
 def main():
+    run_op_seeds()
     if len(sys.argv) != 2:
         sys.exit(__doc__)
     ep = sys.argv[1]

@@ -85,6 +85,68 @@ def main():
                           ("reject_folder_negative_records", -3)):
         m = dict(meta, records=records)
         put("episode", name, b"\2" + b"\n--\n".join([json.dumps(m, indent=2).encode()] + parts[1:]))
+    hostile(base)
+
+
+def hostile(base):
+    """Issue 31's crafted inputs, one or more per class (docs/ROBUSTNESS.md, "Hostile input")."""
+    # Deep nesting: an error path once serialised the value and recursed off the stack.
+    c = json.loads(json.dumps(base))
+    c["name"] = "@"
+    text = json.dumps(c)
+    put("config", "reject_deep_array_name", text.replace('"@"', "[" * 100000 + "]" * 100000))
+    put("config", "reject_deep_objects", text.replace('"@"', '{"a":' * 30000 + "1" + "}" * 30000))
+    put("config", "reject_deep_unterminated", "[" * 100000)
+    # Nested objects with long keys: the duplicate-key check once copied the path per level.
+    key = "k" * 4096
+    put("config", "reject_long_keys_nested", "".join('{"%s%d":' % (key, i) for i in range(60)) + "1" + "}" * 60)
+    # The token count's product once overflowed int64 (2^72 tokens wrapped to a few).
+    c = json.loads(json.dumps(base))
+    c["image"] = {"height": 1 << 24, "width": 1 << 24, "cameras": 1 << 24}
+    c["vision"]["patch"] = 1
+    put("config", "reject_token_overflow", json.dumps(c, indent=1))
+    c = json.loads(json.dumps(base))
+    c["llm"]["head_dim"] = 258  # beyond the attention kernel's 256, once found at the first step
+    put("config", "reject_head_dim_limit", json.dumps(c, indent=1))
+    put("safetensors", "reject_deep_shape",
+        safetensors_header({"t": {"dtype": "F32", "shape": "@", "data_offsets": [0, 4]}}).replace(
+            b'"@"', b"[" * 100000 + b"1" + b"]" * 100000))
+    put("safetensors", "reject_deep_metadata", safetensors_header({"__metadata__": "@"}).replace(
+        b'"@"', b'{"k":' * 1000 + b'"v"' + b"}" * 1000))
+    # A zero-width tensor with 2^40 rows (88 bytes) once made row-wise ops spin for hours.
+    put("safetensors", "reject_empty_huge_extent",
+        safetensors_header({"x": {"dtype": "F32", "shape": [1 << 40, 0], "data_offsets": [0, 0]}}))
+    put("episode", "reject_deep_episode_json", b"\1" + b"[" * 100000 + b"]" * 100000)
+    # run-op: the attribute parser and the ops' checks (op index byte, attributes, "\n--\n", tensors).
+    ops = ["linear", "attention", "rmsnorm", "layernorm", "adaln_modulate", "rope", "gelu_tanh", "silu",
+           "swiglu_mlp", "gelu_mlp", "gated_residual", "add", "patch_embed", "timestep_embedding", "euler_step",
+           "ddim_step", "linear_cka", "centred_gram", "cka_with_anchor"]
+
+    def run_op(name, attrs, tensors):
+        tensors_bytes = b""
+        if tensors:
+            header, blobs, off = {}, [], 0
+            for tname, shape in tensors:
+                n = 1
+                for d in shape:
+                    n *= d
+                raw = struct.pack("<%df" % n, *([0.25] * n))
+                header[tname] = {"dtype": "F32", "shape": shape, "data_offsets": [off, off + len(raw)]}
+                blobs.append(raw)
+                off += len(raw)
+            tensors_bytes = safetensors_header(header, b"".join(blobs))
+        return bytes([ops.index(name)]) + "\n".join(attrs).encode() + b"\n--\n" + tensors_bytes
+
+    put("run_op", "reject_attention_kv_heads_negative", run_op("attention", ["heads=2", "kv_heads=-1"], [("qkv", [3, 32])]))
+    put("run_op", "reject_attention_heads_wrap", run_op("attention", ["heads=4294967298"], [("qkv", [3, 32])]))
+    put("run_op", "reject_attention_heads_suffix", run_op("attention", ["heads=2abc"], [("q", [3, 16]), ("k", [3, 8]), ("v", [3, 8])]))
+    put("run_op", "reject_rope_theta_zero", run_op("rope", ["heads=2", "theta=0"], [("x", [3, 16])]))
+    put("run_op", "reject_rmsnorm_negative_eps", run_op("rmsnorm", ["eps=-1e-6"], [("x", [3, 8]), ("w", [8])]))
+    put("run_op", "reject_timestep_huge_t", run_op("timestep_embedding", ["t=1e300", "dim=16"], []))
+    put("run_op", "reject_ddim_alpha_zero", run_op("ddim_step", ["alpha_bar=0", "alpha_bar_prev=0.5"], [("x", [4]), ("eps", [4])]))
+    for name, extra in (("rmsnorm", [("w", [0])]), ("rope", []), ("gated_residual", [("y", [1 << 40, 0]), ("gate", [0])])):
+        put("run_op", "reject_%s_zero_width_huge_rows" % name,
+            run_op(name, ["heads=1"] if name == "rope" else [], [("x", [1 << 40, 0])] + extra))
 
 
 if __name__ == "__main__":
