@@ -199,6 +199,8 @@ ModelConfig parse_config(const std::string& json_text, const std::string& source
   ModelConfig c;
   c.name = p.get_string(j, "", "name");
   if (c.name.empty()) p.fail("name", "must not be empty");
+  for (unsigned char ch : c.name)  // the name is printed and becomes part of a folder name
+    if (ch < 0x20 || ch == 0x7f) p.fail("name", "'" + excerpt(c.name) + "' contains a control character");
 
   // image
   {

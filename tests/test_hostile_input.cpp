@@ -273,6 +273,15 @@ TEST_CASE("hostile input: error messages carry bounded, printable excerpts of th
   CHECK(msg.size() < 1200);
   CHECK(!has(msg, "\x1b"));
   CHECK(excerpt(ansi) == "\\x1b[31mred\\x1b[0m");
+  // A config name with a control character is refused (it is printed and names a folder).
+  for (const char* name : {"\x1b[2Jtiny", "a\nb", "tab\there", "del\x7f"}) {
+    nlohmann::json j = nlohmann::json::parse(kValidConfig);
+    j["name"] = name;
+    const std::string m = error_of([&] { parse_config(j.dump(), "n.json"); });
+    CHECK(has(m, "n.json: name:"));
+    CHECK(has(m, "control character"));
+    CHECK(!has(m, "\x1b"));
+  }
   CHECK(excerpt(huge, 10) == "xxxxxxxxxx... (1048576 bytes)");
 }
 
@@ -457,6 +466,14 @@ TEST_CASE("hostile input: every numeric command-line option goes through the che
                                              {"--list", "1", "2x"}}) {
     INFO(bad[0] << " " << bad.back());
     CHECK(has(parse(bad), "error:"));
+  }
+  uint64_t seed = 0;
+  {
+    CLI::App app{"t"};
+    app.add_option("--seed", seed);
+    tool::check_numeric_options(app);
+    app.parse(std::vector<std::string>{"18446744073709551615", "--seed"});
+    CHECK(seed == 18446744073709551615ull);
   }
   CHECK(parse({"--n", "010", "--u", "7", "--big", "-9000000000", "--f", "0.25", "--d", "-1e30", "--list", "1", "2"}) == "");
   CHECK(n == 10);  // decimal, not octal
@@ -646,7 +663,7 @@ TEST_CASE("hostile input: --config writes random weights only inside a private t
   const std::string root = tmp + "/evla-" + std::to_string(geteuid());
 
   for (const std::string& name : {std::string("a/../../x"), std::string("../../../../victim"), std::string("/abs/path"),
-                                  std::string(".."), std::string("\x1b[2J/.."), std::string(300, '/')}) {
+                                  std::string(".."), std::string("\xc3\xa9/.."), std::string(300, '/')}) {
     INFO(excerpt(name));
     nlohmann::json j = nlohmann::json::parse(kValidConfig);
     j["name"] = name;

@@ -1,6 +1,8 @@
 #include "tools/evla/checked_options.h"
 
+#include <charconv>
 #include <cmath>
+#include <cstdint>
 #include <string>
 
 #include "runtime/checked_input.h"
@@ -22,10 +24,18 @@ CLI::Validator number_check(const std::string& type) {
             return "'" + excerpt(s) + "' is not a finite decimal number";
           return "";
         }
+        // CLI11 converts with base 0: the canonical decimal form keeps "010" at 10, not octal 8.
+        if (type == "UINT") {
+          uint64_t u = 0;
+          const auto r = std::from_chars(s.data(), s.data() + s.size(), u, 10);
+          if (s.empty() || r.ec != std::errc() || r.ptr != s.data() + s.size())
+            return "'" + excerpt(s) + "' is not a non-negative decimal integer (or out of range)";
+          s = std::to_string(u);
+          return "";
+        }
         int64_t v = 0;
         if (!try_parse_int(s, v)) return "'" + excerpt(s) + "' is not a decimal integer (or out of range)";
-        if (type == "UINT" && v < 0) return "'" + excerpt(s) + "' must not be negative";
-        s = std::to_string(v);  // CLI11 converts with base 0: "010" would otherwise be 8
+        s = std::to_string(v);
         return "";
       },
       "", "checked " + type);

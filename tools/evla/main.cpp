@@ -3,10 +3,30 @@
 #include <CLI/CLI.hpp>
 #include <cstdio>
 #include <new>
+#include <string>
 
 #include "runtime/error.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
+
+namespace {
+// An error message with control bytes (other than newline and tab) written as \xNN: messages
+// quote file contents and paths, and an escape sequence must not reach the terminal.
+void print_error(const char* what) {
+  std::string out = "evla: error: ";
+  for (const char* p = what; *p; ++p) {
+    const auto c = static_cast<unsigned char>(*p);
+    if ((c < 0x20 && c != '\n' && c != '\t') || c == 0x7f) {
+      char buf[8];
+      std::snprintf(buf, sizeof(buf), "\\x%02x", c);
+      out += buf;
+    } else {
+      out += static_cast<char>(c);
+    }
+  }
+  std::fprintf(stderr, "%s\n", out.c_str());
+}
+}  // namespace
 
 int main(int argc, char** argv) {
   CLI::App app{"evla: ElegantVLA runtime: run, benchmark and validate VLA policies"};
@@ -23,14 +43,14 @@ int main(int argc, char** argv) {
     for (auto& cmd : evla::tool::commands())
       if (cmd.selected && cmd.selected->parsed()) return cmd.run();
   } catch (const evla::Error& e) {
-    std::fprintf(stderr, "evla: error: %s\n", e.what());
+    print_error(e.what());
     return 1;
   } catch (const std::bad_alloc&) {
     // Sizes from a --config are estimated up front (--memory-limit); this is what remains.
     std::fprintf(stderr, "evla: error: out of memory (std::bad_alloc); a --config's weights are checked against --memory-limit, other sizes are not\n");
     return 1;
   } catch (const std::exception& e) {
-    std::fprintf(stderr, "evla: error: %s\n", e.what());
+    print_error(e.what());
     return 1;
   }
   return 0;
