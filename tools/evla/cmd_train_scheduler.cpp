@@ -2,6 +2,7 @@
 // (tools/evla/scheduler_trainer.h documents the rewards).
 #include <cstdio>
 
+#include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 #include "tools/evla/scheduler_trainer.h"
 
@@ -11,6 +12,7 @@ namespace {
 TrainerOptions args;
 
 int run() {
+  check_output_path("--out", args.out);  // written after the first iteration, minutes in
   TrainerReport r = train_scheduler(args);
   std::printf("train-scheduler: %d iterations, last rollout success %.0f%%, FLOPs speedup %.2fx; weights in %s\n",
               r.iterations, 100 * r.last_success, r.last_speedup, args.out.c_str());

@@ -106,7 +106,10 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
     slots.push_back(std::move(s));
   }
   std::ofstream log;
-  if (!o.log.empty()) log.open(o.log, std::ios::app);
+  if (!o.log.empty()) {
+    log.open(o.log, std::ios::app);
+    if (!log) throw Error(o.log + ": cannot open the training log for appending");
+  }
 
   sim::RunnerOptions ro;
   ro.execute_actions = o.execute_actions;
@@ -181,7 +184,10 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
         std::printf("  eval (greedy, %d episodes): success %.0f%%, FLOPs speedup %.2fx\n", n, 100.0 * ok / n,
                     (double)row["eval_flops_speedup"]);
     }
-    if (log) log << row.dump() << "\n" << std::flush;
+    if (!o.log.empty()) {
+      log << row.dump() << "\n" << std::flush;
+      if (!log) throw Error(o.log + ": write failed (disk full?)");
+    }
     save_checkpoint(o.out, net, ppo, it + 1, o);
   }
   return rep;
