@@ -510,6 +510,24 @@ TEST_CASE("hostile input: empty tensors with a huge extent are refused at load, 
   CHECK(std::chrono::steady_clock::now() - t0 < std::chrono::seconds(30));
 }
 
+TEST_CASE("hostile input: run-op output and scratch sizes are checked, not wrapped or left to bad_alloc") {
+  ThreadPool pool(1);
+  std::vector<float> tall(65536, 0.5f), anchor(1, 1.f);
+  const Tensor x(tall.data(), {65536, 1});  // a Gram matrix of 2^32 values
+  for (const char* op : {"centred_gram", "linear_cka", "cka_with_anchor"}) {
+    INFO(op);
+    cpu::OpInputs in{{"x", x}};
+    if (std::string(op) == "linear_cka") in["y"] = x;
+    if (std::string(op) == "cka_with_anchor") {
+      in["anchor_gram"] = x;
+      in["anchor_norm"] = Tensor(anchor.data(), {1});
+    }
+    const std::string msg = error_of([&] { cpu::run_named_op(op, in, {}, pool); });
+    CHECK(has(msg, "values would be needed"));
+  }
+  CHECK(has(error_of([&] { cpu::run_named_op("timestep_embedding", {}, {{"t", "1"}, {"dim", "2097152"}}, pool); }), "'dim'"));
+}
+
 TEST_CASE("hostile input: PPO settings that would never advance are refused naming the flag") {
   sched::ActorCritic net(8, 1);
   for (auto [field, set] : std::vector<std::pair<const char*, void (*)(sched::PpoConfig&)>>{

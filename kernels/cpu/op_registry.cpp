@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <functional>
+#include <initializer_list>
 #include <set>
 
 #include "kernels/kernels.h"
@@ -119,9 +120,21 @@ class Ctx {
   std::set<std::string> used_in_, used_at_;
 };
 
+// Element count of an output or scratch buffer: the product checked for overflow and bounded
+// (2^31 floats, 8 GiB), so a huge input shape is an Error, not a wrapped size or a bad_alloc.
+constexpr int64_t kMaxBufferElements = int64_t{1} << 31;
+size_t buffer_elements(std::initializer_list<int64_t> dims) {
+  int64_t n = 1;
+  for (int64_t d : dims)
+    if (!checked_mul(n, d, n) || n > kMaxBufferElements)
+      throw Error("run-op: a buffer of more than " + std::to_string(kMaxBufferElements) +
+                  " values would be needed (the input shapes are too large)");
+  return static_cast<size_t>(n);
+}
+
 OpTensor make(std::vector<int64_t> shape) {
   int64_t n = 1;
-  for (int64_t s : shape) n *= s;
+  for (int64_t s : shape) n = static_cast<int64_t>(buffer_elements({n, s}));
   return OpTensor{std::move(shape), std::vector<float>(static_cast<size_t>(n), 0.f)};
 }
 OpTensor copy_of(const Tensor& t) {  // 2-D t -> contiguous copy
@@ -273,7 +286,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
          const bool acc = c.flag("accumulate", false);
          OpTensor out = start_output(c, acc, x.rows(), wd.rows());
          Tensor y = view(out);
-         std::vector<float> scratch(static_cast<size_t>(2 * x.rows() * wg.rows()));
+         std::vector<float> scratch(buffer_elements({2, x.rows(), wg.rows()}));
          swiglu_mlp(c.pool(), x, wg, wu, wd, y, scratch.data(), acc);
          return OpOutputs{{"out", std::move(out)}};
        }},
@@ -284,7 +297,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
          const bool acc = c.flag("accumulate", false);
          OpTensor out = start_output(c, acc, x.rows(), w2.rows());
          Tensor y = view(out);
-         std::vector<float> scratch(static_cast<size_t>(x.rows() * w1.rows()));
+         std::vector<float> scratch(buffer_elements({x.rows(), w1.rows()}));
          gelu_mlp(c.pool(), x, w1, b1, w2, b2, y, scratch.data(), acc);
          return OpOutputs{{"out", std::move(out)}};
        }},
@@ -323,7 +336,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
          const int64_t np = int64_t{H / patch} * (W / patch);
          OpTensor out = make({np, w.rows()});
          Tensor o = view(out);
-         std::vector<float> scratch(static_cast<size_t>(np * patch * patch * 3));
+         std::vector<float> scratch(buffer_elements({np, patch, patch, 3}));
          patch_embed(c.pool(), pix.data(), H, W, patch, w, b, pos, o, scratch.data());
          return OpOutputs{{"out", std::move(out)}};
        }},
@@ -356,6 +369,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
        }},
       {"linear_cka", [](Ctx& c) {
          Tensor x = c.t2("x"), y = c.t2("y");
+         buffer_elements({x.rows(), x.rows()});  // the scratch holds Gram matrices
          std::vector<float> scratch(static_cast<size_t>(linear_cka_scratch(x.rows(), x.cols())) + 2);
          const double v = linear_cka(c.pool(), x, y, scratch.data());
          OpTensor out = make({1});
@@ -364,6 +378,7 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
        }},
       {"centred_gram", [](Ctx& c) {
          Tensor x = c.t2("x");
+         buffer_elements({x.rows(), x.rows()});  // the scratch holds a Gram matrix
          std::vector<float> scratch(static_cast<size_t>(centred_gram_scratch(x.rows(), x.cols())) + 2);
          OpTensor gram = make({x.rows(), x.rows()});
          double norm = 0;
@@ -374,8 +389,9 @@ const std::vector<std::pair<std::string, OpFn>>& table() {
        }},
       {"cka_with_anchor", [](Ctx& c) {
          Tensor x = c.t2("x");
-         const float* g = c.vec("anchor_gram", x.rows() * x.rows());
+         const float* g = c.vec("anchor_gram", static_cast<int64_t>(buffer_elements({x.rows(), x.rows()})));
          const float* n = c.vec("anchor_norm", 1);
+         buffer_elements({x.rows(), x.rows()});  // the scratch holds a Gram matrix
          std::vector<float> scratch(static_cast<size_t>(cka_with_anchor_scratch(x.rows(), x.cols())) + 2);
          const double v = cka_with_anchor(c.pool(), x, g, n[0], scratch.data());
          OpTensor out = make({1});
