@@ -14,6 +14,7 @@
 
 #include "runtime/error.h"
 #include "runtime/json_depth.h"
+#include "runtime/number_parse.h"
 
 namespace evla {
 
@@ -74,29 +75,6 @@ std::string json_excerpt(const nlohmann::json& v, size_t max_bytes) {
   json_brief(v, out, max_bytes);
   if (out.size() > max_bytes) out = out.substr(0, max_bytes > 3 ? max_bytes - 3 : 0) + "...";
   return out;
-}
-
-bool try_parse_int(std::string_view s, int64_t& out) {
-  if (s.empty()) return false;
-  int64_t v = 0;
-  const auto r = std::from_chars(s.data(), s.data() + s.size(), v, 10);
-  if (r.ec != std::errc() || r.ptr != s.data() + s.size()) return false;
-  out = v;
-  return true;
-}
-
-bool try_parse_float(std::string_view s, double& out) {
-  if (s.empty()) return false;
-  // from_chars (general format) takes no leading '+', spaces or hex; reject inf/nan explicitly.
-  for (char ch : s)
-    if (!((ch >= '0' && ch <= '9') || ch == '.' || ch == 'e' || ch == 'E' || ch == '-' || ch == '+'))
-      return false;
-  if (s[0] == '+') return false;
-  double v = 0;
-  const auto r = std::from_chars(s.data(), s.data() + s.size(), v, std::chars_format::general);
-  if (r.ec != std::errc() || r.ptr != s.data() + s.size() || !std::isfinite(v)) return false;
-  out = v;
-  return true;
 }
 
 namespace {

@@ -10,6 +10,8 @@
 
 #include <nlohmann/json_fwd.hpp>
 
+#include "runtime/number_parse.h"
+
 namespace evla {
 
 // Deepest JSON nesting accepted anywhere (the formats need at most 3 levels).
@@ -35,9 +37,7 @@ std::string json_excerpt(const nlohmann::json& v, size_t max_bytes = 40);
 int64_t parse_int(std::string_view s, const std::string& what, int64_t lo, int64_t hi);
 // The whole string as a finite decimal number in [lo, hi] (no nan, inf, hex floats).
 double parse_float(std::string_view s, const std::string& what, double lo, double hi);
-// Same rules, no throw: false when `s` is not accepted.
-bool try_parse_int(std::string_view s, int64_t& out);
-bool try_parse_float(std::string_view s, double& out);
+// try_parse_int / try_parse_float: the same rules without a throw (runtime/number_parse.h).
 
 // a * b when it fits in int64 and both are >= 0; otherwise false.
 bool checked_mul(int64_t a, int64_t b, int64_t& out);

@@ -6,6 +6,7 @@
 #include <cstdlib>
 #include <cstring>
 
+#include "runtime/number_parse.h"
 #include "sim/types.h"
 
 namespace evla::sim {
@@ -15,12 +16,7 @@ namespace {
   throw SimError("unknown ensemble '" + spec +
                  "' (valid: none, act[:m], adaptive[:alpha], each optionally with ,grip=newest or ,grip=mean)");
 }
-bool parse_number(const std::string& s, double& v) {
-  if (s.empty()) return false;
-  char* end = nullptr;
-  v = std::strtod(s.c_str(), &end);
-  return end && *end == '\0' && std::isfinite(v);
-}
+bool parse_number(const std::string& s, double& v) { return evla::try_parse_float(s, v); }
 }  // namespace
 
 EnsembleOptions parse_ensemble(const std::string& spec) {

@@ -6,6 +6,9 @@
 #include <cmath>
 #include <cstdlib>
 #include <memory>
+#include <string_view>
+
+#include "runtime/number_parse.h"
 
 namespace evla::sim {
 
@@ -37,9 +40,10 @@ DeviceProfile device_profile(const std::string& name, double full_step_flops) {
   else if (name == "robot-36ms") p.seconds_per_full_step = 0.036;
   else if (name == "robot-144ms") p.seconds_per_full_step = 0.144;
   else {
-    char* end = nullptr;
-    double ms = std::strtod(name.c_str(), &end);
-    if (end && end != name.c_str() && std::string(end) == "ms" && ms > 0) p.seconds_per_full_step = ms * 1e-3;
+    double ms = 0;
+    if (name.size() > 2 && name.compare(name.size() - 2, 2, "ms") == 0 &&
+        evla::try_parse_float(std::string_view(name).substr(0, name.size() - 2), ms) && ms > 0 && ms <= 1e6)
+      p.seconds_per_full_step = ms * 1e-3;
     else throw SimError("unknown device profile '" + name + "' (valid: robot-72ms, robot-36ms, robot-144ms, <N>ms)");
   }
   return p;

@@ -37,6 +37,7 @@
 #include "runtime/tokenizer.h"
 #include "scheduler/factory.h"
 #include "scheduler/ppo/maskable_ppo.h"
+#include "sim/action_ensemble.h"
 #include "sim/batch.h"
 #include "sim/episode_reader.h"
 #include "sim/record.h"
@@ -47,6 +48,10 @@
 #include "tools/evla/backend_args.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/model_source.h"
+
+#if EVLA_HAVE_VULKAN
+#include "kernels/vulkan/context.h"
+#endif
 
 #if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
 #define EVLA_TEST_SANITIZED 1
@@ -429,6 +434,34 @@ TEST_CASE("hostile input: scheduler specs take whole numbers only") {
   CHECK(sched::make_scheduling_policy("random:0.25") != nullptr);
   CHECK(sched::make_scheduling_policy("stride-3") != nullptr);
   CHECK(sched::make_scheduling_policy("threshold:rho1=0.5,grip=-0.25e-1") != nullptr);
+}
+
+TEST_CASE("hostile input: simulator specs and EVLA_VULKAN_DEVICE take whole numbers only") {
+  for (const char* spec : {"act:0.5abc", "act: 0.5", "act:0x1p-1", "act:inf", "adaptive:nan", "adaptive:1e400", "act:+1"}) {
+    INFO(spec);
+    CHECK_THROWS_AS(sim::parse_ensemble(spec), sim::SimError);
+  }
+  CHECK(sim::parse_ensemble("act:0.5").m == 0.5);
+  for (const char* profile : {" 50ms", "0x32ms", "50xms", "1e400ms", "-5ms", "infms", "ms", "50 ms", "1e7ms"}) {
+    INFO(profile);
+    CHECK_THROWS_AS(sim::device_profile(profile, 1.0), sim::SimError);
+  }
+  CHECK(sim::device_profile("50ms", 1.0).seconds_per_full_step == 0.05);
+#if EVLA_HAVE_VULKAN
+  const char* old = std::getenv("EVLA_VULKAN_DEVICE");
+  const std::string saved = old ? old : "";
+  for (const char* bad : {" 1", "1x", "0x1", "4294967296", "-1", "+1"}) {
+    INFO(bad);
+    setenv("EVLA_VULKAN_DEVICE", bad, 1);
+    CHECK(vk::device_override_from_env() == -2);
+  }
+  setenv("EVLA_VULKAN_DEVICE", "1", 1);
+  CHECK(vk::device_override_from_env() == 1);
+  if (old)
+    setenv("EVLA_VULKAN_DEVICE", saved.c_str(), 1);
+  else
+    unsetenv("EVLA_VULKAN_DEVICE");
+#endif
 }
 
 TEST_CASE("hostile input: every numeric command-line option goes through the checked parser") {

@@ -8,6 +8,7 @@
 #include "kernels/kernel_profile.h"
 #include "kernels/vulkan/loader.h"
 #include "kernels/vulkan/spirv.h"
+#include "runtime/number_parse.h"
 
 namespace evla::vk {
 
@@ -288,9 +289,9 @@ int choose_device(const std::vector<DeviceInfo>& devices, int override_index) {
 int device_override_from_env() {
   const char* e = std::getenv("EVLA_VULKAN_DEVICE");
   if (!e || !*e) return -1;
-  char* end = nullptr;
-  long v = std::strtol(e, &end, 10);
-  if (*end != 0 || v < 0) return -2;  // malformed: reported by the Context
+  int64_t v = 0;
+  // The checked parser (whole decimal string): " 1", "1x", "0x1" and values past int are malformed.
+  if (!try_parse_int(e, v) || v < 0 || v > 1 << 20) return -2;  // malformed: reported by the Context
   return static_cast<int>(v);
 }
 
