@@ -106,6 +106,9 @@ def hostile(base):
     c["vision"]["patch"] = 1
     put("config", "reject_token_overflow", json.dumps(c, indent=1))
     c = json.loads(json.dumps(base))
+    c["name"] = "\u001b[2Jtiny"  # a control character: printed, and part of a folder name
+    put("config", "reject_name_control", json.dumps(c))
+    c = json.loads(json.dumps(base))
     c["llm"]["head_dim"] = 258  # beyond the attention kernel's 256, once found at the first step
     put("config", "reject_head_dim_limit", json.dumps(c, indent=1))
     put("safetensors", "reject_deep_shape",
