@@ -60,6 +60,12 @@
 #if __has_feature(address_sanitizer) || __has_feature(thread_sanitizer)
 #define EVLA_TEST_SANITIZED 1
 #endif
+#if __has_feature(thread_sanitizer)
+#define EVLA_TEST_TSAN 1
+#endif
+#endif
+#if defined(__SANITIZE_THREAD__)
+#define EVLA_TEST_TSAN 1
 #endif
 
 using namespace evla;
@@ -311,11 +317,16 @@ TEST_CASE("hostile input: nested objects with long keys parse in memory linear i
       } catch (const Error&) {
       }
     });
+#ifdef EVLA_TEST_TSAN
+    // ThreadSanitizer's shadow memory is resident too (several bytes per byte): no bound here.
+    MESSAGE("peak RSS growth under ThreadSanitizer: " << growth << " bytes (not checked)");
+#else
     if (growth < 0) {
       MESSAGE("peak RSS cannot be measured here (no /proc/self/clear_refs)");
     } else {
       CHECK(growth < 200ll * 1024 * 1024);
     }
+#endif
     const std::string msg = error_of([&] { parse_config(t, "nest.json"); });
     CHECK(has(msg, "nest.json"));
     CHECK(has(msg, duplicate ? "key appears twice" : "unknown key"));
