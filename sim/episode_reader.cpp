@@ -1,5 +1,10 @@
 #include "sim/episode_reader.h"
 
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <cerrno>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -146,14 +151,29 @@ NpyArray parse_npy(const uint8_t* data, size_t size, const std::string& source) 
 
 namespace {
 
+// Regular files only, opened non-blocking (a FIFO would wait for a writer, /dev/zero never end),
+// at most 4 GiB.
 std::vector<uint8_t> slurp(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) throw SimError(path + ": cannot open");
-  std::ostringstream ss;
-  ss << f.rdbuf();
-  if (f.bad()) throw SimError(path + ": cannot read");
-  const std::string s = ss.str();
-  return std::vector<uint8_t>(s.begin(), s.end());
+  constexpr uint64_t kMaxBytes = uint64_t{1} << 32;
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NONBLOCK);
+  if (fd < 0) throw SimError(path + ": cannot open: " + std::strerror(errno));
+  struct stat sb {};
+  if (::fstat(fd, &sb) != 0 || !S_ISREG(sb.st_mode) || static_cast<uint64_t>(sb.st_size) > kMaxBytes) {
+    const bool regular = S_ISREG(sb.st_mode);
+    ::close(fd);
+    throw SimError(path + (regular ? ": more than 4 GiB" : ": not a regular file"));
+  }
+  std::vector<uint8_t> out(static_cast<size_t>(sb.st_size));
+  size_t got = 0;
+  while (got < out.size()) {
+    const ssize_t n = ::read(fd, out.data() + got, out.size() - got);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) break;
+    got += static_cast<size_t>(n);
+  }
+  ::close(fd);
+  if (got != out.size()) throw SimError(path + ": cannot read (the file changed while being read?)");
+  return out;
 }
 
 // Checks an array's dtype and shape; `dims` entries < 0 are free and returned in `got`.

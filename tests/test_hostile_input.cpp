@@ -641,6 +641,39 @@ TEST_CASE("hostile input: config, vocabulary and weights must be regular files (
   }
 }
 
+TEST_CASE("hostile input: a recording's files must be regular files (FIFO, /dev/zero)") {
+  test::TempDir td("hostile-rec");
+  for (const char* name : {"episode.json", "state.npy", "images.npy"}) {
+    for (bool fifo : {true, false}) {
+      INFO(name << (fifo ? " as a FIFO" : " linked to /dev/zero"));
+      const std::string dir = td.str(std::string(name) + (fifo ? "-fifo" : "-zero"));
+      std::filesystem::create_directories(dir);
+      const std::string p = dir + "/" + name;
+      if (fifo)
+        REQUIRE(mkfifo(p.c_str(), 0600) == 0);
+      else
+        std::filesystem::create_symlink("/dev/zero", p);
+      auto fut = std::async(std::launch::async, [&] {
+        try {
+          sim::read_episode(dir);
+        } catch (const sim::SimError& e) {
+          return std::string(e.what());
+        }
+        return std::string();
+      });
+      if (fut.wait_for(std::chrono::seconds(20)) != std::future_status::ready) {
+        FAIL_CHECK("reading the recording hung");
+        if (fifo) {
+          const int fd = ::open(p.c_str(), O_WRONLY | O_NONBLOCK);
+          if (fd >= 0) ::close(fd);
+        }
+      }
+      const std::string msg = fut.get();
+      CHECK(has(msg, p + ": not a regular file"));
+    }
+  }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Class 5: a thread that cannot be created mid-constructor.
 
