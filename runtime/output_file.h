@@ -16,8 +16,11 @@ namespace evla {
 // Writes `data` to `path` (created or truncated). Returns "" on success, else the reason, e.g.
 // "write failed: No space left on device".
 inline std::string write_whole_file(const std::string& path, std::string_view data) {
-  const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  // O_NONBLOCK for the open only: a FIFO without a reader fails (ENXIO) instead of waiting forever.
+  const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC | O_NONBLOCK, 0644);
   if (fd < 0) return std::string("cannot open for writing: ") + std::strerror(errno);
+  const int flags = ::fcntl(fd, F_GETFL);
+  if (flags >= 0) ::fcntl(fd, F_SETFL, flags & ~O_NONBLOCK);
   size_t done = 0;
   while (done < data.size()) {
     const ssize_t n = ::write(fd, data.data() + done, data.size() - done);

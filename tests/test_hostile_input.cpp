@@ -21,6 +21,7 @@
 #include <list>
 #include <nlohmann/json.hpp>
 #include <string>
+#include <thread>
 #include <tuple>
 #include <vector>
 
@@ -821,6 +822,20 @@ TEST_CASE("hostile input: output files report write failures and unwritable path
   test::TempDir td0("hostile-out0");
   CHECK(has(write_whole_file("/dev/full", std::string(100000, 'x')), "No space left on device"));
   CHECK(write_whole_file("/dev/null", "ok").empty());
+  {
+    // A FIFO nobody reads: an error at once, not a wait forever (run in a thread, bounded).
+    test::TempDir tf("hostile-outfifo");
+    const std::string fifo = tf.str("out.json");
+    REQUIRE(mkfifo(fifo.c_str(), 0600) == 0);
+    auto fut = std::async(std::launch::async, [&] { return write_whole_file(fifo, "x"); });
+    if (fut.wait_for(std::chrono::seconds(20)) != std::future_status::ready) {
+      FAIL_CHECK("writing to a FIFO without a reader hung");
+      const int fd = ::open(fifo.c_str(), O_RDONLY | O_NONBLOCK);
+      std::this_thread::sleep_for(std::chrono::seconds(1));
+      if (fd >= 0) ::close(fd);
+    }
+    CHECK(has(fut.get(), "cannot open for writing"));
+  }
   CHECK(has(write_whole_file(td0.str("missing/x.json"), "x"), "cannot open for writing"));
   test::TempDir td("hostile-out");
   const std::string file = td.str("file");
