@@ -6,6 +6,7 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
+#include "runtime/checked_input.h"
 #include "runtime/error.h"
 #include "runtime/safetensors.h"
 #include "scheduler/factory.h"
@@ -68,7 +69,18 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
     net = sched::ActorCritic::load(o.resume);
     SafeTensors st = SafeTensors::open(o.resume);
     auto it = st.metadata().find("info");
-    if (it != st.metadata().end()) start_iteration = nlohmann::json::parse(it->second).value("iteration", 0);
+    if (it != st.metadata().end()) {
+      check_json_depth(it->second, o.resume + ": metadata 'info'");
+      try {
+        const nlohmann::json info = nlohmann::json::parse(it->second);
+        const nlohmann::json iteration = info.is_object() ? info.value("iteration", nlohmann::json(0)) : nlohmann::json();
+        if (!iteration.is_number_integer() || iteration.get<int64_t>() < 0 || iteration.get<int64_t>() > (1 << 30))
+          throw Error(o.resume + ": metadata 'info': 'iteration' must be an integer in [0, 2^30]");
+        start_iteration = iteration.get<int>();
+      } catch (const nlohmann::json::exception& e) {
+        throw Error(o.resume + ": metadata 'info' is not JSON: " + excerpt(e.what(), 200));
+      }
+    }
   } else if (!o.init.empty()) {
     net = sched::ActorCritic::load(o.init);  // stage 2 starts from stage 1
   } else {
@@ -94,7 +106,10 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
     slots.push_back(std::move(s));
   }
   std::ofstream log;
-  if (!o.log.empty()) log.open(o.log, std::ios::app);
+  if (!o.log.empty()) {
+    log.open(o.log, std::ios::app);
+    if (!log) throw Error(o.log + ": cannot open the training log for appending");
+  }
 
   sim::RunnerOptions ro;
   ro.execute_actions = o.execute_actions;
@@ -169,7 +184,10 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
         std::printf("  eval (greedy, %d episodes): success %.0f%%, FLOPs speedup %.2fx\n", n, 100.0 * ok / n,
                     (double)row["eval_flops_speedup"]);
     }
-    if (log) log << row.dump() << "\n" << std::flush;
+    if (!o.log.empty()) {
+      log << row.dump() << "\n" << std::flush;
+      if (!log) throw Error(o.log + ": write failed (disk full?)");
+    }
     save_checkpoint(o.out, net, ppo, it + 1, o);
   }
   return rep;
