@@ -2,7 +2,9 @@
 // through register_command (tools/evla/command.h), so adding one touches no other file.
 #include <CLI/CLI.hpp>
 #include <cstdio>
+#include <iostream>
 #include <new>
+#include <sstream>
 #include <string>
 
 #include "runtime/error.h"
@@ -10,11 +12,10 @@
 #include "tools/evla/command.h"
 
 namespace {
-// An error message with control bytes (other than newline and tab) written as \xNN: messages
-// quote file contents and paths, and an escape sequence must not reach the terminal.
-void print_error(const char* what) {
-  std::string out = "evla: error: ";
-  for (const char* p = what; *p; ++p) {
+// Control bytes (other than newline and tab) written as \xNN: messages quote file contents,
+// paths and arguments, and an escape sequence must not reach the terminal.
+std::string printable(const std::string& what, std::string out = "") {
+  for (const char* p = what.c_str(); *p; ++p) {
     const auto c = static_cast<unsigned char>(*p);
     if ((c < 0x20 && c != '\n' && c != '\t') || c == 0x7f) {
       char buf[8];
@@ -24,8 +25,9 @@ void print_error(const char* what) {
       out += static_cast<char>(c);
     }
   }
-  std::fprintf(stderr, "%s\n", out.c_str());
+  return out;
 }
+void print_error(const char* what) { std::fprintf(stderr, "%s\n", printable(what, "evla: error: ").c_str()); }
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -37,7 +39,11 @@ int main(int argc, char** argv) {
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
-    return app.exit(e);
+    // CLI11's own messages quote the arguments (e.g. "not expected: ..."): escaped like ours.
+    std::ostringstream err;
+    const int rc = app.exit(e, std::cout, err);
+    std::fputs(printable(err.str()).c_str(), stderr);
+    return rc;
   }
   try {
     for (auto& cmd : evla::tool::commands())
