@@ -21,6 +21,16 @@ std::vector<uint8_t> frame(int h, int w, uint8_t v) { return std::vector<uint8_t
 void set_pixel(std::vector<uint8_t>& f, int w, int y, int x, uint8_t v) {
   for (int k = 0; k < 3; ++k) f[(size_t(y) * w + x) * 3 + k] = v;
 }
+// The golden_flow test model on one thread, its observation and a chunk buffer.
+struct GoldenFlow {
+  std::unique_ptr<Policy> policy = Policy::load(test::data_path("golden_flow"), [] {
+    PolicyOptions o;
+    o.threads = 1;
+    return o;
+  }());
+  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  ActionChunk chunk = policy->make_chunk();
+};
 }  // namespace
 
 TEST_CASE("image change: largest per-patch mean absolute change, per camera, against the anchor") {
@@ -155,11 +165,10 @@ TEST_CASE("threshold: b_max caps the backbone level, age_full gives a full step 
   for (const char* bad : {"b_max=5", "b_max=2.5", "b_max=-1", "age_full=0", "age_full=-1"})
     CHECK_THROWS_AS(parse_threshold_params(bad, "t"), Error);
   // In closed loop on a model: the teacher as a scheduler is stride-3.
-  PolicyOptions opt;
-  opt.threads = 1;
-  auto policy = Policy::load(test::data_path("golden_flow"), opt);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  ActionChunk chunk = policy->make_chunk();
+  GoldenFlow g;
+  Policy* policy = g.policy.get();
+  tool::OwnedObservation& obs = g.obs;
+  ActionChunk& chunk = g.chunk;
   auto a = make_scheduling_policy("threshold:rho1=0,rho2=0,rho3=0,rho4=0,b_max=3,age_full=0.5");
   auto b = make_scheduling_policy("stride-3");
   ScheduledPolicy sa(*policy, *a);
@@ -178,11 +187,10 @@ TEST_CASE("threshold: b_max caps the backbone level, age_full gives a full step 
 }
 
 TEST_CASE("scheduler: the age counts the steps since the last full backbone, / 4") {
-  PolicyOptions opt;
-  opt.threads = 1;
-  auto policy = Policy::load(test::data_path("golden_flow"), opt);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  ActionChunk chunk = policy->make_chunk();
+  GoldenFlow g;
+  Policy* policy = g.policy.get();
+  tool::OwnedObservation& obs = g.obs;
+  ActionChunk& chunk = g.chunk;
   for (const char* spec : {"stride-3", "stride-2", "full"}) {
     INFO(spec);
     auto p = make_scheduling_policy(spec);
@@ -201,11 +209,10 @@ TEST_CASE("scheduler: the age counts the steps since the last full backbone, / 4
 }
 
 TEST_CASE("scheduler: the image change is measured against the frame of the last full backbone") {
-  PolicyOptions opt;
-  opt.threads = 1;
-  auto policy = Policy::load(test::data_path("golden_flow"), opt);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  ActionChunk chunk = policy->make_chunk();
+  GoldenFlow g;
+  Policy* policy = g.policy.get();
+  tool::OwnedObservation& obs = g.obs;
+  ActionChunk& chunk = g.chunk;
   auto stride = make_scheduling_policy("stride-3");
   ScheduledPolicy s(*policy, *stride);
   s.reset(1, 100);

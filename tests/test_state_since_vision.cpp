@@ -4,19 +4,12 @@
 #include <doctest/doctest.h>
 
 #include <fstream>
-#include <sstream>
 
 #include "tests/state_since_vision_check.h"
 
 using namespace evla;
 
 namespace {
-std::string read_text(const std::string& path) {
-  std::ifstream f(path);
-  std::stringstream s;
-  s << f.rdbuf();
-  return s.str();
-}
 PolicyOptions on_cpu() {
   PolicyOptions o;
   o.threads = 2;
@@ -25,7 +18,7 @@ PolicyOptions on_cpu() {
 }  // namespace
 
 TEST_CASE("config: head.state_since_vision parses, round-trips and must be a boolean") {
-  const std::string text = read_text(test::data_path("golden_flow") + "/config.json");
+  const std::string text = config_to_json(load_config(test::data_path("golden_flow") + "/config.json"));
   ModelConfig c = parse_config(text, "config.json");
   CHECK_FALSE(c.head.state_since_vision);
   CHECK(c.head.state_input_dim() == c.head.state_dim);
