@@ -4,6 +4,7 @@
 #include <doctest/doctest.h>
 
 #include <fcntl.h>
+#include <sys/mman.h>
 #include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
@@ -696,6 +697,10 @@ TEST_CASE("hostile input: a thread pool whose threads cannot all start fails cle
       struct rlimit rl {};
       rl.rlim_cur = rl.rlim_max = static_cast<rlim_t>(pages) * sysconf(_SC_PAGESIZE) + (64ll << 20);
       if (setrlimit(RLIMIT_AS, &rl) != 0) _exit(4);
+      // Where the limit is not enforced (qemu-user maps guest memory from a region reserved at
+      // start), 128 MiB still map: the condition cannot be made here.
+      void* probe = mmap(nullptr, 128ll << 20, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+      if (probe != MAP_FAILED) _exit(7);
       try {
         ThreadPool p(threads);
       } catch (const Error& e) {
@@ -718,6 +723,10 @@ TEST_CASE("hostile input: a thread pool whose threads cannot all start fails cle
     }
     CHECK_MESSAGE(done, "the constructor deadlocked");
     CHECK(WIFEXITED(status));
+    if (WIFEXITED(status) && WEXITSTATUS(status) == 7) {
+      MESSAGE("RLIMIT_AS is not enforced on this platform (e.g. qemu-user): the thread-start failure is not reached");
+      continue;
+    }
     CHECK(WEXITSTATUS(status) == 0);
   }
 #endif
