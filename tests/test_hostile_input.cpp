@@ -1,4 +1,4 @@
-// Hostile input (issue 31, docs/ROBUSTNESS.md "Hostile input"): crafted files, attributes and
+// Hostile input (docs/ROBUSTNESS.md "Hostile input"): crafted files, attributes and
 // flags that once crashed, hung or grew memory without bound. Every case expects an evla::Error
 // (sim::SimError for recordings) naming the file, field or attribute, and nothing else.
 #include <doctest/doctest.h>

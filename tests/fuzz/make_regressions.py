@@ -89,7 +89,7 @@ def main():
 
 
 def hostile(base):
-    """Issue 31's crafted inputs, one or more per class (docs/ROBUSTNESS.md, "Hostile input")."""
+    """The crafted hostile inputs, one or more per class (docs/ROBUSTNESS.md, "Hostile input")."""
     # Deep nesting: an error path once serialised the value and recursed off the stack.
     c = json.loads(json.dumps(base))
     c["name"] = "@"
