@@ -36,9 +36,12 @@ class ImageChange {
   int patch() const { return patch_; }
 
  private:
+  // Adds one same-size camera frame's per-patch sums into patch_sum_ and copies it into `now`.
+  void accumulate_rows(const uint8_t* src, uint8_t* now, const uint8_t* anchor);
   int cameras_, height_, width_, patch_;
   std::vector<uint8_t> now_, anchor_;        // cameras x height x width x 3
   std::vector<uint32_t> patch_sum_;          // per patch of one camera
+  std::vector<uint32_t> column_sum_;         // per byte column of one band of patch rows
   bool have_now_ = false, have_anchor_ = false;
 };
 
