@@ -101,6 +101,39 @@ TEST_CASE("image change: frames of another size are sampled to the configured si
   CHECK(out[0] == doctest::Approx(1.0 / 16.0));
 }
 
+TEST_CASE("image change: same-size frames give the sampled path's values, partial patches included") {
+  // A 12 x 20 frame (patch 8: a 4-row band and 4-column patches at the edges), and the same
+  // frame at twice the size, every pixel doubled: nearest-neighbour sampling takes exactly the
+  // 12 x 20 pixels back, so the per-row path of the first and the sampled path of the second
+  // must agree bit for bit, for both cameras.
+  const int h = 12, w = 20;
+  uint32_t state = 12345;
+  auto next = [&] { return uint8_t((state = state * 1664525u + 1013904223u) >> 24); };
+  std::vector<std::vector<uint8_t>> small(2), big(2);
+  ImageChange a(2, h, w, 8), b(2, h, w, 8);
+  float oa[2], ob[2];
+  for (int round = 0; round < 3; ++round) {
+    for (int c = 0; c < 2; ++c) {
+      small[c].resize(size_t(h) * w * 3);
+      for (auto& v : small[c]) v = next();
+      big[c].assign(size_t(2 * h) * 2 * w * 3, 0);
+      for (int y = 0; y < 2 * h; ++y)
+        for (int x = 0; x < 2 * w; ++x)
+          for (int k = 0; k < 3; ++k) big[c][(size_t(y) * 2 * w + x) * 3 + k] = small[c][(size_t(y / 2) * w + x / 2) * 3 + k];
+    }
+    std::vector<ImageView> va{{small[0].data(), h, w}, {small[1].data(), h, w}};
+    std::vector<ImageView> vb{{big[0].data(), 2 * h, 2 * w}, {big[1].data(), 2 * h, 2 * w}};
+    REQUIRE(a.measure(va, oa));
+    REQUIRE(b.measure(vb, ob));
+    INFO("round " << round);
+    CHECK(oa[0] == ob[0]);
+    CHECK(oa[1] == ob[1]);
+    if (round > 0) CHECK(oa[0] > 0.f);
+    a.promote();
+    b.promote();
+  }
+}
+
 TEST_CASE("threshold: img1..img4 cap the backbone level, img_fresh forces a fresh head") {
   const ThresholdParams p = parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0,img1=0.3,img2=0.2,img3=0.1,img4=0.05,img_fresh=0.25", "t");
   ThresholdPolicy t(p);
