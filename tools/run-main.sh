@@ -9,7 +9,8 @@
 # chunks, default act:-0.5; docs/SIM.md), HEAD_REUSE (default aligned) and PROBE (default
 # last-probe: the settings the committed scheduler was trained under; docs/SCHEDULER.md), LATENCY
 # (default flops: the robot-72ms device profile), BACKEND (cpu, auto or vulkan; default cpu: on a
-# machine with only lavapipe, Vulkan runs ~50x slower than the CPU).
+# machine with only lavapipe, Vulkan runs ~50x slower than the CPU). Last, `evla bench eval`
+# times both on the same episodes, interleaved: the wall-clock ratio per call.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 [ -x "$here/build/evla" ] || bash "$here/tools/setup.sh"
@@ -41,3 +42,7 @@ echo "== full compute"
 echo "== ElegantVLA scheduler: $sched (head reuse $head_reuse, $probe)"
 "$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --head-reuse "$head_reuse" \
   --probe "$probe" "${loop[@]}" --deviation
+echo "== wall clock per call: full compute and the scheduler on the same episodes, interleaved"
+"$evla" bench eval --model "$model" --tasks all --episodes "$episodes" --scheduler full --scheduler "$sched" \
+  --head-reuse "$head_reuse" --probe "$probe" --call-every "$cadence" --ensemble "$ensemble" --latency "$latency" \
+  --backend "$backend"
