@@ -75,9 +75,9 @@ BenchRegistrar reg{"eval", [](CLI::App& bench) {
       "eval", "closed-loop wall clock per policy call of several schedulers on the same episodes, interleaved; ratios vs the first");
   ScheduleBenchOptions& o = args.opt;
   c->add_option("--model", o.model, "model directory")->required();
-  c->add_option("--schedulers", o.schedulers, "comma-separated evla eval --scheduler specs; the first is the baseline")
-      ->required()
-      ->delimiter(',');
+  c->add_option("--scheduler", o.schedulers,
+                "an evla eval --scheduler spec; repeat it for each scheduler (specs may hold commas); the first is the baseline")
+      ->required();
   c->add_option("--tasks", args.tasks, "all, or a comma-separated list of tasks");
   c->add_option("--episodes", o.episodes, "timed episodes per task and scheduler");
   c->add_option("--warmup-episodes", o.warmup_episodes, "untimed episodes per task and scheduler before them");
