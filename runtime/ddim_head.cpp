@@ -28,7 +28,7 @@ void VlaModel::run_ddim_prepare() {
 }
 
 // eps for one condition vector (cbase or null_cond); c_ holds the time part of the condition.
-void VlaModel::ddim_eps(const float* cond, const Tensor& x, int m, Tensor& eps) {
+void VlaModel::ddim_eps(const float* cond, const Tensor& x, Tensor& eps) {
   const auto& h = w_.head;
   const HeadConfig& c = cfg_.head;
   const int64_t Dh = c.width, K = c.horizon, Nh = 1 + K;
@@ -57,9 +57,9 @@ void VlaModel::run_ddim_step(int m, const Tensor& x, Tensor& out) {
   cpu::timestep_embedding(static_cast<float>(tau), static_cast<int>(Dh), temb_.data);
   apply_linear(temb_, h.time_fc1, csilu_, cpu::Epilogue::Silu);
   apply_linear(csilu_, h.time_fc2, c_);
-  ddim_eps(cbase_.data, x, m, eps_c_);
+  ddim_eps(cbase_.data, x, eps_c_);
   if (c.cfg_scale != 1.f) {
-    ddim_eps(h.null_cond, x, m, eps_n_);
+    ddim_eps(h.null_cond, x, eps_n_);
     const int64_t n = eps_c_.numel();
     for (int64_t i = 0; i < n; ++i)
       eps_c_.data[i] = eps_n_.data[i] + c.cfg_scale * (eps_c_.data[i] - eps_n_.data[i]);

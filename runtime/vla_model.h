@@ -116,7 +116,7 @@ class VlaModel {
   void precompute_flow_modulation();
   void run_ddim_prepare();
   void run_ddim_step(int m, const Tensor& x, Tensor& out);
-  void ddim_eps(const float* cond, const Tensor& x, int m, Tensor& eps);
+  void ddim_eps(const float* cond, const Tensor& x, Tensor& eps);
   void dit_self_attention(const DitBlockWeights& b, int rows, Tensor& xn, Tensor& branch);
   // cpu::linear with the Linear's bias and its packed panels (if any).
   void apply_linear(const Tensor& x, const Linear& l, Tensor& y,
