@@ -78,9 +78,9 @@ void PackedWeights::pack(ModelWeights& w, const ModelConfig& c, const SafeTensor
   floats_ = total;
   if (total == 0) return;
   // 2 MiB aligned and sized, and advised into transparent huge pages where the kernel allows
-  // it (THP "madvise" mode, as on the project VMs): one page fault per 2 MiB instead of 512
-  // when the copies are written (~10 us each here: 4 s of GR00T's 5.7 GB), and far fewer TLB
-  // misses while a step streams them.
+  // it (THP "madvise" mode): one page fault per 2 MiB instead of 512 when the copies are
+  // written (fresh 4 KiB pages are costly on VMs), and far fewer TLB misses while a step
+  // streams them.
   constexpr size_t kHuge = size_t{2} << 20;
   const size_t bytes = (total * sizeof(float) + kHuge - 1) / kHuge * kHuge;
   float* base = static_cast<float*>(std::aligned_alloc(kHuge, bytes));

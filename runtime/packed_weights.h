@@ -3,8 +3,8 @@
 // those that run against many (> 96: the 256-264-token vision encoder and LLM of GR00T-sized
 // models). The copies live here; each packed Linear's `panels` points into them. Which weights:
 // those panel_packing_pays says so for, at the rows the model runs them with (GR00T's DiT
-// weights too: 17 rows against 9-38 MB, which the panel kernel's streaming path reads ~1.9x
-// faster than skinny_gemm reads them in place). Given the weights file, the original pages of
+// weights too: 17 rows against 9-38 MB, which the panel kernel's streaming path reads faster
+// than skinny_gemm reads them in place). Given the weights file, the original pages of
 // each packed weight go back to the kernel once copied, so packing does not double the memory.
 #pragma once
 #include <cstddef>

@@ -151,7 +151,7 @@ inline float lane_max(const float* x, int64_t n) {
   float m = -INFINITY;
   for (; i < n; ++i) m = m < x[i] ? x[i] : m;
   // Pairwise, not a 16-long dependency chain: the softmax of attention reduces every 64-key
-  // tile of every row, where the chain took ~6% of the kernel's samples.
+  // tile of every row, where the chain's latency shows.
   const float t = lane_tree_max(acc);
   return m < t ? t : m;
 }

@@ -29,6 +29,7 @@
 #include "kernels/cpu/attention_heads.h"
 #include "kernels/cpu/attention_internal.h"
 #include "kernels/cpu/attention_lanes.h"
+#include "kernels/cpu/crossovers.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
@@ -40,7 +41,6 @@ namespace {
 constexpr int kBK = 64;            // keys per tile
 constexpr int kBQ = 64;            // query rows per work item
 constexpr int kMaxHeadDim = kMaxAttentionHeadDim;  // stack buffers are sized for this
-constexpr int64_t kVInPlaceMaxKeys = 128;  // P V reads V unpacked up to this many keys
 
 struct Views {
   const float* q; int64_t ldq;
@@ -56,8 +56,8 @@ struct Views {
 // One kv head's keys and values packed for the whole sequence, as the per-tile packing would lay
 // them out (K transposed per tile of kBK keys: [tiles][hd][kBK], zero-padded; V [Tk][hd]). A
 // thread that runs several query blocks of the same kv head (long sequences, GQA) packs once per
-// head instead of once per block and tile: at 1024 tokens the per-block packing, strided reads
-// of the qkv buffer, cost ~10% of self-attention. Lives for one attention call (a new call may
+// head instead of once per block and tile (the per-block packing, strided reads of the qkv
+// buffer, is costly at 1024 tokens). Lives for one attention call (a new call may
 // reuse the same k pointer for other data).
 struct HeadCache {
   float* kT = nullptr;       // [tiles * hd * kBK]
@@ -337,7 +337,7 @@ inline void softmax_row512(float* sr, int n, int L, float& m, float& l, float* a
 
 // softmax_row512 for the 8 rows of a full row group, with the per-row max and sum reduced
 // across rows (reduce_rows8) and the running max / sum / correction of the 8 rows in one
-// register: the per-row scalar tail was ~15% of self-attention's samples. lim[r] may be <= 0
+// register (a per-row scalar tail costs a large share of self-attention). lim[r] may be <= 0
 // (a causal row that sees no key of this tile): its scores become 0 and its m, l stay.
 template <bool Full>
 inline void softmax_rows8_512_impl(float* s, int n, const int* lim, float* m, float* l, float* acc,
@@ -583,9 +583,8 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
   const int nqi = static_cast<int>(nq);
   int64_t kend = a.Tk;
   if (a.causal) kend = std::min<int64_t>(a.Tk, q0 + nq + a.off);
-  // AVX-512 reads the query rows in place and scales q.k in the softmax: the scaled copy per
-  // block (rows a qkv row apart, from L3 at 256 tokens) was ~3% of causal attention at 256
-  // tokens (960-966 -> 937-945 us), the same at 1024.
+  // AVX-512 reads the query rows in place and scales q.k in the softmax, saving the scaled
+  // copy per block (rows a qkv row apart, from L3 at 256 tokens).
   constexpr bool in_place = kQueriesInPlace<S>;
   for (int r = 0; r < nqi; ++r) {
     if constexpr (!in_place) {
@@ -601,9 +600,8 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
   const BlockState t0 = in_place
                             ? BlockState{kT, vP, hd, q + q0 * a.ldq, a.ldq, a.scale, acc, m, l, s}
                             : BlockState{kT, vP, hd, qs, hd, 1.f, acc, m, l, s};
-  // Up to kVInPlaceMaxKeys keys P V reads V where it is (its rows a qkv row apart) instead of a
-  // packed copy: self / causal 64 107 / 74 -> 103 / 70 us, causal 128 249 -> 245 us; at 256
-  // keys the rows' few cache sets cost more than the copy (self 1600 -> 1660 us).
+  // Up to kVInPlaceMaxKeys keys (crossovers.h) P V reads V where it is (its rows a qkv row
+  // apart) instead of a packed copy; past it the rows' few cache sets cost more than the copy.
   const bool v_in_place = a.Tk <= kVInPlaceMaxKeys;
   if (cache && cache->k != k) {  // this thread's first block of this kv head: pack all of it
     for (int64_t p0 = 0; p0 < a.Tk; p0 += kBK)
@@ -629,8 +627,7 @@ void attend_block_simd(const Views& a, const float* q, const float* k, const flo
     int r0 = 0;
     for (; r0 + R <= nqi; r0 += R) {
       // One row left after this group (17 = 8 + 9: the DiT's cross-attention): a group of R + 1
-      // rows (AVX-512: 18 + 3 of 32 registers) instead of a 1-row group that is load-bound:
-      // 4-5% faster at 64-128 keys, the same past 256 (best of 0.3 s, this VM).
+      // rows (AVX-512: 18 + 3 of 32 registers) instead of a 1-row group that is load-bound.
       if (nqi - r0 == R + 1) {
         row_group<S, R + 1>(a, t, hd, q0, r0, kt0, bk);
         r0 += R + 1;

@@ -2,7 +2,7 @@
 //
 // The general kernel (attention.cpp) transposes each K tile and copies each V tile so that its
 // micro-tiles of 8 query rows x 32 keys stream contiguous memory; with 17 rows nothing amortises
-// that packing, and it was a third of the DiT cross-attention's time. Here the query rows sit in
+// that packing, a large share of the DiT cross-attention's time. Here the query rows sit in
 // the 16 lanes of a register instead: Q is transposed once per head (hd x 16 floats), so the
 // scores of 8 keys x 16 queries accumulate from broadcasts of K's own row-major elements, the
 // softmax runs down the keys lane-wise (no horizontal reductions), and P V reads V's rows in
@@ -35,9 +35,8 @@ constexpr int kLanesQ = 16;  // query rows per register
 constexpr int kKeys = 8;     // keys per score micro-tile
 constexpr int64_t kPvKeys = 32;  // keys per P V block: its V rows, for the whole group, in L2
 // Score blocks of one head group (Tk x 17 floats per head): up to 4 MiB, all of GR00T's 32 DiT
-// heads up to 1024 keys. Larger groups measured faster even past L2, where the score blocks
-// come back from L3 in sequence (17 x 1024 keys: groups of 11 heads 1141-1183 us, 16 heads
-// 1145-1150, all 32 heads 1063-1079).
+// heads up to 1024 keys. Larger groups are faster even past L2, where the score blocks come
+// back from L3 in sequence.
 constexpr int64_t kGroupScoreBytes = 4 << 20;
 
 // Per head i of a group: its slices of one buffer, each 64-byte aligned.
@@ -75,8 +74,7 @@ struct Scratch {
 // zero row; those rows of st are never read), the lanes' maxima updated, and when ONE the 17th
 // row's s1[j] = q1 . k[j] while the 8 rows are in L1 (8 dot products reduced across lanes at
 // once). The head_dim loop unrolled: every broadcast then addresses its key row by a constant
-// offset (a multiply-add with a base + index operand costs an extra micro-op on Intel cores:
-// the loop alone ran at 56% of the FMA peak in L1, unrolled at 76%).
+// offset (a multiply-add with a base + index operand costs an extra micro-op on Intel cores).
 template <int HD, bool ONE>
 void scores_block(const Scratch& sc, int i, const float* k, int64_t ldk, int64_t j0, int64_t Tk) {
   const int hd = HD ? HD : sc.hd;
@@ -113,8 +111,8 @@ void scores_block(const Scratch& sc, int i, const float* k, int64_t ldk, int64_t
 }
 
 // Softmax down the keys, per lane, given the lanes' maxima: st becomes exp(s - max); returns
-// the sums. Two named accumulators: an array indexed by j % 4 lived on the stack, every add a
-// store-forwarding round trip (the two passes took 16% of the kernel, this one pass 12%).
+// the sums. Two named accumulators: an array indexed by j % 4 would live on the stack, every
+// add a store-forwarding round trip.
 __m512 softmax_lanes(float* st, int64_t Tk, __m512 mx) {
   __m512 l0 = _mm512_setzero_ps(), l1 = _mm512_setzero_ps();
   int64_t j = 0;
@@ -208,7 +206,7 @@ void pv_rows(const Scratch& sc, int i, const float* v, int64_t ldv, int64_t j0, 
 }
 
 // qt[d][r] = q[r][d] * scale for r < lanes, 0 above, by 16 x 16 blocks transposed in
-// registers (a gather per column was ~4% of the kernel, a scalar copy ~6%).
+// registers (cheaper than a gather per column or a scalar copy).
 void transpose_queries(float* qt, const float* q, int64_t ldq, int lanes, int hd, float scale) {
   for (int d0 = 0; d0 < hd; d0 += 16) {  // hd % 16 == 0
     V16f r[16];
@@ -223,10 +221,9 @@ void transpose_queries(float* qt, const float* q, int64_t ldq, int lanes, int hd
 
 // Heads h0 .. h0 + G, every pass over the keys outermost and the heads inside it: each block
 // of key rows is then read across the group's columns in ascending order, a stream the
-// hardware prefetchers follow. One head at a time read its K and V columns alone, rows a fused
-// row (6 KiB for GR00T's DiT) apart, each in its own page: no prefetcher follows that, and the
-// call's K and V came from L3 line by line (17 x 256 keys, 32 heads x 48: 271 us strided
-// against 234 us for the same kernel on head-major copies).
+// hardware prefetchers follow. One head at a time would read its K and V columns alone, rows a
+// fused row (6 KiB for GR00T's DiT) apart, each in its own page: no prefetcher follows that,
+// and K and V would come from L3 line by line.
 template <int HD>
 void group(const AttentionHeads& a, int64_t h0, int G, Scratch& sc) {
   const int hd = a.head_dim, nq = static_cast<int>(a.Tq);

@@ -11,7 +11,7 @@
 //  - P V accumulates O^T: 12 output columns x 32 rows from broadcasts of V's row-major elements
 //    and the 2 registers of P's row (24 accumulators), V row-major as it is;
 //  - Q^T is transposed by 16 x 16 blocks in registers, O^T into the output by gathers (one
-//    per 16 columns of a row: transposes there measured no faster);
+//    per 16 columns of a row: transposes there are no faster);
 //  - a thread copies a kv head's K and V rows once (LanesHeadCache), contiguous for the
 //    prefetchers, for all its items of that head.
 // Any head_dim that is a multiple of 4 fills the registers (no 16-wide column tail), so
@@ -34,12 +34,8 @@ bool lanes_applies(int64_t Tq, int64_t Tk, const AttentionShape& s) {
   if (Tq <= kFewQueriesMax || Tk > kLanesMaxKeys || s.head_dim % 4 != 0 || s.head_dim > 256)
     return false;
   if (s.head_dim % 8 != 0) return true;  // the tiled kernel has no vector path for these
-  // Where this kernel measured faster than the tiled one (session 17, one thread, `evla bench
-  // kernels`): bidirectional from 128 tokens (64: 112 vs 101 us; 256: 1428 vs 1521; 1024:
-  // 22.5 vs 23.6 ms; SigLIP's 256 x 72: 2150 vs 2517), causal from 256 (128: 236-259 vs 231;
-  // 256: 868-892 vs 908-914; 512: 3098 vs 3364; GR00T's LLM, 264 x GQA 128: 2358 vs 2435; GQA
-  // 512: 7861 vs 8807 us).
-  return s.causal ? Tq >= 256 : Tq >= 128;
+  // Where this kernel is faster than the tiled one (crossovers.h).
+  return s.causal ? Tq >= kLanesMinRowsCausal : Tq >= kLanesMinRows;
 }
 
 namespace {
@@ -103,8 +99,7 @@ inline void scores_block(const Scratch& sc, const float* k, int64_t ldk, int64_t
   for (int u = 0; u < kKeys; ++u) kr[u] = j0 + u < nk ? k + (j0 + u) * ldk : sc.zero;
   __m512 a0[kKeys], a1[kKeys];
   for (int u = 0; u < kKeys; ++u) a0[u] = a1[u] = _mm512_setzero_ps();
-  // Unrolled by 16, not fully: 64 x 26 instructions overflow the decoded-micro-op cache (a
-  // microbenchmark: 41% of the FMA peak fully unrolled, 81% by 4 to 32).
+  // Unrolled by 16, not fully: 64 x 26 instructions overflow the decoded-micro-op cache.
 #pragma GCC unroll 16
   for (int d = 0; d < hd; ++d) {
     const __m512 q0 = _mm512_load_ps(sc.qt + d * kRows);
@@ -225,9 +220,8 @@ void store_rows(const Scratch& sc, float* o, int64_t ldo, int nq, int hd) {
   }
 }
 
-// dst[j][0..hd) = src[j * ld ..] for j < n: 16 floats per instruction (the copies were ~5% of
-// self-attention at 256 tokens as a memmove call per row), the source rows, a fused row apart,
-// prefetched 8 ahead (they come from L3).
+// dst[j][0..hd) = src[j * ld ..] for j < n: 16 floats per instruction (cheaper than a memmove
+// call per row), the source rows, a fused row apart, prefetched 8 ahead (they come from L3).
 void copy_rows(float* dst, const float* src, int64_t ld, int64_t n, int hd) {
   constexpr int64_t kAhead = 8;
   for (int64_t j = 0; j < n; ++j) {
@@ -288,8 +282,8 @@ void item(const AttentionHeads& a, int h, int64_t qb, LanesHeadCache* cache) {
     const int64_t j1 = std::min(nk, j0 + kPvKeys);
     const bool first = j0 == 0, last = j0 + kPvKeys >= nk;
     int d0 = 0;
-    // 12s would leave a 4-wide tail pass (64 = 5 x 12 + 4): 8 passes of 8 measured faster
-    // (self-attention at 256 tokens 1563 -> 1534 us); 128 = 10 x 12 + 8 keeps the 12s.
+    // 12s would leave a 4-wide tail pass (64 = 5 x 12 + 4): 8 passes of 8 are faster;
+    // 128 = 10 x 12 + 8 keeps the 12s.
     if (hd % kCols == 4 && hd % 8 == 0)
       for (; d0 + 8 <= hd; d0 += 8)
         pv_columns<8>(sc, v, ldv, j0, j1, d0, first, last, inv0, inv1);

@@ -5,6 +5,7 @@
 #include <cstdint>
 
 #include "kernels/cpu/attention_heads.h"
+#include "kernels/cpu/crossovers.h"
 #include "kernels/kernels.h"
 
 namespace evla::cpu {
@@ -15,7 +16,8 @@ inline constexpr int64_t kLanesRows = 32;  // query rows per work item
 inline constexpr int64_t kLanesMaxKeys = 2048;
 
 // AVX-512 builds, more than kFewQueriesMax query rows, Tk <= kLanesMaxKeys, head_dim % 4 == 0
-// up to 256, and where it measured faster than the tiled kernel (attention_lanes.cpp).
+// up to 256, and where it is faster than the tiled kernel (from kLanesMinRows query rows,
+// kLanesMinRowsCausal with a causal mask: crossovers.h).
 bool lanes_applies(int64_t Tq, int64_t Tk, const AttentionShape& s);
 
 // The kv head a thread last copied into contiguous rows ([Tk][head_dim] for K and for V): a

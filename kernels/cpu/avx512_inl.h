@@ -9,8 +9,8 @@
 namespace evla::cpu {
 
 // exp_approx (activations_inl.h) on 16 lanes: the same range reduction and polynomial. The
-// auto-vectorised scalar loop ran at 256 bits with per-lane selects (GCC's default vector width
-// for Intel targets) and took ~20% of self-attention's samples on the project's Xeon VM.
+// auto-vectorised scalar loop runs at 256 bits with per-lane selects (GCC's default vector
+// width for Intel targets), a large share of self-attention's time.
 // The clamp, shift and half extractions go through the vector extension: GCC 12's max/min/slli/
 // extract intrinsics trip -Wuninitialized inside its own header. A NaN input stays NaN.
 typedef float V16f __attribute__((vector_size(64)));
@@ -120,8 +120,7 @@ inline V16f reduce_rows8(const V16f* v, Op op) {
 }
 
 // r[0..16) (16 rows of 16 floats) transposed in place: 64 two-source shuffles (pairs of floats,
-// then of doubles, then two rounds of 128-bit lanes); 16 gathers did the same at ~23 cycles
-// each on the project's Xeon VM.
+// then of doubles, then two rounds of 128-bit lanes), cheaper than 16 gathers.
 inline void transpose16(V16f r[16]) {
   V16f t[16];
   for (int i = 0; i < 16; i += 2) {

@@ -9,6 +9,7 @@
 #include <string>
 
 #include "kernels/cpu/activations_inl.h"
+#include "kernels/cpu/crossovers.h"
 #include "kernels/cpu/panel_gemm.h"
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/cpu/skinny_gemm.h"
@@ -48,12 +49,11 @@ bool blas_has_avx512_kernels() {
   return yes;
 }
 
-// One row: sgemm or sgemv? A sweep of M = 1 shapes with OpenBLAS 0.3.21 on the project's Zen 5
-// VM (docs/PERFORMANCE.md, "One-row linear"): with the Haswell kernels sgemm costs 5-7x sgemv
-// on every shape; with the AVX-512 ones sgemm is 10-30% faster while n < 1536 and the weight is
-// at most ~1 MiB, and 4-6x slower past that (a blocking change inside OpenBLAS).
+// One row: sgemm or sgemv? With OpenBLAS's Haswell kernels sgemv always; with its AVX-512 ones
+// sgemm for narrow, small weights (kOneRowSgemmMax*, crossovers.h) and sgemv past them, where a
+// blocking change inside OpenBLAS makes its sgemm slow.
 bool one_row_prefers_sgemm(int64_t n, int64_t K) {
-  return blas_has_avx512_kernels() && n < 1536 && n * K <= 256 * 1024;
+  return blas_has_avx512_kernels() && n < kOneRowSgemmMaxN && n * K <= kOneRowSgemmMaxFloats;
 }
 
 // One GEMM block: y[rows, n] (+)= x[rows, K] w[n, K]^T. `skinny`: a few rows against a weight

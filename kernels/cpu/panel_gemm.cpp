@@ -12,19 +12,16 @@
 // read one contiguous stream (row-major x puts the 6 rows K floats apart: at K = 2048 they share
 // one L1 set) and the group stays in L2 across panels. And while the row groups pass over one
 // weight block, the next block is prefetched a few lines per group: it comes from DRAM, and the
-// hardware prefetchers do not run 32 KiB ahead. GR00T's 256-264-row shapes, one thread, this VM:
-// 59-72% of the FMA peak without either, 73-81% with both; sgemm 66-70% (`evla bench kernels`,
-// linear/packed rows: 1.09-1.15x sgemm).
+// hardware prefetchers do not run 32 KiB ahead.
 //
-// Few rows against a weight that streams (>= kStreamFloats: GR00T's DiT at batch 1, 17 rows
-// against 9-38 MB matrices, 1.66 GB per denoising step): the row groups' passes over a block
-// run from L1, and while they do the hardware prefetchers stop, so DRAM idles for two of the
-// three passes. There the K block is kStreamKC and each group's pass prefetches its share of the
-// next block into L1, kPrefetchPerK lines per k from its first k on (two blocks of 16 KiB fit
-// L1). AMD EPYC (Zen 5) VM, one thread, 17 rows x 6144 x 1536 over 1.66 GB of weights: 17.6
-// GB/s (150 GFLOP/s) -> 21.5-22.0 GB/s (183-187 GFLOP/s), against 11.5 GB/s for skinny_gemm and
-// a 38 GB/s plain read; bursts of prefetches before each group, 32 KiB blocks, L2 hints and
-// prefetching further ahead measured slower (docs/PERFORMANCE.md, session 18).
+// Few rows against a weight that streams (>= kPanelStreamFloats, crossovers.h: GR00T's DiT at
+// batch 1, 17 rows against 9-38 MB matrices, 1.66 GB per denoising step): the row groups'
+// passes over a block run from L1, and while they do the hardware prefetchers stop, so DRAM
+// idles for two of the three passes. There the K block is kStreamKC and each group's pass
+// prefetches its share of the next block into L1, kPrefetchPerK lines per k from its first k
+// on (two blocks of 16 KiB fit L1). Bursts of prefetches before each group, 32 KiB blocks, L2
+// hints and prefetching further ahead are slower (docs/PERFORMANCE.md, "Why the kernels choose
+// what they choose").
 #include "kernels/cpu/panel_gemm.h"
 
 #include <algorithm>
@@ -38,8 +35,8 @@ namespace evla::cpu {
 
 bool panel_packing_pays(int64_t rows, int64_t n, int64_t K) {
   if (!panel_gemm_available() || rows < 1) return false;
-  if (rows > kPanelMaxRows) return n * K > 0;  // the many-rows path: 1.03-1.4x sgemm measured
-  return rows > 1 || n * K <= 256 * 1024;
+  if (rows > kPanelMaxRows) return n * K > 0;  // the many-rows path beats sgemm
+  return rows > 1 || n * K <= kPanelOneRowMaxFloats;
 }
 
 int64_t panel_floats(int64_t n, int64_t K) {
@@ -67,7 +64,6 @@ namespace {
 constexpr int kMR = 6;          // rows per micro-tile: 6 x 4 zmm accumulators
 constexpr int64_t kKC = 128;    // K block: 128 x 64 floats = 32 KiB of panel in L1
 constexpr int64_t kStreamKC = 64;                 // K block of a streaming weight: 16 KiB
-constexpr int64_t kStreamFloats = int64_t{1} << 18;  // 1 MiB of weight: past this VM's L2
 constexpr int64_t kPrefetchPerK = 3;              // lines of the next block per k of a pass
 
 // This k's share of the prefetch of the next weight block: lines k * kPrefetchPerK onwards of
@@ -83,7 +79,7 @@ inline void prefetch_share(const float* pf, int64_t pf_lines, int64_t k) {
 // acc[R rows][64 features] over kc values of k; x points at column k0 of row 0, p at k0 of the
 // panel, y at the tile's first output. The block's sum starts from zero and is then added to y
 // (add: a later K block, or accumulate): one rounding chain of kKC terms per block instead of
-// one of K (sgemm's accuracy at K = 512-6144, where a single chain measured 1.4x its error).
+// one of K (sgemm's accuracy at K = 512-6144, where a single chain has a larger error).
 // SK: x's stride along k. 1: row-major x, rows ldx apart; kMR: a packed group ([k][kMR], ldx 1).
 // PF: prefetch pf_lines lines from pf while k runs (the streaming case above).
 template <int R, int SK = 1, bool PF = false>
@@ -188,7 +184,7 @@ MicroFn micro_for(int rows) {
 bool panel_gemm_available() { return true; }
 
 bool panel_gemm_streams(int64_t rows, int64_t n, int64_t K) {
-  return rows <= kPanelMaxRows && n * K >= kStreamFloats;
+  return rows <= kPanelMaxRows && n * K >= kPanelStreamFloats;
 }
 
 bool panel_gemm(const float* x, int64_t ldx, const float* panels, int64_t K, float* y,

@@ -12,20 +12,20 @@
 #pragma once
 #include <cstdint>
 
+#include "kernels/cpu/crossovers.h"
+
 namespace evla::cpu {
 
 inline constexpr int64_t kPanelWidth = 64;   // output features per panel
-inline constexpr int64_t kPanelMaxRows = 96; // up to here x is read in place; past it, copied per call
+// Up to kPanelMaxRows rows (crossovers.h) x is read in place; past it, copied per call.
 
 // Whether this build has the panel kernel (AVX-512). Without it nothing should be packed.
 bool panel_gemm_available();
 
 // Whether keeping a [n, K] weight packed pays for calls of `rows` rows: always past
-// kPanelMaxRows rows (the many-rows path measured 1.03-1.4x sgemm from 97 x 64 x 64 to
-// 4096 x 128 x 128 and GR00T's 264 x 2048 x 6144); up to it too, large weights at a few rows
-// included (the streaming path: 17 x 6144 x 1536 from DRAM at 21.5 GB/s against skinny_gemm's
-// 11.5 on the Zen 5 VM), except one-row calls against > 1 MiB, where sgemv reads faster (the
-// kernel benchmark's packed rows: 1x4320x720 at 30 GB/s).
+// kPanelMaxRows rows (the many-rows path beats sgemm); up to it too, large weights at a few
+// rows included (the streaming path reads them faster than skinny_gemm), except one-row calls
+// against more than kPanelOneRowMaxFloats (1 MiB), where sgemv reads faster.
 bool panel_packing_pays(int64_t rows, int64_t n, int64_t K);
 
 // Whether a call of `rows` rows against n x K of panels takes the streaming path (few rows, a

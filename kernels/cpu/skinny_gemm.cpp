@@ -3,16 +3,17 @@
 // Micro-tile = MR rows of x against NB rows of w: MR x NB zmm accumulators hold 16-lane partial
 // dot products while K is walked, so each weight load feeds MR FMAs and each x load NB FMAs
 // (3 x 8: 24 accumulators, 11 loads per 24 FMAs; 8 weight rows per tile stream the weight
-// ~1.4x faster than 4 rows x 6, measured on the project VM). K is cut into blocks of kKC so that
-// the weight block (NB x kKC) stays in L1 while every row group of x passes over it; the partial
-// sums wait in a small stack buffer between K blocks and are reduced across lanes once at the
-// end. Every weight element is read from memory once.
+// faster than 4 rows x 6). K is cut into blocks of kKC so that the weight block (NB x kKC)
+// stays in L1 while every row group of x passes over it; the partial sums wait in a small stack
+// buffer between K blocks and are reduced across lanes once at the end. Every weight element is
+// read from memory once.
 #include "kernels/cpu/skinny_gemm.h"
 
 #include <algorithm>
 #include <vector>
 
 #include "kernels/cpu/avx512_inl.h"
+#include "kernels/cpu/crossovers.h"
 
 namespace evla::cpu {
 
@@ -85,9 +86,9 @@ MicroFn micro_for(int m, int n) {
 
 bool skinny_gemm_applies(int64_t rows, int64_t n, int64_t K) {
 #ifdef __AVX512F__
-  // Weights of >= 2 MiB do not stay in this VM's caches between steps (they are what the sgemm
-  // path streams slowly); below that sgemm's packed panels are reused and win.
-  return rows >= 2 && rows <= kMaxRows && K >= 64 && n * K >= (int64_t{1} << 19);
+  // Weights of >= kSkinnyMinFloats (crossovers.h) do not stay in cache between steps (they are
+  // what the sgemm path streams slowly); below that sgemm's packed panels are reused and win.
+  return rows >= 2 && rows <= kMaxRows && K >= kSkinnyMinK && n * K >= kSkinnyMinFloats;
 #else
   (void)rows, (void)n, (void)K;
   return false;
@@ -103,11 +104,10 @@ bool skinny_gemm(const float* x, int64_t ldx, const float* w, int64_t K, float* 
   // micro-tile then evict each other. Grow-only per thread: no allocation after the first call.
   const int64_t kx = K + 16;
   // A 64-byte load that straddles two cache lines costs two L1 accesses, and safetensors files
-  // put tensors at arbitrary 4-byte offsets: unaligned weight rows ran this kernel at ~65 instead
-  // of ~110 GFLOP/s in cache. When K is a multiple of 16 every weight row has the same
-  // misalignment `mis` (in floats), so the K blocks start after a peel of (16 - mis) % 16 columns
-  // and the x rows are packed at the same offset from a 64-byte boundary: every full-width load
-  // of the main loop is then aligned.
+  // put tensors at arbitrary 4-byte offsets. When K is a multiple of 16 every weight row has the
+  // same misalignment `mis` (in floats), so the K blocks start after a peel of (16 - mis) % 16
+  // columns and the x rows are packed at the same offset from a 64-byte boundary: every
+  // full-width load of the main loop is then aligned.
   const uintptr_t waddr = reinterpret_cast<uintptr_t>(w);
   const int64_t mis = (K % 16 == 0 && waddr % 4 == 0) ? static_cast<int64_t>((waddr / 4) % 16) : 0;
   const int64_t kpeel = (16 - mis) % 16;

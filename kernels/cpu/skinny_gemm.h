@@ -1,7 +1,7 @@
 // Internal to kernels/cpu and its tests: y[rows, n] (+)= x[rows, K] w[n, K]^T for a few rows
 // against a weight too large for the caches (the DiT head at batch 1: 17 rows against 9-38 MB
 // matrices). OpenBLAS packs such a weight panel by panel and runs its 16-row micro-kernel plus a
-// 1-row edge, i.e. it streams the weight at 5-9 GB/s (docs/PERFORMANCE.md); this kernel reads each
+// 1-row edge, i.e. it streams the weight slowly (docs/PERFORMANCE.md); this kernel reads each
 // weight row once, as dot products against every row of x, at the FMA rate. The model loader
 // packs such weights for the panel kernel's streaming path, which reads them faster
 // (panel_gemm.h); this kernel serves the calls without panels (`linear` on an unpacked weight).

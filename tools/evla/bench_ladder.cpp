@@ -140,8 +140,8 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
         }
         hooks.push_back(ms - seg_ms);
       }
-      // The hooks' cost is a difference of two timers over a few steps: one preempted step
-      // (tens of us on this shared VM) would dominate a mean, so the median is reported.
+      // The hooks' cost is a difference of two timers over a few steps: one preempted step on a
+      // shared machine would dominate a mean, so the median is reported.
       t.hooks_ms = median(hooks);
       t.scheduler_ms = median(sched_ms);
       double sum = 0;
