@@ -1,5 +1,5 @@
 // The kernel interface. Every op of the model is one function here; kernels/cpu implements them
-// (kernels/vulkan will implement the same list on device buffers). Shapes and formulas are those of
+// (kernels/vulkan/ops.h has the same list on device buffers). Shapes and formulas are those of
 // docs/MODEL.md. All tensors are F32, 2-D [rows, cols] with a row stride unless stated; outputs
 // never alias inputs unless stated ("in place").
 #pragma once

@@ -157,8 +157,8 @@ void ComputeLadder::decide() {
   rec_.in_window = window_left_ > 0;
   Decision d;
   if (!xi_.finite() || !state_ok_) {
-    // A non-finite signal never drives reuse: full compute, counted (issue 9's safety rule). It
-    // overrides a running reuse window too (safety before schedule shape).
+    // A non-finite signal never drives reuse: full compute, counted (docs/ROBUSTNESS.md,
+    // "Scheduler safety"). It overrides a running reuse window too (safety before schedule shape).
     d = Decision{0, 0};
     rec_.mask = ActionMask::only(0, 0);
     rec_.in_window = false;

@@ -61,7 +61,7 @@ class StridePolicy : public SchedulingPolicy {
 };
 
 // The rule teacher. Backbone: the more similar the layer-0 states are to the anchor, the more
-// reuse: rho >= rho_thresholds[j-1] allows level j. Head: fast or gripper motion needs fresh
+// reuse: rho >= rho[j-1] allows level j. Head: fast or gripper motion needs fresh
 // refinement (0), slow smooth transport reuses most (2), otherwise the middle (1).
 struct ThresholdParams {
   float rho[4] = {0.90f, 0.95f, 0.97f, 0.985f};  // for levels 1, 2, 3, 4

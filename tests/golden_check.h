@@ -36,7 +36,7 @@ struct SegmentRecorder : ExecutionHooks {
 };
 
 // F32 through a few layers of F32 math against a float64 reference: 1e-5 relative per segment
-// is the order the issue asks for (measured: at most 1.8e-6, in the ddim head steps).
+// (docs/PYTHON.md, "Measured float32 vs float64").
 constexpr double kTolerance = 1e-5;
 
 // Checks every segment output and the chunk against the reference; returns the largest

@@ -801,7 +801,7 @@ TEST_CASE("hostile input: --config writes random weights only inside a private t
   CHECK(d1 == d2);
   CHECK(Policy::load(d1) != nullptr);
 
-  // A link planted at the old predictable path is never followed.
+  // A link planted at the predictable path $TMPDIR/evla-random-<name>-<seed> is never followed.
   fs::create_directory_symlink(victim, tmp + "/evla-random-tiny-5");
   tool::ModelSource{"", cfg, 5}.resolve();
   CHECK(empty_dir(victim));

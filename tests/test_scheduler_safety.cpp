@@ -1,4 +1,4 @@
-// Scheduler safety (issue 9): NaN/Inf in a signal or hidden state forces full compute and is
+// Scheduler safety (docs/ROBUSTNESS.md): NaN/Inf in a signal or hidden state forces full compute and is
 // counted; a bad state neither runs nor poisons later steps; a non-finite action chunk is never
 // returned, not even in the caller's buffer. (The reuse cap: test_scheduler_ladder.cpp.)
 #include <doctest/doctest.h>

@@ -1,6 +1,6 @@
 // DART-style demonstrations (RunnerOptions::action_noise_m) and the long replanning episodes they
-// produce: the expert's plan rotation stays a rotation (it used to square its own scale error
-// every call and overflow after ~60 calls).
+// produce: the expert's plan rotation stays a rotation (a plan that squared its own scale error
+// every call would overflow after ~60 calls).
 #include <doctest/doctest.h>
 
 #include <cmath>

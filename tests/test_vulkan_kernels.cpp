@@ -1,7 +1,7 @@
 // Vulkan kernels against CPU references at awkward shapes, judged by NMSE, with guard regions
 // around every output (out-of-bounds writes fail the test) and the validation layer on.
 // linear is compared with evla::cpu::linear; the other kernels with naive double-precision
-// references of docs/MODEL.md (the CPU kernels of kernels/cpu are being written in parallel).
+// references of docs/MODEL.md (tests/test_vulkan_vs_cpu.cpp compares them with kernels/cpu).
 #include <doctest/doctest.h>
 
 #include <algorithm>

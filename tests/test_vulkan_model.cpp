@@ -200,7 +200,8 @@ EVLA_VK_TEST("vulkan: no heap allocation by the runtime in 25 steps after warm-u
   }
   // The stepping thread's allocations outside driver calls (tools/evla/alloc_counter.h): lavapipe
   // itself allocates inside vkQueueSubmit and on its worker threads, reported, not counted.
-  // 25 steps, not the CPU test's 100: each step is ~80 ms on lavapipe under the validation layer.
+  // 25 steps, not the CPU test's 100: a step on lavapipe under the validation layer is slow
+  // (docs/VULKAN.md, "Tests").
   for (const char* name : {"golden_flow", "golden_ddim"}) {
     auto p = Policy::load(test::data_path(name), on_vulkan());
     tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");

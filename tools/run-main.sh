@@ -9,7 +9,7 @@
 # chunks, default act:-0.5; docs/SIM.md), HEAD_REUSE (default aligned) and PROBE (default
 # last-probe: the settings the committed scheduler was trained under; docs/SCHEDULER.md), LATENCY
 # (default flops: the robot-72ms device profile), BACKEND (cpu, auto or vulkan; default cpu: on a
-# machine with only lavapipe, Vulkan runs ~50x slower than the CPU).
+# machine with only lavapipe, Vulkan is much slower than the CPU; docs/VULKAN.md).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 [ -x "$here/build/evla" ] || bash "$here/tools/setup.sh"

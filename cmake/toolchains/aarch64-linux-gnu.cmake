@@ -50,8 +50,8 @@ endif()
 
 # ctest (and any try_run) runs the aarch64 binaries under qemu-user. With the multiarch libc6:arm64
 # installed (/lib/ld-linux-aarch64.so.1; tools/cross-build.sh installs it) qemu runs WITHOUT -L:
-# measured here (qemu 7.2, Debian 12), `-L /usr/aarch64-linux-gnu` makes every program that starts
-# a thread hang (a bare std::thread create+join never returns; the same binary without -L: 0.2 s).
+# with qemu 7.2 (Debian 12), `-L /usr/aarch64-linux-gnu` makes every program that starts a thread
+# hang (a bare std::thread create+join never returns; docs/BOARDS.md, "Known failures").
 # -L /usr/aarch64-linux-gnu (the cross toolchain's libc) only when the multiarch loader is missing.
 if(EXISTS /usr/bin/qemu-aarch64)
   set(_evla_qemu /usr/bin/qemu-aarch64)

@@ -1,4 +1,4 @@
-// Backend choice (issue 4, "Fallback"): --backend auto|cpu|vulkan.
+// Backend choice (docs/VULKAN.md, "Backend choice" and "Fallback"): --backend auto|cpu|vulkan.
 //  - cpu: the CPU kernels.
 //  - vulkan: the Vulkan device (the chosen one, or the override); any failure is a VulkanError.
 //  - auto: Vulkan only when the chosen device is a GPU (not a CPU-type device such as lavapipe)

@@ -1,5 +1,5 @@
-// Kernel micro-benchmarks on the Vulkan device (for `evla bench kernels --backend vulkan`;
-// `evla devices --bench` runs them now). Each case records `reps` dispatches of one kernel into
+// Kernel micro-benchmarks on the Vulkan device (`evla bench kernels --backend vulkan` and
+// `evla devices --bench` run them). Each case records `reps` dispatches of one kernel into
 // one command buffer (the automatic barriers serialise them, as in a model step), submits it
 // once to warm up, then times `rounds` submits by wall clock; ms is per dispatch.
 #pragma once

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One prepared device check for a machine with a real GPU (issue 4, "Benchmarks"): builds the
+# One prepared device check for a machine with a real GPU (docs/VULKAN.md, "Benchmarks"): builds the
 # Vulkan backend, lists the devices, runs the Vulkan parity tests and the kernel benchmark on the
 # chosen device and, when PyTorch with CUDA is importable, times matmul and attention there on the
 # same shapes. Everything goes to $OUT (default ./gpu_check_out). Usage, from the repository root:

@@ -1,5 +1,5 @@
 // evla: the command-line program. Each subcommand lives in its own cmd_*.cpp and registers itself
-// through register_command (tools/evla/command.h), so adding one touches no other file.
+// with a static Registrar (tools/evla/command.h), so adding one touches no other file.
 #include <CLI/CLI.hpp>
 #include <cstdio>
 #include <iostream>

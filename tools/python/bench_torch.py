@@ -1,4 +1,4 @@
-"""PyTorch-eager peer benchmark of one full control step at batch 1 (issue 2, "Performance").
+"""PyTorch-eager peer benchmark of one full control step at batch 1 (docs/PYTHON.md, "Benchmark").
 
     OPENBLAS_NUM_THREADS=1 /usr/bin/python3 tools/python/bench_torch.py MODEL_DIR --threads 1
     OPENBLAS_NUM_THREADS=1 /usr/bin/python3 tools/python/bench_torch.py \

@@ -1,4 +1,4 @@
-"""Agreement golden case for a trained model (issue 5, item 5).
+"""Agreement golden case for a trained model (docs/TRAINING.md, "Agreement golden case").
 
     /usr/bin/python3 tools/python/make_agreement.py --model models/tiny-gr00t \
         --episode /work/data/demos2/visual_matching/pick_place/ep_1000299 --call 6 \

@@ -1,4 +1,4 @@
-"""Writes the "tiny" benchmark configs of issue 2 and prints their parameter counts per module.
+"""Writes the "tiny" benchmark configs and prints their parameter counts per module.
 
     /usr/bin/python3 tools/python/make_tiny_config.py [--out tools/python/configs]
 

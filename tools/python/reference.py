@@ -1,4 +1,4 @@
-"""Golden reference generator for the C++ whole-model tests (issue 2, item 8).
+"""Golden reference generator for the C++ whole-model tests (docs/PYTHON.md).
 
     /usr/bin/python3 tools/python/reference.py --out tests/data
 

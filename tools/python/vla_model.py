@@ -794,7 +794,7 @@ class VLA(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------
-# Training losses (the trainer of issue 5 reuses these)
+# Training losses (train_policy.py uses these)
 
 def sample_flow_t(B, device, alpha=1.5, beta=1.0, noise_s=0.999):
     """GR00T N1.5: s ~ Beta(alpha, beta), t = (noise_s - s) / noise_s, t in (0, 1]
