@@ -50,7 +50,7 @@ if(EVLA_FUZZ)
   add_link_options(-fsanitize=address,undefined)
 endif()
 
-# One library per folder of DESIGN.md. Sources are globbed so each part's files stay local to it.
+# One library per folder (docs/ARCHITECTURE.md). Sources are globbed so each part's files stay local to it.
 file(GLOB EVLA_KERNELS_SRC CONFIGURE_DEPENDS kernels/*.cpp kernels/cpu/*.cpp)
 add_library(evla_kernels STATIC ${EVLA_KERNELS_SRC})
 target_include_directories(evla_kernels PUBLIC ${CMAKE_SOURCE_DIR})

@@ -22,7 +22,7 @@ enum class ProbeMode {
   LastProbe,   // the decision uses the rho of the most recent step that ran layer 0
 };
 enum class Level1Form {
-  ResidualDelta,  // input_of_last = h1_t + (u - h1_tau)   (DESIGN.md default)
+  ResidualDelta,  // input_of_last = h1_t + (u - h1_tau)   (default; docs/ARCHITECTURE.md)
   PlainReuse,     // input_of_last = u                      (ablation)
 };
 
@@ -37,7 +37,7 @@ struct LadderOptions {
   // two calls. Each call first moves every cached Delta^m up by this many rows (the tail repeats
   // the last row) and ScheduledPolicy advances x^0 along the episode's noise stream by as many,
   // so a reused step continues the cached plan instead of replaying its start. 0: the fixed
-  // form of DESIGN.md (deltas applied row for row, one x^0 per episode).
+  // form (deltas applied row for row, one x^0 per episode; docs/SCHEDULER.md, "Head reuse").
   int head_shift = 0;
   // Within-call head reuse (ours): a reused refinement step m adds this call's own Delta^0
   // (step 0 always runs fresh at lH >= 1) instead of a cached delta of an earlier call, as
@@ -58,7 +58,8 @@ struct StepRecord {
   double flops = 0;           // model FLOPs executed plus the scheduler's own
   double scheduler_flops = 0;
   // Wall time of the scheduler's own work this step: the motion signals, the CKA probe (and
-  // its anchor update) and the decision; not the cache copies (issue 7's "scheduler + CKA").
+  // its anchor update) and the decision; not the cache copies (docs/PERFORMANCE.md's
+  // "scheduler + CKA").
   double scheduler_seconds = 0;
 };
 

@@ -1,5 +1,5 @@
-// The two compute ladders of ElegantVLA (DESIGN.md, "The two ladders"): backbone level lB in 0..4,
-// head level lH in 0..2, their action masks, and what each level reuses.
+// The two compute ladders of ElegantVLA (docs/ARCHITECTURE.md, "The two ladders"): backbone
+// level lB in 0..4, head level lH in 0..2, their action masks, and what each level reuses.
 #pragma once
 #include <array>
 #include <cstdint>

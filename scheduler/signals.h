@@ -1,4 +1,4 @@
-// Scheduler signals xi_t = [rho, v_grip, v_trans, v_rot, p] (DESIGN.md, "Scheduler signals"), and
+// Scheduler signals xi_t = [rho, v_grip, v_trans, v_rot, p] (docs/SCHEDULER.md, "Signals"), and
 // ours: the image change of camera 0 and of the other cameras since the anchor frame
 // (scheduler/image_change.h), and the age of the cached backbone.
 #pragma once

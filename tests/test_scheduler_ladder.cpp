@@ -1,5 +1,6 @@
 // The compute ladders on the model's hooks: which segments each level executes, reuse windows and
-// masks, and the exactness properties of level 1 and head reuse (DESIGN.md, "The two ladders").
+// masks, and the exactness properties of level 1 and head reuse (docs/ARCHITECTURE.md, "The two
+// ladders").
 #include <doctest/doctest.h>
 
 #include <cmath>

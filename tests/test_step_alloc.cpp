@@ -1,4 +1,4 @@
-// Policy::step performs no heap allocation after warm-up (DESIGN.md, "One control step").
+// Policy::step performs no heap allocation after warm-up (docs/ARCHITECTURE.md, "Folders").
 #include <doctest/doctest.h>
 
 #include <cstdlib>

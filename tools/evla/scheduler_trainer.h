@@ -1,5 +1,5 @@
 // Two-stage Maskable PPO training of the learned scheduler on closed-loop simulator rollouts with
-// the frozen VLA (DESIGN.md, "Scheduling policies"). Rewards per decision:
+// the frozen VLA (docs/SCHEDULER.md, "Learned scheduler and Maskable PPO"). Rewards per decision:
 //   stage 1: r = -lambda_C FLOPs_t/FLOPs_full - lambda_B |lB - teacher_B|/4 - lambda_H |lH - teacher_H|/2
 //              - lambda_R k(lB)/3, plus r_succ at the episode's last decision if the task succeeded;
 //   stage 2: the same without the two teacher terms.
