@@ -1,6 +1,6 @@
 """Where do a policy's grasping episodes fail? Counts per task from recorded rollouts.
 
-    /usr/bin/python3 tools/python/failure_modes.py /work/data/s5/dagger2-tiny-gr00t-wrist/visual_matching
+    /usr/bin/python3 tools/python/experiments/failure_modes.py /work/data/s5/dagger2-tiny-gr00t-wrist/visual_matching
 
 Reads `evla eval --record-expert` (or `evla sim --record`) folders, <dir>/<task>/ep_*/, and sorts
 every episode of the tasks that grasp a cube (pick_place, stack, move_near, conveyor_pick) into the

@@ -1,6 +1,6 @@
 """How much does a trained policy's action depend on its observation? (precision probe)
 
-    /usr/bin/python3 tools/python/cond_probe.py --model models/tiny-cogact-wrist \
+    /usr/bin/python3 tools/python/experiments/cond_probe.py --model models/tiny-cogact-wrist \
         --data /work/data/s8/dagger7-tiny-gr00t-wrist
 
 Draws --samples recorded samples (the trainer's batcher: task-balanced, images un-augmented,
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))  # tools/python: vla_model, dataset, ...
 import dataset as ds  # noqa: E402
 import train_policy as tp  # noqa: E402
 import vla_model as vm  # noqa: E402

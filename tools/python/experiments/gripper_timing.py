@@ -1,6 +1,6 @@
-"""When does a model close the gripper, compared with the expert? (issue 5 diagnostics)
+"""When does a model close the gripper, compared with the expert? (a training diagnostic)
 
-    /usr/bin/python3 tools/python/gripper_timing.py --model models/tiny-cogact-wrist \
+    /usr/bin/python3 tools/python/experiments/gripper_timing.py --model models/tiny-cogact-wrist \
         --episodes "/work/data/s5/dagger2-tiny-cogact-wrist/visual_matching/pick_place/ep_*" --count 40
 
 Reads recorded episodes (`evla sim --record` or `evla eval --record-expert`, two-camera models need
@@ -20,7 +20,7 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tools/python
 import vla_model as vm  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 """Does a trained policy look at the image, or copy the arm's own motion? (the copycat shortcut)
 
-    /usr/bin/python3 tools/python/probe_shortcut.py --model models/tiny-gr00t \
+    /usr/bin/python3 tools/python/experiments/probe_shortcut.py --model models/tiny-gr00t \
         --episodes /work/data/demos2/visual_matching/pick_place --calls 0 3 8
 
 For recorded expert episodes (the last --count of the folder, by name), at agent call c, the
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))  # tools/python: vla_model, dataset, ...
 import vla_model as vm  # noqa: E402
 
 MODES = ("own images", "other episode images", "home state")

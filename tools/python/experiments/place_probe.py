@@ -1,6 +1,6 @@
-"""Is the placing offset readable from a model's features, or from the pixels at all? (issue 5)
+"""Is the placing offset readable from a model's features, or from the pixels at all?
 
-    /usr/bin/python3 tools/python/place_probe.py --model models/tiny-gr00t-wrist \
+    /usr/bin/python3 tools/python/experiments/place_probe.py --model models/tiny-gr00t-wrist \
         --data /work/data/s10/dagger-c7 /work/data/s10/dagger-c6 --task stack
 
 Takes every agent call of the recorded episodes (`evla eval --record-expert` or `evla sim
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tools/python
 import vla_model as vm  # noqa: E402
 
 

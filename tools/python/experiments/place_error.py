@@ -1,8 +1,8 @@
-"""How far off does a model place a held cube, and is the error the same from call to call? (issue 5)
+"""How far off does a model place a held cube, and is the error the same from call to call?
 
     evla eval --model models/tiny-gr00t-wrist --tasks stack --episodes 60 --seed 5001000 \
         --threads 1 --execute-actions 2 --record-expert /tmp/rec/visual_matching
-    /usr/bin/python3 tools/python/place_error.py --model models/tiny-gr00t-wrist \
+    /usr/bin/python3 tools/python/experiments/place_error.py --model models/tiny-gr00t-wrist \
         --episodes "/tmp/rec/*/stack/ep_*"
 
 Takes every agent call of the recorded episodes (two-camera models need wrist.npy) where the arm
@@ -28,7 +28,7 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tools/python
 import vla_model as vm  # noqa: E402
 
 
