@@ -30,7 +30,12 @@ std::unique_ptr<Policy> Policy::load(const std::string& dir, const PolicyOptions
     throw Error("backend '" + options.backend + "': expected cpu, auto or vulkan");
   p->backend_ = "cpu";
   cpu::init_blas_single_thread();
-  p->pool_ = std::make_unique<ThreadPool>(options.threads);
+  if (options.pool) {
+    p->pool_ = options.pool;
+  } else {
+    p->own_pool_ = std::make_unique<ThreadPool>(options.threads);
+    p->pool_ = p->own_pool_.get();
+  }
   if (options.verify_checksum) verify_model_checksum(dir);
   p->model_ = load_model(dir, *p->pool_);
   const std::string vocab = (fs::path(dir) / "vocab.txt").string();

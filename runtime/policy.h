@@ -35,10 +35,16 @@ struct PolicyOptions {
   vk::Context* vulkan_context = nullptr;
   // Verify model.safetensors against <dir>/checksum.txt when that file exists (--no-checksum).
   bool verify_checksum = true;
+  // A thread pool to use instead of creating one of `threads` (borrowed; must outlive the
+  // policy). Policies that share a pool must step one at a time (evla serve's step thread).
+  ThreadPool* pool = nullptr;
 };
 
 class Policy {
  public:
+  // Bytes of the last instruction kept without allocating (a longer one allocates once).
+  static constexpr size_t kInstructionReserve = 1024;
+
   // Loads <dir>/config.json, model.safetensors, vocab.txt; every error names the file.
   static std::unique_ptr<Policy> load(const std::string& dir, const PolicyOptions& options = {});
 
@@ -79,11 +85,11 @@ class Policy {
   void scale_noise_rows(int first_row);  // rows first_row.. of x^0 times noise_scale_
   std::string dir_, backend_, backend_log_;
   std::unique_ptr<vk::Context> own_context_;  // declared before model_: destroyed after it
-  std::unique_ptr<ThreadPool> pool_;
+  std::unique_ptr<ThreadPool> own_pool_;
+  ThreadPool* pool_ = nullptr;  // own_pool_ or PolicyOptions::pool
   std::unique_ptr<VlaModel> model_;
   Tokenizer tok_;
   ExecutionHooks* hooks_ = nullptr;
-  static constexpr size_t kInstructionReserve = 1024;  // bytes kept for the last instruction
   std::string last_instruction_;
   std::vector<int> ids_;
   std::vector<float> noise_;

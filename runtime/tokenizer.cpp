@@ -126,10 +126,11 @@ void Tokenizer::encode(std::string_view text, int max_tokens, std::vector<int>& 
       return;
     }
     ids.push_back(0);
-    if (warn_ && warned_.find(word) == warned_.end()) {
+    if (warn_ && warned_.size() < kMaxWarnedWords && warned_.find(word) == warned_.end()) {
       warned_.emplace(word, true);
-      std::cerr << "warning: instruction word '" << word << "' is not in " << source_
-                << "; using <unk>\n";
+      std::cerr << "warning: instruction word '" << printable(word) << "' is not in " << source_
+                << "; using <unk>" << (warned_.size() == kMaxWarnedWords ? " (further unknown words are not reported)" : "")
+                << "\n";
     }
   });
 }

@@ -19,8 +19,12 @@ class Tokenizer {
   // reserve it once to keep steps allocation-free.
   void encode(std::string_view text, int max_tokens, std::vector<int>& ids) const;
   int size() const { return static_cast<int>(words_.size()); }
-  // Unknown-word warnings on stderr (on by default; the fuzzer turns them off).
+  // Unknown-word warnings on stderr (on by default; the fuzzer turns them off). At most
+  // kMaxWarnedWords distinct words are reported (and remembered), so instructions from a
+  // network client cannot grow the set without bound; one line says when the rest go unreported.
   void set_warnings(bool on) { warn_ = on; }
+  static constexpr size_t kMaxWarnedWords = 256;
+  size_t warned_words() const { return warned_.size(); }
   const std::string& word(int id) const { return words_[id]; }
 
  private:

@@ -116,6 +116,21 @@ TEST_CASE("io: tokenizer maps an unknown word to <unk> with one warning per word
   CHECK(contains(err, "warning: instruction word 'zebra' is not in models/m/vocab.txt; using <unk>"));
 }
 
+TEST_CASE("io: tokenizer reports at most kMaxWarnedWords unknown words (a network client cannot grow the set)") {
+  Tokenizer t = Tokenizer::from_words(kWords, "vocab.txt");
+  std::vector<int> ids;
+  CaptureCerr cap;
+  for (int i = 0; i < 40; ++i) {
+    std::string text;
+    for (int w = 0; w < 10; ++w) text += "unknown" + std::to_string(i * 10 + w) + " ";
+    t.encode(text, 16, ids);
+  }
+  CHECK(t.warned_words() == Tokenizer::kMaxWarnedWords);
+  const std::string err = cap.text();
+  CHECK(count_of(err, "warning:") == int(Tokenizer::kMaxWarnedWords));
+  CHECK(count_of(err, "further unknown words are not reported") == 1);
+}
+
 TEST_CASE("io: tokenizer bad input: empty instruction") {
   Tokenizer t = Tokenizer::from_words(kWords, "vocab.txt");
   std::vector<int> ids = {9, 9};

@@ -1,0 +1,107 @@
+#include "serve/session.h"
+
+#include <chrono>
+#include <cmath>
+
+#include "runtime/error.h"
+#include "scheduler/factory.h"
+
+namespace evla::serve {
+
+const char* reset_reason_name(ResetReason r) {
+  switch (r) {
+    case ResetReason::None: return "none";
+    case ResetReason::Key: return "key";
+    case ResetReason::StateJump: return "state_jump";
+  }
+  return "?";
+}
+
+Session::Session(std::unique_ptr<Policy> policy, const Mapping& mapping, const SessionOptions& opt, StepThread* steps)
+    : policy_(std::move(policy)), opt_(opt), steps_(steps), mapper_(mapping, policy_->model().config()) {
+  if (opt_.episode_steps < 1) throw Error("episode steps: " + std::to_string(opt_.episode_steps) + " must be >= 1");
+  if (!opt_.scheduler.empty() && opt_.scheduler != "none") {
+    scheduler_ = sched::make_scheduling_policy(opt_.scheduler);
+    scheduled_ = std::make_unique<sched::ScheduledPolicy>(*policy_, *scheduler_, opt_.ladder);
+  }
+  const ModelConfig& c = policy_->model().config();
+  chunk_ = policy_->make_chunk();
+  last_state_.assign(static_cast<size_t>(c.head.state_dim), 0.f);
+
+  // Warm-up: steps on a mid-grey frame at the mean state touch every buffer and fill the
+  // per-thread scratch of the step thread, so the first client's first call is not slower.
+  std::vector<std::vector<uint8_t>> pixels(c.image.cameras,
+                                           std::vector<uint8_t>(size_t(c.image.height) * c.image.width * 3, 128));
+  std::vector<ImageView> views;
+  for (const auto& p : pixels) views.push_back(ImageView{p.data(), c.image.height, c.image.width});
+  std::vector<float> state = c.norm.state_mean;
+  state.resize(static_cast<size_t>(c.head.state_dim), 0.f);
+  // The longest instruction the model takes (max_text_tokens words): scratch that grows with the
+  // token count is then at its largest before the first client's call.
+  const Tokenizer& tok = policy_->tokenizer();
+  const std::string word = tok.size() > 2 ? tok.word(tok.size() - 1) : std::string("go");
+  std::string instruction;
+  for (int i = 0; i < c.llm.max_text_tokens; ++i) instruction += (i ? " " : "") + word;
+  const Observation obs{views, state, instruction};
+  reset();
+  for (int i = 0; i < opt_.warmup_steps; ++i) on_step_thread([&] { step_policy(obs); });
+  reset();
+}
+
+Session::~Session() = default;
+
+std::string Session::scheduler_name() const { return scheduler_ ? scheduler_->name() : std::string("none"); }
+
+void Session::reset() {
+  if (scheduled_) scheduled_->reset(opt_.seed, opt_.episode_steps);
+  else policy_->reset(opt_.seed);
+  episode_calls_ = 0;
+  have_last_state_ = false;
+}
+
+void Session::step_policy(const Observation& obs) {
+  const auto t0 = std::chrono::steady_clock::now();
+  try {
+    if (scheduled_) scheduled_->step(obs, chunk_);
+    else policy_->step(obs, chunk_);
+  } catch (const Error& e) {
+    // The tokenizer names the field "instruction": say which observation key that is.
+    const std::string msg = e.what();
+    if (msg.rfind("instruction", 0) == 0) throw Error(excerpt(mapper_.mapping().prompt, 160) + " (the " + msg + ")");
+    throw;
+  }
+  info_.step_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  info_.full_flops = policy_->model().full_step_flops();
+  if (scheduled_) {
+    const sched::StepRecord& r = scheduled_->record();
+    info_.flops = r.flops;
+    info_.backbone_level = r.decision.backbone;
+    info_.head_level = r.decision.head;
+  } else {
+    double f = 0;
+    for (const auto& s : policy_->model().last_stats()) f += s.flops;
+    info_.flops = f;
+    info_.backbone_level = info_.head_level = 0;
+  }
+}
+
+const StepInfo& Session::step(const MsgDocument& observation) {
+  mapper_.map(observation);
+  const Observation obs = mapper_.observation();
+  ResetReason reason = ResetReason::None;
+  if (mapper_.reset_requested()) {
+    reason = ResetReason::Key;
+  } else if (const StateJump& j = mapper_.mapping().state_jump; j.enabled() && have_last_state_) {
+    for (int i : j.indices)
+      if (std::fabs(double(obs.state[i]) - double(last_state_[i])) > j.max) reason = ResetReason::StateJump;
+  }
+  if (reason != ResetReason::None) reset();
+  on_step_thread([&] { step_policy(obs); });
+  info_.reset = reason;
+  info_.episode_step = episode_calls_++;
+  std::copy(obs.state.begin(), obs.state.end(), last_state_.begin());
+  have_last_state_ = true;
+  return info_;
+}
+
+}  // namespace evla::serve

@@ -1,0 +1,82 @@
+// One client's policy state on a server: its own Policy (with a ScheduledPolicy when a scheduler
+// is given), the observation mapper's buffers, the chunk, and the episode. Episodes start at
+// creation, on the mapping's reset key set true, and when the state jumps beyond the mapping's
+// bound: the scheduler's caches never carry across episodes (docs/SERVE.md, "Episodes").
+#pragma once
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "runtime/policy.h"
+#include "scheduler/scheduled_policy.h"
+#include "serve/mapping.h"
+#include "serve/msgpack_doc.h"
+#include "serve/step_thread.h"
+
+namespace evla::serve {
+
+struct SessionOptions {
+  std::string scheduler;        // a --scheduler spec; "" or "none": the policy without hooks
+  sched::LadderOptions ladder;  // --probe, --level1, --max-reuse, --head-reuse
+  uint64_t seed = 0;            // every episode's noise seed (so a reset equals a fresh session)
+  int episode_steps = 120;      // calls an episode is expected to take: the progress signal's T
+  int warmup_steps = 2;         // full steps on a synthetic observation at creation
+};
+
+enum class ResetReason { None, Key, StateJump };
+const char* reset_reason_name(ResetReason r);  // "none", "key", "state_jump"
+
+struct StepInfo {
+  double step_ms = 0;     // the policy step alone (on the step thread)
+  double flops = 0;       // executed, the scheduler's own included
+  double full_flops = 0;  // a full step of the model
+  int backbone_level = 0, head_level = 0;
+  int episode_step = 0;   // this call's index in its episode (0: the first)
+  ResetReason reset = ResetReason::None;  // why this call started a new episode
+};
+
+class Session {
+ public:
+  // Takes the loaded policy; runs the warm-up steps (through `steps` when given) and starts the
+  // first episode. Throws evla::Error for a bad scheduler spec or a mapping that does not fit.
+  Session(std::unique_ptr<Policy> policy, const Mapping& mapping, const SessionOptions& opt,
+          StepThread* steps = nullptr);
+  ~Session();
+
+  // One request: maps the observation (Error naming the key), starts a new episode when the
+  // reset key is true or the state jumped, runs the policy step on the step thread.
+  const StepInfo& step(const MsgDocument& observation);
+  // A new episode (fresh caches, the episode noise from the seed).
+  void reset();
+
+  const ActionChunk& chunk() const { return chunk_; }
+  const StepInfo& info() const { return info_; }
+  const Policy& policy() const { return *policy_; }
+  const Mapping& mapping() const { return mapper_.mapping(); }
+  const SessionOptions& options() const { return opt_; }
+  // The scheduler's name ("none" without one).
+  std::string scheduler_name() const;
+
+ private:
+  template <class Fn>
+  void on_step_thread(Fn&& fn) {
+    if (steps_) steps_->run(fn);
+    else fn();
+  }
+  void step_policy(const Observation& obs);  // on the step thread
+
+  std::unique_ptr<Policy> policy_;
+  SessionOptions opt_;
+  StepThread* steps_;
+  std::unique_ptr<sched::SchedulingPolicy> scheduler_;
+  std::unique_ptr<sched::ScheduledPolicy> scheduled_;
+  ObservationMapper mapper_;
+  ActionChunk chunk_;
+  StepInfo info_;
+  std::vector<float> last_state_;
+  bool have_last_state_ = false;
+  int episode_calls_ = 0;
+};
+
+}  // namespace evla::serve

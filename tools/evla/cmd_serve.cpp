@@ -1,0 +1,146 @@
+// evla serve: the policy behind openpi's websocket policy-server protocol (docs/SERVE.md). Only
+// the options live here; the server is serve/ (SessionPool, OpenpiServer).
+#include <csignal>
+#include <cstdio>
+#include <cstdlib>
+#include <ctime>
+#include <pthread.h>
+
+#include "runtime/error.h"
+#include "scheduler/factory.h"
+#include "serve/openpi_server.h"
+#include "serve/session_pool.h"
+#include "tools/evla/command.h"
+#include "tools/evla/model_source.h"
+
+namespace evla::tool {
+namespace {
+
+struct ServeArgs {
+  ModelSource source;
+  std::string protocol = "openpi", host = "127.0.0.1", mapping, api_key;
+  std::string scheduler, probe = "probe-first", level1 = "residual", head_reuse = "fixed";
+  int port = 8000, max_clients = 4, threads = 0, max_reuse = 0, execute_actions = 8, episode_steps = 120;
+  int max_message_mib = 16, stats_interval = 60;
+  double idle_timeout = 0;
+  uint64_t seed = 0;
+} args;
+
+void print_summary(serve::OpenpiServer& server, int seconds) {
+  const serve::LatencySummary s = server.take_server_latency();
+  const serve::LatencySummary p = server.take_policy_latency();
+  const serve::ServerCounters c = server.counters();
+  if (s.count == 0) {
+    std::printf("serve: last %d s: no requests (%llu clients so far, %llu closed on errors)\n", seconds,
+                (unsigned long long)c.clients, (unsigned long long)c.errors);
+  } else {
+    std::printf("serve: last %d s: %zu requests; server infer_ms p50 %.2f p99 %.2f max %.2f; policy step p50 %.2f "
+                "p99 %.2f max %.2f ms (%llu clients so far, %llu closed on errors)\n",
+                seconds, s.count, s.p50, s.p99, s.max, p.p50, p.p99, p.max, (unsigned long long)c.clients,
+                (unsigned long long)c.errors);
+  }
+  std::fflush(stdout);
+}
+
+int run_serve() {
+  if (args.protocol == "gr00t")
+    throw Error("--protocol gr00t: not implemented yet (the GR00T ZeroMQ protocol is a later step of issue 33); use --protocol openpi");
+  if (args.protocol != "openpi") throw Error("--protocol '" + args.protocol + "': expected openpi (or gr00t, not implemented yet)");
+  if (args.api_key.empty())
+    if (const char* k = std::getenv("EVLA_SERVE_API_KEY")) args.api_key = k;
+
+  // SIGINT / SIGTERM are taken by sigtimedwait below: blocked before any thread starts, so that
+  // every thread inherits the mask and none of them is interrupted.
+  sigset_t stop_signals;
+  sigemptyset(&stop_signals);
+  sigaddset(&stop_signals, SIGINT);
+  sigaddset(&stop_signals, SIGTERM);
+  pthread_sigmask(SIG_BLOCK, &stop_signals, nullptr);
+  std::signal(SIGPIPE, SIG_IGN);
+
+  serve::PoolOptions po;
+  po.model_dir = args.source.resolve();
+  po.policy.threads = args.threads;
+  po.mapping_file = args.mapping;
+  po.sessions = args.max_clients;
+  po.session.scheduler = args.scheduler;
+  po.session.seed = args.seed;
+  po.session.episode_steps = args.episode_steps;
+  if (!args.scheduler.empty()) {
+    sched::make_scheduling_policy(args.scheduler);  // a bad spec fails before the models load
+    po.session.ladder.probe = sched::parse_probe_mode(args.probe);
+    po.session.ladder.level1 = sched::parse_level1_form(args.level1);
+    po.session.ladder.max_reuse_steps = args.max_reuse;
+    sched::apply_head_reuse(args.head_reuse, args.execute_actions, po.session.ladder);
+  }
+  std::printf("evla serve: loading %d session(s) of %s ...\n", args.max_clients, po.model_dir.c_str());
+  std::fflush(stdout);
+  serve::SessionPool pool(po);
+
+  serve::OpenpiServerOptions so;
+  so.host = args.host;
+  so.port = args.port;
+  so.api_key = args.api_key;
+  so.limits.max_bytes = size_t(args.max_message_mib) << 20;
+  so.idle_timeout_s = args.idle_timeout;
+  serve::OpenpiServer server(pool, so);
+  const ModelConfig& c = pool.front().policy().model().config();
+  std::printf("evla serve: model %s, scheduler %s, %d session(s), %d thread(s); listening on %s (openpi protocol, "
+              "GET /healthz)%s\n",
+              excerpt(c.name).c_str(), pool.front().scheduler_name().c_str(), pool.size(), pool.thread_pool().size(),
+              server.address().c_str(), args.api_key.empty() ? "" : ", API key required");
+  std::fflush(stdout);
+  server.start();
+
+  for (;;) {
+    timespec wait{args.stats_interval, 0};
+    const int sig = sigtimedwait(&stop_signals, nullptr, &wait);
+    if (sig == SIGINT || sig == SIGTERM) {
+      std::printf("evla serve: %s, stopping\n", sig == SIGINT ? "SIGINT" : "SIGTERM");
+      break;
+    }
+    print_summary(server, args.stats_interval);
+  }
+  server.stop();
+  print_summary(server, args.stats_interval);
+  return 0;
+}
+
+Registrar reg{"serve",
+              [](CLI::App& app) {
+                auto* c = app.add_subcommand("serve", "serve the policy over a network protocol (openpi websocket; docs/SERVE.md)");
+                args.source.add_options(c);
+                c->add_option("--protocol", args.protocol, "openpi (gr00t: not implemented yet)")->capture_default_str();
+                c->add_option("--host", args.host, "address to listen on (0.0.0.0: every interface)")->capture_default_str();
+                c->add_option("--port", args.port, "TCP port (0: any free port)")->capture_default_str()->check(CLI::Range(0, 65535));
+                c->add_option("--mapping", args.mapping, "mapping file: observation keys -> cameras, state, prompt, reset (docs/SERVE.md)");
+                c->add_option("--max-clients", args.max_clients, "concurrent clients, each with its own session")
+                    ->capture_default_str()->check(CLI::Range(1, 256));
+                c->add_option("--api-key", args.api_key,
+                              "require 'Authorization: Api-Key <key>' at the handshake (or set EVLA_SERVE_API_KEY)");
+                c->add_option("--threads", args.threads, "threads of the shared thread pool (0: all cores)")
+                    ->check(CLI::NonNegativeNumber);
+                c->add_option("--scheduler", args.scheduler, "ElegantVLA scheduling policy (full, stride-K, threshold, learned:FILE, ...); default: none");
+                c->add_option("--probe", args.probe, "probe-first | last-probe");
+                c->add_option("--level1", args.level1, "residual | plain (level-1 form)");
+                c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)")
+                    ->check(CLI::NonNegativeNumber);
+                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned | within (docs/SCHEDULER.md)");
+                c->add_option("--execute-actions", args.execute_actions,
+                              "actions the client executes per call (for --head-reuse aligned)")
+                    ->check(CLI::PositiveNumber);
+                c->add_option("--episode-steps", args.episode_steps, "calls an episode is expected to take (the progress signal)")
+                    ->capture_default_str()->check(CLI::PositiveNumber);
+                c->add_option("--seed", args.seed, "noise seed of every episode")->capture_default_str();
+                c->add_option("--max-message-mib", args.max_message_mib, "largest observation message, MiB")
+                    ->capture_default_str()->check(CLI::Range(1, 1024));
+                c->add_option("--idle-timeout", args.idle_timeout, "seconds a client may wait between requests (0: no limit)")
+                    ->check(CLI::NonNegativeNumber);
+                c->add_option("--stats-interval", args.stats_interval, "seconds between latency lines")
+                    ->capture_default_str()->check(CLI::Range(1, 86400));
+                return c;
+              },
+              run_serve};
+
+}  // namespace
+}  // namespace evla::tool
