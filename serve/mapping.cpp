@@ -250,7 +250,7 @@ void ObservationMapper::map(const MsgDocument& doc) {
                           ": the state must be finite");
       const float f = static_cast<float>(x);
       if (!std::isfinite(f))
-        fail_obs(key, "[" + std::to_string(i) + "] = " + std::to_string(x) + " is outside the float32 range");
+        fail_obs(key, "[" + std::to_string(i) + "] = " + format_number(x) + " is outside the float32 range");
       state_[static_cast<size_t>(filled + i)] = f;
     }
     filled += len;

@@ -1,5 +1,7 @@
 #include "serve/msgpack_doc.h"
 
+#include <cstdio>
+
 #include <msgpack.hpp>
 
 #include "runtime/error.h"
@@ -159,13 +161,19 @@ const char* type_name(MsgType t) {
   return "?";
 }
 
+std::string format_number(double v) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%.9g", v);
+  return buf;
+}
+
 std::string describe(const MsgDocument& doc, uint32_t i) {
   const MsgNode& n = doc.node(i);
   switch (n.type) {
     case MsgType::Bool: return n.v.b ? "the boolean true" : "the boolean false";
     case MsgType::UInt: return "the integer " + std::to_string(n.v.u);
     case MsgType::Int: return "the integer " + std::to_string(n.v.i);
-    case MsgType::Float: return "the float " + std::to_string(n.v.f);
+    case MsgType::Float: return "the float " + format_number(n.v.f);
     case MsgType::Str: return "the string '" + excerpt(doc.bytes(i), 40) + "'";
     case MsgType::Bin: return "binary data of " + std::to_string(n.count) + " bytes";
     case MsgType::Array: return "an array of " + std::to_string(n.count) + " values";

@@ -64,5 +64,7 @@ class MsgDocument {
 // "a map", "a string 'abc'", "the integer 3", ...: a node described for error messages (bounded).
 std::string describe(const MsgDocument& doc, uint32_t i);
 const char* type_name(MsgType t);
+// A double as "%.9g" (1e+300, 0.25, nan).
+std::string format_number(double v);
 
 }  // namespace evla::serve

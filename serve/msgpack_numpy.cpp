@@ -127,8 +127,10 @@ NdArray decode_ndarray(const MsgDocument& doc, uint32_t i, std::string_view fiel
     if (e.type != MsgType::UInt || e.v.u > (uint64_t{1} << 40))
       fail(field, "shape[" + std::to_string(k) + "] must be a non-negative integer (at most 2^40), got " + describe(doc, d));
     a.shape[k] = static_cast<int64_t>(e.v.u);
-    if (!checked_mul(bytes, a.shape[k], bytes))
-      fail(field, "shape " + a.shape_text() + " overflows");
+    if (!checked_mul(bytes, a.shape[k], bytes)) {
+      a.rank = k + 1;  // the dimensions read so far
+      fail(field, "shape " + a.shape_text() + "... overflows");
+    }
   }
   const uint64_t have = doc.node(data).count;
   if (static_cast<uint64_t>(bytes) != have) {

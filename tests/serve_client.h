@@ -21,6 +21,7 @@ struct Frame {
   enum Kind { Binary, Text, Closed, Failed } kind = Failed;
   std::string data;    // the message (Binary, Text) or the error (Failed)
   int close_code = 0;  // Closed: the server's close code
+  bool timed_out = false;  // Failed: nothing came within the timeout
 };
 
 // Runs one asynchronous operation on `ioc` for at most `timeout_s`; on timeout closes `sock`
@@ -78,6 +79,7 @@ class WsClient {
     } else if (ec) {
       f.kind = Frame::Failed;
       f.data = ec.message();
+      f.timed_out = ec == asio::error::timed_out;
     } else {
       f.kind = ws_.got_text() ? Frame::Text : Frame::Binary;
       f.data = beast::buffers_to_string(buf.data());
@@ -92,7 +94,7 @@ class WsClient {
   }
   // Sends the observation and returns the response (Binary) or what came instead.
   Frame infer(const std::string& bytes) {
-    if (!send(bytes)) return Frame{Frame::Failed, "send failed", 0};
+    if (!send(bytes)) return Frame{Frame::Failed, "send failed", 0, false};
     return recv();
   }
   void close() {

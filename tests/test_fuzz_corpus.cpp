@@ -28,7 +28,8 @@ const Target kTargets[] = {{"safetensors", evla::fuzz::safetensors},
                            {"config", evla::fuzz::config},
                            {"tokenizer", evla::fuzz::tokenizer},
                            {"episode", evla::fuzz::episode},
-                           {"run_op", evla::fuzz::run_op}};
+                           {"run_op", evla::fuzz::run_op},
+                           {"serve", evla::fuzz::serve}};
 
 std::vector<uint8_t> read_bytes(const fs::path& p) {
   std::ifstream f(p, std::ios::binary);

@@ -138,7 +138,7 @@ TEST_CASE("serve mapping: the mapper reads images, state and prompt, and names t
   refuses(test::openpi_observation(o).remove("observation/state").f32("observation/state", nan_state),
           {"observation/state: [3] is NaN"});
   refuses(test::openpi_observation(o).remove("observation/state").f64("observation/state", inf_state),
-          {"observation/state: [5] = ", "outside the float32 range"});
+          {"observation/state: [5] = 1e+300 is outside the float32 range"});
   refuses(test::openpi_observation(o).remove("observation/state").f32("observation/state", {1, 2, 3}),
           {"observation/state: 3 values, the model expects 8 (head.state_dim)"});
   refuses(test::openpi_observation(o).remove("observation/state").array("observation/state", "|u1", {8}, big, 8),

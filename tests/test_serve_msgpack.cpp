@@ -148,7 +148,8 @@ TEST_CASE("serve msgpack-numpy: malformed arrays are refused naming the field") 
   refuses(MsgMap::pack_array("<c8", {1}, f, 4), {"dtype '<c8' is not supported"});
   refuses(MsgMap::pack_array("<f4", {-1}, f, 4), {"shape[0] must be a non-negative integer"});
   refuses(MsgMap::pack_array("<f4", {int64_t{1} << 41}, f, 4), {"shape[0] must be a non-negative integer"});
-  refuses(MsgMap::pack_array("<f4", {int64_t{1} << 40, int64_t{1} << 40, int64_t{1} << 40}, f, 4), {"overflows"});
+  refuses(MsgMap::pack_array("<f4", {int64_t{1} << 40, int64_t{1} << 40, int64_t{1} << 40}, f, 4),
+          {"shape [1099511627776, 1099511627776]... overflows"});
   // A map that is not an array, an array of wrong parts.
   refuses(MsgMap().str("x", "y").bytes(), {"observation/state", "without the key __ndarray__"});
   msgpack::sbuffer b;

@@ -30,7 +30,7 @@ struct TestServer {
   std::vector<std::string> log;
 
   explicit TestServer(int sessions, const std::string& scheduler = "", const std::string& api_key = "",
-                      size_t max_bytes = size_t{16} << 20, uint64_t seed = 0) {
+                      size_t max_bytes = size_t{16} << 20, uint64_t seed = 0, double handshake_s = 10, double idle_s = 0) {
     serve::PoolOptions po;
     po.model_dir = test::data_path("golden_flow");
     po.policy.threads = 1;
@@ -43,6 +43,8 @@ struct TestServer {
     so.port = 0;
     so.api_key = api_key;
     so.limits.max_bytes = max_bytes;
+    so.handshake_timeout_s = handshake_s;
+    so.idle_timeout_s = idle_s;
     so.log = [this](const std::string& line) {
       std::lock_guard<std::mutex> lock(log_mutex);
       log.push_back(line);
@@ -337,4 +339,24 @@ TEST_CASE("serve server: stop() ends connected clients and returns; binding a us
   so.host = "not a host name";
   so.port = 0;
   test::check_error_mentions([&] { serve::OpenpiServer(*ts->pool, so); }, {"--host 'not a host name': not an IP address or host name"});
+}
+
+TEST_CASE("serve server: a client silent in its handshake, or idle past --idle-timeout, is disconnected") {
+  TestServer ts(1, "", "", size_t{16} << 20, 0, 0.3, 0.3);
+  test::asio::io_context ioc;
+  test::tcp::socket raw(ioc);
+  const test::tcp::endpoint ep(test::asio::ip::make_address("127.0.0.1"), static_cast<unsigned short>(ts.port()));
+  REQUIRE(!test::run_op(ioc, raw, [&](auto h) { raw.async_connect(ep, h); }));
+  char byte = 0;
+  // Nothing sent: the server's deadline closes the socket (a read ends with EOF, not our timeout).
+  const auto ec = test::run_op(ioc, raw, [&](auto h) { raw.async_read_some(test::asio::buffer(&byte, 1), h); }, 10);
+  CHECK(ec == test::asio::error::eof);
+  WsClient idle(ts.port());
+  REQUIRE(idle.open());
+  REQUIRE(idle.recv().kind == Frame::Binary);
+  const Frame f = idle.recv(10);  // the client sends nothing more
+  CHECK((f.kind == Frame::Failed || f.kind == Frame::Closed));
+  CHECK(!f.timed_out);
+  CHECK(ts.pool->wait_in_use_at_most(0, 10));
+  CHECK(ts.log_text().find("timed out, disconnecting") != std::string::npos);
 }

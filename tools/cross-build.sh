@@ -19,7 +19,7 @@
 #
 # What it does: adds the arm64 dpkg architecture, installs the cross compiler, qemu-user and the
 # arm64 -dev packages that are missing (OpenBLAS, Vulkan loader, Mesa lavapipe; the header-only
-# libraries come from the host packages), extracts ODE for arm64 into <build dir>/arm64-deps (it
+# libraries, msgpack-c++ and Boost's Beast/Asio of evla serve included, come from the host packages), extracts ODE for arm64 into <build dir>/arm64-deps (it
 # cannot be installed next to the host's ODE), configures with cmake/toolchains/aarch64-linux-gnu.cmake
 # (Release, EVLA_NATIVE=OFF, shaders compiled by the HOST glslangValidator) and builds.
 set -euo pipefail
@@ -67,7 +67,8 @@ if [ "$install" = 1 ]; then
     need_update=1
   fi
   host_pkgs=(cmake ninja-build pkg-config ccache crossbuild-essential-arm64 qemu-user glslang-tools
-             libeigen3-dev nlohmann-json3-dev libcli11-dev doctest-dev libstb-dev libvulkan-dev)
+             libeigen3-dev nlohmann-json3-dev libcli11-dev doctest-dev libstb-dev libvulkan-dev
+             libmsgpack-cxx-dev libboost-dev)
   # Only Multi-Arch: same packages are installed for arm64 (they coexist with the amd64 ones).
   # NEVER libode-dev:arm64 / libode8:arm64: they are not Multi-Arch: same, and installing them
   # removes the host's libode-dev (breaking every host build on the machine); they are extracted

@@ -12,7 +12,8 @@
 # tools/cross-build.sh does all of this. There is no separate sysroot: Debian multiarch puts the
 # arm64 libraries in /usr/lib/aarch64-linux-gnu and the arch-specific headers in
 # /usr/include/aarch64-linux-gnu, which the Debian cross compiler searches by itself; header-only
-# libraries (Eigen, nlohmann-json, CLI11, doctest, stb, Vulkan headers) are shared with the host.
+# libraries (Eigen, nlohmann-json, CLI11, doctest, stb, Vulkan headers, msgpack-c++, Boost's Beast
+# and Asio for evla serve) are shared with the host.
 # Another toolchain prefix (e.g. a vendor's) can be given with -DEVLA_CROSS_PREFIX=/path/to/aarch64-linux-gnu-.
 
 set(CMAKE_SYSTEM_NAME Linux)

@@ -13,6 +13,9 @@ import os
 import struct
 import sys
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import msgpack_min  # noqa: E402
+
 here = os.path.dirname(os.path.abspath(__file__))
 root = os.path.dirname(os.path.dirname(here))
 
@@ -70,8 +73,21 @@ def run_op_seeds():
                                                                         ("gate", "F32", [4], ramp(4))]))
 
 
+def serve_seeds():
+    # evla serve's observation decoder (tests/fuzz/harness.h serve): openpi-style messages.
+    m = msgpack_min
+    put("serve", "observation", m.pack(m.observation()))
+    put("serve", "reset_true", m.pack(m.observation(reset=True)))
+    put("serve", "state_f64", m.pack(m.observation(observation__state=m.ndarray("<f8", (8,), m.f64(*m.STATE)))))
+    put("serve", "reset_npgeneric", m.pack(m.observation(reset={b"__npgeneric__": True, b"data": False, b"dtype": "|b1"})))
+    put("serve", "extra_keys", m.pack(m.observation(extra=[1, -2, 3.5, None, "x", {"k": b"v"}])))
+    put("serve", "reject_nan_state", m.pack(m.observation(observation__state=m.ndarray("<f4", (8,), m.f32(*([float("nan")] * 8))))))
+    put("serve", "reject_missing_prompt", m.pack(m.observation(prompt=None)))
+
+
 def main():
     run_op_seeds()
+    serve_seeds()
     if len(sys.argv) != 2:
         sys.exit(__doc__)
     ep = sys.argv[1]

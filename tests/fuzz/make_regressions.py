@@ -12,6 +12,10 @@ Only the standard library is used.
 import json
 import os
 import struct
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import msgpack_min  # noqa: E402
 
 here = os.path.dirname(os.path.abspath(__file__))
 
@@ -37,7 +41,28 @@ def npy(descr, shape, payload, version=1):
     return b"\x93NUMPY" + bytes([version, 0]) + struct.pack("<H", len(h)) + h + payload
 
 
+def serve_regressions():
+    # evla serve's observation decoder: the guards of serve/msgpack_doc.cpp, msgpack_numpy.cpp, mapping.cpp.
+    m = msgpack_min
+    put("serve", "reject_deep_nesting", m.pack(m.observation(extra=m.Raw(b"\x91" * 100000 + b"\xc0"))))
+    put("serve", "reject_array_claims_4g_items", b"\xdd\xff\xff\xff\xff\xc0")
+    put("serve", "reject_bin_past_end", m.pack(m.observation())[:-40] + b"\xc6\xff\xff\xff\xf0")
+    put("serve", "reject_shape_overflow", m.pack(m.observation(observation__image=m.ndarray("|u1", (1 << 40, 1 << 40, 3), b""))))
+    put("serve", "reject_truncated_data", m.pack(m.observation(observation__state=m.ndarray("<f4", (8,), m.f32(1, 2, 3)))))
+    put("serve", "reject_rank_5", m.pack(m.observation(observation__state=m.ndarray("<f4", (1, 1, 1, 1, 8), m.f32(*m.STATE)))))
+    put("serve", "reject_negative_dim", m.pack(m.observation(observation__state=m.ndarray("<f4", (-8,), m.f32(*m.STATE)))))
+    put("serve", "reject_big_endian", m.pack(m.observation(observation__state=m.ndarray(">f4", (8,), m.f32(*m.STATE)))))
+    put("serve", "reject_image_size", m.pack(m.observation(observation__image=m.ndarray("|u1", (6, 4, 3), bytes(72)))))
+    put("serve", "reject_duplicate_key", m.pack(m.observation())[:1] + struct.pack(">I", 5) + m.pack(m.observation())[5:] +
+        m.pack("prompt") + m.pack("other"))
+    put("serve", "reject_inf_f64", m.pack(m.observation(observation__state=m.ndarray("<f8", (8,), m.f64(1e300, *m.STATE[1:])))))
+    put("serve", "reject_prompt_too_long", m.pack(m.observation(prompt="a" * 2000)))
+    put("serve", "reject_reset_string", m.pack(m.observation(reset="yes")))
+    put("serve", "reject_trailing_bytes", m.pack(m.observation()) + b"\x00")
+
+
 def main():
+    serve_regressions()
     # safetensors
     # 2^32 x 2^32 x 16 floats: the element count wraps a 64-bit product (the overflow guard).
     put("safetensors", "reject_shape_overflow",
