@@ -24,10 +24,11 @@ using test::WsClient;
 namespace {
 
 struct TestServer {
-  std::unique_ptr<serve::SessionPool> pool;
-  std::unique_ptr<serve::OpenpiServer> server;
+  // Declared first: destroyed after the server, whose threads log until it stops.
   std::mutex log_mutex;
   std::vector<std::string> log;
+  std::unique_ptr<serve::SessionPool> pool;  // outlives the server
+  std::unique_ptr<serve::OpenpiServer> server;
 
   explicit TestServer(int sessions, const std::string& scheduler = "", const std::string& api_key = "",
                       size_t max_bytes = size_t{16} << 20, uint64_t seed = 0, double handshake_s = 10, double idle_s = 0) {
@@ -342,7 +343,7 @@ TEST_CASE("serve server: stop() ends connected clients and returns; binding a us
 }
 
 TEST_CASE("serve server: a client silent in its handshake, or idle past --idle-timeout, is disconnected") {
-  TestServer ts(1, "", "", size_t{16} << 20, 0, 0.3, 0.3);
+  TestServer ts(1, "", "", size_t{16} << 20, 0, 1.0, 0.5);  // a handshake within 1 s, idle 0.5 s
   test::asio::io_context ioc;
   test::tcp::socket raw(ioc);
   const test::tcp::endpoint ep(test::asio::ip::make_address("127.0.0.1"), static_cast<unsigned short>(ts.port()));

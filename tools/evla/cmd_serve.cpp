@@ -66,7 +66,7 @@ int run_serve() {
   po.session.scheduler = args.scheduler;
   po.session.seed = args.seed;
   po.session.episode_steps = args.episode_steps;
-  if (!args.scheduler.empty()) {
+  if (!args.scheduler.empty() && args.scheduler != "none") {
     sched::make_scheduling_policy(args.scheduler);  // a bad spec fails before the models load
     po.session.ladder.probe = sched::parse_probe_mode(args.probe);
     po.session.ladder.level1 = sched::parse_level1_form(args.level1);
@@ -120,7 +120,7 @@ Registrar reg{"serve",
                               "require 'Authorization: Api-Key <key>' at the handshake (or set EVLA_SERVE_API_KEY)");
                 c->add_option("--threads", args.threads, "threads of the shared thread pool (0: all cores)")
                     ->check(CLI::NonNegativeNumber);
-                c->add_option("--scheduler", args.scheduler, "ElegantVLA scheduling policy (full, stride-K, threshold, learned:FILE, ...); default: none");
+                c->add_option("--scheduler", args.scheduler, "ElegantVLA scheduling policy (full, stride-K, threshold, learned:FILE, ...); default none: no ladder");
                 c->add_option("--probe", args.probe, "probe-first | last-probe");
                 c->add_option("--level1", args.level1, "residual | plain (level-1 form)");
                 c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)")
