@@ -1,5 +1,6 @@
 #include "serve/openpi_server.h"
 
+#include <fcntl.h>
 #include <poll.h>
 #include <sys/eventfd.h>
 #include <sys/socket.h>
@@ -58,6 +59,9 @@ constexpr const char* kCloseReason = "Internal server error. Error message inclu
 // (closed after the thread is joined), so stop() and the deadline check can shut the socket
 // down from the accept thread without racing the connection thread's own close.
 struct Connection {
+  ~Connection() {
+    if (fd >= 0) ::close(fd);
+  }
   int fd = -1;
   std::atomic<int64_t> deadline{0};  // steady-clock ns after which the socket is shut down; 0: none
   std::atomic<bool> finished{false};
@@ -172,7 +176,13 @@ void OpenpiServer::Impl::accept_loop() {
     check_deadlines();
     reap(false);
     if (stopping) break;
-    if (r > 0 && (fds[0].revents & POLLIN)) accept_one();
+    if (r > 0 && (fds[0].revents & POLLIN)) {
+      try {
+        accept_one();
+      } catch (const std::exception& e) {  // out of memory for one more connection: refuse it, go on
+        log(std::string("serve: cannot take a connection: ") + e.what());
+      }
+    }
   }
   for (auto& c : conns) ::shutdown(c->fd, SHUT_RDWR);
   reap(true);
@@ -195,8 +205,7 @@ void OpenpiServer::Impl::reap(bool all) {
     Connection& c = **it;
     if (all || c.finished) {
       if (c.thread.joinable()) c.thread.join();
-      ::close(c.fd);
-      it = conns.erase(it);
+      it = conns.erase(it);  // closes the descriptor
     } else {
       ++it;
     }
@@ -219,7 +228,7 @@ void OpenpiServer::Impl::accept_one() {
     return;  // the socket closes here
   }
   auto c = std::make_unique<Connection>();
-  c->fd = ::dup(sock.native_handle());
+  c->fd = ::fcntl(sock.native_handle(), F_DUPFD_CLOEXEC, 0);
   if (c->fd < 0) {
     log("serve: " + peer + ": out of file descriptors, closing it");
     return;
@@ -241,6 +250,8 @@ void OpenpiServer::Impl::run_connection(Connection& c, tcp::socket sock) {
     handle(c, sock);
   } catch (const std::exception& e) {
     log("serve: client " + c.peer + ": " + excerpt(e.what(), 400));
+  } catch (...) {
+    log("serve: client " + c.peer + ": unknown exception");
   }
   beast::error_code ec;
   sock.shutdown(tcp::socket::shutdown_both, ec);
