@@ -97,22 +97,31 @@ target_link_libraries(evla_serve PUBLIC evla_scheduler evla_runtime evla::msgpac
                       PRIVATE evla::beast)
 target_compile_definitions(evla_serve PRIVATE EVLA_VERSION="${PROJECT_VERSION}")
 
+# eval/: the closed loop around a policy (agents, soak, traces, plots, the scheduler trainer's
+# episodes and rewards, model sources); bench/: kernel, ladder and schedule benchmarks.
+file(GLOB EVLA_EVAL_SRC CONFIGURE_DEPENDS eval/*.cpp)
+list(FILTER EVLA_EVAL_SRC EXCLUDE REGEX "/alloc_counter\\.cpp$")
+add_library(evla_eval STATIC ${EVLA_EVAL_SRC})
+target_link_libraries(evla_eval PUBLIC evla_scheduler evla_sim evla_runtime)
+file(GLOB EVLA_BENCH_SRC CONFIGURE_DEPENDS bench/*.cpp)
+add_library(evla_bench STATIC ${EVLA_BENCH_SRC})
+target_link_libraries(evla_bench PUBLIC evla_eval)
+# Google Benchmark (Debian libbenchmark-dev) drives `evla bench kernels` (bench/bench_kernels.cpp).
+find_package(benchmark QUIET)
+evla_require(benchmark_FOUND libbenchmark-dev "Google Benchmark")
+target_link_libraries(evla_bench PUBLIC benchmark::benchmark)
 # tools/evla: cmd_*.cpp are the subcommands (self-registering) and main.cpp; the other files are
-# helpers shared with the tests (library evla_tool).
+# the option helpers the commands share (library evla_tool, also used by the tests).
 file(GLOB EVLA_TOOL_ALL CONFIGURE_DEPENDS tools/evla/*.cpp)
 set(EVLA_TOOL_CMDS ${EVLA_TOOL_ALL})
 list(FILTER EVLA_TOOL_CMDS INCLUDE REGEX "/(cmd_[^/]*|main)\\.cpp$")
 set(EVLA_TOOL_LIB ${EVLA_TOOL_ALL})
-list(FILTER EVLA_TOOL_LIB EXCLUDE REGEX "/(cmd_[^/]*|main|alloc_counter)\\.cpp$")
+list(FILTER EVLA_TOOL_LIB EXCLUDE REGEX "/(cmd_[^/]*|main)\\.cpp$")
 add_library(evla_tool STATIC ${EVLA_TOOL_LIB})
-target_link_libraries(evla_tool PUBLIC evla_serve evla_scheduler evla_sim evla_runtime CLI11::CLI11)
-# Google Benchmark (Debian libbenchmark-dev) drives `evla bench kernels` (tools/evla/bench_kernels.cpp).
-find_package(benchmark QUIET)
-evla_require(benchmark_FOUND libbenchmark-dev "Google Benchmark")
-target_link_libraries(evla_tool PUBLIC benchmark::benchmark)
+target_link_libraries(evla_tool PUBLIC evla_serve evla_bench evla_eval evla_scheduler evla_sim evla_runtime CLI11::CLI11)
 # The malloc-counting interposer (zero-allocation tests, `evla soak`): an object library, so that
 # both executables always contain it.
-add_library(evla_alloc_counter OBJECT tools/evla/alloc_counter.cpp)
+add_library(evla_alloc_counter OBJECT eval/alloc_counter.cpp)
 target_include_directories(evla_alloc_counter PUBLIC ${CMAKE_SOURCE_DIR})
 add_executable(evla ${EVLA_TOOL_CMDS})
 target_link_libraries(evla PRIVATE evla_tool evla_alloc_counter)

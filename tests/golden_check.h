@@ -11,7 +11,7 @@
 #include "runtime/policy.h"
 #include "runtime/safetensors.h"
 #include "tests/test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 namespace evla::test {
 
@@ -48,7 +48,7 @@ inline double check_golden(const std::string& name, std::string dir = "", std::s
   if (opt.threads == 0) opt.threads = 2;
   auto policy = Policy::load(dir, opt);
   SafeTensors io = SafeTensors::open(io_path);
-  tool::OwnedObservation obs = tool::load_observation(io_path);
+  eval::OwnedObservation obs = eval::load_observation(io_path);
   Tensor noise = io.get("input.noise");
   policy->set_noise({noise.data, static_cast<size_t>(noise.numel())});
   SegmentRecorder rec;

@@ -12,7 +12,7 @@
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
 #include "tests/test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 namespace evla::test {
 
@@ -36,7 +36,7 @@ inline std::vector<std::vector<float>> head_states(const Policy& p) {
 }
 
 // shift 0: the fixed form (deltas row for row, one x^0); shift > 0: aligned.
-inline void check_head_reuse_form(Policy& p, const tool::OwnedObservation& obs, int shift) {
+inline void check_head_reuse_form(Policy& p, const eval::OwnedObservation& obs, int shift) {
   const auto& h = p.model().config().head;
   const int K = h.horizon, A = h.action_dim, M = h.steps;
   REQUIRE(K > shift);
@@ -82,7 +82,7 @@ inline void check_head_reuse_form(Policy& p, const tool::OwnedObservation& obs, 
 // this call's own Delta^0 = x^1 - x^0. Against a full step on the same seed (same x^0, same z):
 // at lH = 2, x^M = x^0 + M (x^1 - x^0); at lH = 1, x^{M-1} = x^0 + (M-1) (x^1 - x^0) and the last
 // step runs fresh from there.
-inline void check_within_call_head_reuse(Policy& p, const tool::OwnedObservation& obs) {
+inline void check_within_call_head_reuse(Policy& p, const eval::OwnedObservation& obs) {
   const int M = p.model().config().head.steps;
   REQUIRE(M >= 3);
   ActionChunk chunk = p.make_chunk();

@@ -9,7 +9,7 @@
 #include "scheduler/compute_ladder.h"
 #include "scheduler/policies.h"
 #include "tests/test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 namespace evla::test {
 
@@ -43,7 +43,7 @@ struct Level1Policy : sched::SchedulingPolicy {
 // exactly those two are forced to full compute and counted, the others reuse, every chunk is
 // finite. On whichever backend `p` runs (the Vulkan test checks the device ladder with it).
 inline void check_nan_forces_full(Policy& p) {
-  tool::OwnedObservation obs = tool::load_observation(data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(data_path("golden_flow") + "/io.safetensors");
   ActionChunk chunk = p.make_chunk();
   Level1Policy reuse;  // reuses at every step it may
   sched::ComputeLadder ladder(p.model(), reuse);

@@ -10,7 +10,7 @@
 
 #include "serve/msgpack_doc.h"
 #include "tests/test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 namespace evla::test {
 
@@ -89,12 +89,12 @@ class MsgMap {
 };
 
 // tests/data/golden_flow's recorded observation (two cameras 16x24, state 8).
-inline tool::OwnedObservation golden_observation() {
-  return tool::load_observation(data_path("golden_flow") + "/io.safetensors");
+inline eval::OwnedObservation golden_observation() {
+  return eval::load_observation(data_path("golden_flow") + "/io.safetensors");
 }
 
 // The observation as an openpi client sends it under the default mapping.
-inline MsgMap openpi_observation(const tool::OwnedObservation& o) {
+inline MsgMap openpi_observation(const eval::OwnedObservation& o) {
   MsgMap m;
   m.u8_image("observation/image", o.views[0].height, o.views[0].width, o.pixels[0].data());
   if (o.views.size() > 1) m.u8_image("observation/wrist_image", o.views[1].height, o.views[1].width, o.pixels[1].data());

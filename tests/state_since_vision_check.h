@@ -13,7 +13,7 @@
 #include "runtime/safetensors.h"
 #include "runtime/weights.h"
 #include "tests/test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 namespace evla::test {
 
@@ -60,7 +60,7 @@ struct ReuseBackbone : ExecutionHooks {
 // Three steps: full (state a), z_bar reused (state b), full (state b). Returns the chunks; checks
 // the state input the head saw after each step: its change since vision is 0, b - a, 0.
 inline std::vector<std::vector<float>> run_since_vision_steps(Policy& p, bool check_input) {
-  tool::OwnedObservation obs = tool::synthetic_observation(p, 7);
+  eval::OwnedObservation obs = eval::synthetic_observation(p, 7);
   const ModelConfig& c = p.model().config();
   const int S = c.head.state_dim;
   std::vector<float> a = obs.state, b = obs.state;

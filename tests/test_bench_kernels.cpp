@@ -6,13 +6,13 @@
 
 #include "test_helpers.h"
 #include "kernels/cpu/panel_gemm.h"
-#include "tools/evla/bench_kernels.h"
+#include "bench/bench_kernels.h"
 
 using namespace evla;
 
 namespace {
-tool::KernelBenchOptions quick_options(const std::string& filter) {
-  tool::KernelBenchOptions o;
+bench::KernelBenchOptions quick_options(const std::string& filter) {
+  bench::KernelBenchOptions o;
   o.configs = {test::source_dir() + "/tools/python/configs/tiny-flow.json"};
   o.quick = true;
   o.min_time = 0.002;
@@ -23,7 +23,7 @@ tool::KernelBenchOptions quick_options(const std::string& filter) {
 }  // namespace
 
 TEST_CASE("bench kernels: selected kernels, their baselines, peaks and ratios") {
-  auto rep = tool::run_kernel_bench(quick_options("^linear/bias/17x|^attention/self/"));
+  auto rep = bench::run_kernel_bench(quick_options("^linear/bias/17x|^attention/self/"));
   CHECK(rep.fma_gflops > 0);
   CHECK(rep.triad_gbps > 0);
   std::set<std::string> kernels;
@@ -52,21 +52,21 @@ TEST_CASE("bench kernels: selected kernels, their baselines, peaks and ratios") 
   CHECK(sgemm == linear);
   CHECK(fused == 2);   // 64 and 128 tokens in quick mode
   CHECK(naive == 2);
-  auto j = tool::kernel_bench_json(rep);
+  auto j = bench::kernel_bench_json(rep);
   CHECK(j["results"].size() == rep.rows.size());
   CHECK(j["peak_fma_gflops"].get<double>() > 0);
   CHECK(j["results"][0].contains("speed_vs_baseline"));
 }
 
 TEST_CASE("bench kernels: a bad filter is an error naming it") {
-  test::check_error_mentions([] { tool::run_kernel_bench(quick_options("([")); }, {"--filter", "(["});
+  test::check_error_mentions([] { bench::run_kernel_bench(quick_options("([")); }, {"--filter", "(["});
 }
 
 TEST_CASE("bench kernels: GR00T's DiT weights streaming from DRAM (panels, in place, sgemm baseline)") {
   auto o = quick_options("_dram/.*/17x1536x1536$");
   o.quick = false;  // the DRAM cases are left out of quick runs (>= 256 MiB each)
   o.configs = {test::source_dir() + "/models/shapes/gr00t-n1.5.json"};
-  auto rep = tool::run_kernel_bench(o);
+  auto rep = bench::run_kernel_bench(o);
   int panels = 0, in_place = 0, sgemm = 0;
   for (const auto& r : rep.rows) {
     INFO(r.kernel << "/" << r.variant << "/" << r.shape);

@@ -4,12 +4,12 @@
 
 #include "runtime/policy.h"
 #include "test_helpers.h"
-#include "tools/evla/bench_ladder.h"
+#include "bench/bench_ladder.h"
 
 using namespace evla;
 
 TEST_CASE("bench ladder: scripted policy respects the mask") {
-  tool::ScriptedPolicy s;
+  bench::ScriptedPolicy s;
   s.target = {3, 2};
   sched::Signals xi;
   auto d = s.decide(xi, sched::ActionMask{});
@@ -31,12 +31,12 @@ TEST_CASE("bench ladder: 15 level combinations, FLOPs ordered by reuse") {
   PolicyOptions opt;
   opt.threads = 1;
   auto p = Policy::load(test::data_path("golden_flow"), opt);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  auto b = tool::bench_ladder_levels(*p, obs, 1);
+  eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  auto b = bench::bench_ladder_levels(*p, obs, 1);
   REQUIRE(b.levels.size() == 15);
   CHECK(b.cache_bytes > 0);
   CHECK(b.arena_bytes > 0);
-  auto at = [&](int lb, int lh) -> const tool::LevelTiming& { return b.levels[lb * 3 + lh]; };
+  auto at = [&](int lb, int lh) -> const bench::LevelTiming& { return b.levels[lb * 3 + lh]; };
   for (const auto& t : b.levels) {
     INFO("lB " << t.backbone << " lH " << t.head);
     CHECK(t.mean_ms > 0);
@@ -56,6 +56,6 @@ TEST_CASE("bench ladder: 15 level combinations, FLOPs ordered by reuse") {
   CHECK(at(3, 0).flops == doctest::Approx(at(2, 0).flops));
   CHECK(at(4, 2).flops == doctest::Approx(at(2, 2).flops));
   CHECK(at(4, 2).vision_ms > 0);
-  CHECK(tool::peak_rss_bytes() > 0);
-  CHECK(tool::current_rss_bytes() > 0);
+  CHECK(bench::peak_rss_bytes() > 0);
+  CHECK(bench::current_rss_bytes() > 0);
 }

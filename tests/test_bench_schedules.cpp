@@ -7,25 +7,25 @@
 #include "scheduler/factory.h"
 #include "sim/runner.h"
 #include "test_helpers.h"
-#include "tools/evla/bench_schedules.h"
-#include "tools/evla/policy_agent.h"
+#include "bench/bench_schedules.h"
+#include "eval/policy_agent.h"
 
 using namespace evla;
 
 TEST_CASE("bench eval: percentile is the nearest rank") {
-  CHECK(tool::percentile({}, 0.5) == 0);
-  CHECK(tool::percentile({7}, 0.9) == 7);
-  CHECK(tool::percentile({4, 1, 3, 2}, 0.5) == 2);
-  CHECK(tool::percentile({5, 1, 4, 2, 3}, 0.5) == 3);
-  CHECK(tool::percentile({10, 1, 9, 2, 8, 3, 7, 4, 6, 5}, 0.9) == 9);
-  CHECK(tool::percentile({3, 1, 2}, 0.0) == 1);
-  CHECK(tool::percentile({3, 1, 2}, 1.0) == 3);
+  CHECK(bench::percentile({}, 0.5) == 0);
+  CHECK(bench::percentile({7}, 0.9) == 7);
+  CHECK(bench::percentile({4, 1, 3, 2}, 0.5) == 2);
+  CHECK(bench::percentile({5, 1, 4, 2, 3}, 0.5) == 3);
+  CHECK(bench::percentile({10, 1, 9, 2, 8, 3, 7, 4, 6, 5}, 0.9) == 9);
+  CHECK(bench::percentile({3, 1, 2}, 0.0) == 1);
+  CHECK(bench::percentile({3, 1, 2}, 1.0) == 3);
 }
 
 namespace {
 
-tool::ScheduleBenchOptions main_job_options() {
-  tool::ScheduleBenchOptions o;
+bench::ScheduleBenchOptions main_job_options() {
+  bench::ScheduleBenchOptions o;
   o.model = test::source_dir() + "/models/tiny-gr00t-wrist";
   o.tasks = {sim::TaskId::PickPlace};
   o.episodes = 2;
@@ -43,9 +43,9 @@ tool::ScheduleBenchOptions main_job_options() {
 }  // namespace
 
 TEST_CASE("bench eval: interleaved episodes equal separate runs, ratios as defined") {
-  tool::ScheduleBenchOptions o = main_job_options();
+  bench::ScheduleBenchOptions o = main_job_options();
   o.schedulers = {"full", "stride-3", "full"};
-  const auto rows = tool::bench_schedules(o);
+  const auto rows = bench::bench_schedules(o);
   REQUIRE(rows.size() == 3);
   for (const auto& r : rows) {
     INFO(r.scheduler);
@@ -79,7 +79,7 @@ TEST_CASE("bench eval: interleaved episodes equal separate runs, ratios as defin
   lopt.probe = sched::parse_probe_mode(o.probe);
   sched::apply_head_reuse(o.head_reuse, o.call_every, lopt);
   const ModelConfig& c = policy->model().config();
-  sim::Env env(tool::env_config_for(c, o.tasks[0], o.variant));
+  sim::Env env(eval::env_config_for(c, o.tasks[0], o.variant));
   std::vector<int> ids;
   policy->tokenizer().encode(sim::task_instruction(o.tasks[0]), c.llm.max_text_tokens, ids);
   policy->model().set_text(ids);
@@ -88,7 +88,7 @@ TEST_CASE("bench eval: interleaved episodes equal separate runs, ratios as defin
   ro.ensemble = sim::parse_ensemble(o.ensemble);
   ro.latency = sim::parse_latency_mode(o.latency);
   ro.profile = sim::device_profile(o.profile, policy->model().full_step_flops());
-  tool::PolicyAgent agent(*policy, scheduler.get(), lopt, env.step_limit() + 2);
+  eval::PolicyAgent agent(*policy, scheduler.get(), lopt, env.step_limit() + 2);
   for (int e = 0; e < o.episodes; ++e) {
     const sim::EpisodeResult er = sim::run_episode(env, agent, o.seed + e, ro);
     double flops = 0;
@@ -101,12 +101,12 @@ TEST_CASE("bench eval: interleaved episodes equal separate runs, ratios as defin
 }
 
 TEST_CASE("bench eval: bad options are named") {
-  tool::ScheduleBenchOptions o = main_job_options();
+  bench::ScheduleBenchOptions o = main_job_options();
   o.schedulers = {"full", "stride-x"};
-  CHECK_THROWS_WITH_AS(tool::bench_schedules(o), doctest::Contains("stride-x"), Error);
+  CHECK_THROWS_WITH_AS(bench::bench_schedules(o), doctest::Contains("stride-x"), Error);
   o.schedulers = {};
-  CHECK_THROWS_WITH_AS(tool::bench_schedules(o), doctest::Contains("scheduler"), Error);
+  CHECK_THROWS_WITH_AS(bench::bench_schedules(o), doctest::Contains("scheduler"), Error);
   o.schedulers = {"full"};
   o.episodes = 0;
-  CHECK_THROWS_WITH_AS(tool::bench_schedules(o), doctest::Contains("--episodes"), Error);
+  CHECK_THROWS_WITH_AS(bench::bench_schedules(o), doctest::Contains("--episodes"), Error);
 }

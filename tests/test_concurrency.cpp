@@ -10,7 +10,7 @@
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 #include "tests/test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 using namespace evla;
 
@@ -24,7 +24,7 @@ std::vector<float> run_episode(const std::string& model, int threads, uint64_t s
   auto p = Policy::load(test::data_path(model), po);
   auto sched = sched::make_scheduling_policy("threshold");
   sched::ScheduledPolicy sp(*p, *sched);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path(model) + "/io.safetensors");
   ActionChunk chunk = p->make_chunk();
   std::vector<float> all;
   sp.reset(seed, 24);

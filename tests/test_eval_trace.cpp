@@ -15,9 +15,9 @@
 #include "sim/runner.h"
 #include "sim/tasks.h"
 #include "test_helpers.h"
-#include "tools/evla/eval_trace.h"
-#include "tools/evla/policy_agent.h"
-#include "tools/evla/trace.h"
+#include "eval/eval_trace.h"
+#include "eval/policy_agent.h"
+#include "eval/trace.h"
 
 using namespace evla;
 
@@ -29,14 +29,14 @@ TEST_CASE("eval trace: a call's line has every key, rho null when not measured, 
   r.xi.progress = 0.25f;
   r.flops = 1.5e6;
   r.in_window = true;
-  const nlohmann::ordered_json j = tool::call_trace_json("stack", 42, 7, r, 0.0025);
+  const nlohmann::ordered_json j = eval::call_trace_json("stack", 42, 7, r, 0.0025);
   for (const char* k : {"episode", "task", "step", "lB", "lH", "rho", "v_grip", "v_trans", "v_rot", "progress",
                         "img_front", "img_wrist", "forced_full", "in_window", "flops", "scheduler_flops", "wall_ms", "deviation"})
     CHECK_MESSAGE(j.contains(k), k);
   const nlohmann::json back = nlohmann::json::parse(j.dump());
   CHECK(back["rho"].is_null());
   CHECK(back["deviation"].is_null());  // not measured
-  CHECK(tool::call_trace_json("stack", 42, 7, r, 0.0025, 0.125)["deviation"].get<double>() == 0.125);
+  CHECK(eval::call_trace_json("stack", 42, 7, r, 0.0025, 0.125)["deviation"].get<double>() == 0.125);
   CHECK(back["lB"] == 3);
   CHECK(back["lH"] == 1);
   CHECK(back["episode"] == 42);
@@ -48,7 +48,7 @@ TEST_CASE("eval trace: a call's line has every key, rho null when not measured, 
 
   test::TempDir dir("trace");
   {
-    tool::CallTraceFile f(dir.str("t.jsonl"));
+    eval::CallTraceFile f(dir.str("t.jsonl"));
     f.write(j);
     f.write(j);
     f.close();
@@ -61,7 +61,7 @@ TEST_CASE("eval trace: a call's line has every key, rho null when not measured, 
     ++lines;
   }
   CHECK(lines == 2);
-  CHECK_THROWS(tool::CallTraceFile(dir.str("no/such/dir/t.jsonl")));
+  CHECK_THROWS(eval::CallTraceFile(dir.str("no/such/dir/t.jsonl")));
 }
 
 namespace {
@@ -96,7 +96,7 @@ TEST_CASE("eval trace: PolicyAgent reports every call to on_record, scheduled or
   for (bool scheduled : {false, true}) {
     INFO("scheduled " << scheduled);
     auto threshold = sched::make_scheduling_policy("threshold");
-    tool::PolicyAgent agent(*t.p, scheduled ? threshold.get() : nullptr, {}, 8);
+    eval::PolicyAgent agent(*t.p, scheduled ? threshold.get() : nullptr, {}, 8);
     int calls = 0;
     agent.on_record = [&](const sched::StepRecord& r) {
       CHECK(static_cast<int>(agent.episode_records().size()) == calls + 1);  // already recorded
@@ -130,12 +130,12 @@ TEST_CASE("eval trace: --trace's Chrome trace has every call with its segments a
   const std::string path = dir.str("eval.json");
   int calls = 0;
   {
-    tool::TraceWriter trace(path, "test eval");
-    tool::PolicyAgent agent(*t.p, threshold.get(), {}, 8);
+    eval::TraceWriter trace(path, "test eval");
+    eval::PolicyAgent agent(*t.p, threshold.get(), {}, 8);
     ScopedKernelProfile profile(&trace.kernels());
     agent.on_record = [&](const sched::StepRecord& r) {
-      tool::add_policy_call(trace, calls, agent, t.p->model(),
-                            tool::call_trace_json("pick_place", 3, calls, r, agent.last_wall_s()), true);
+      eval::add_policy_call(trace, calls, agent, t.p->model(),
+                            eval::call_trace_json("pick_place", 3, calls, r, agent.last_wall_s()), true);
       ++calls;
     };
     sim::run_episode(*t.env, agent, 3, t.ro);

@@ -49,7 +49,7 @@
 #include "runtime/weights.h"
 #include "tools/evla/backend_args.h"
 #include "tools/evla/checked_options.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 #if EVLA_HAVE_VULKAN
 #include "kernels/vulkan/context.h"
@@ -229,7 +229,7 @@ TEST_CASE("hostile input: deep JSON nesting in safetensors headers is refused (w
     write_bytes(path, bytes);
     CHECK(has(error_of([&] { SafeTensors::open(path); }), path));
     // The same file as an observation (evla step --observation), a scheduler and a run-op input.
-    CHECK(has(error_of([&] { tool::load_observation(path); }), "nested deeper than 64"));
+    CHECK(has(error_of([&] { eval::load_observation(path); }), "nested deeper than 64"));
     CHECK(has(error_of([&] { sched::make_scheduling_policy("learned:" + path); }), "nested deeper than 64"));
     CHECK(has(error_of([&] { SafeTensors::open(path); }), "nested deeper than 64"));
   }
@@ -774,7 +774,7 @@ TEST_CASE("hostile input: --config writes random weights only inside a private t
     j["name"] = name;
     const std::string cfg = td.str("cfg.json");
     { std::ofstream(cfg) << j.dump(); }
-    const std::string dir = tool::ModelSource{"", cfg, 7}.resolve();
+    const std::string dir = eval::ModelSource{"", cfg, 7}.resolve();
     CHECK(fs::path(dir).parent_path() == fs::path(root));
     const std::string base = fs::path(dir).filename().string();
     CHECK(base.find('/') == std::string::npos);
@@ -788,38 +788,38 @@ TEST_CASE("hostile input: --config writes random weights only inside a private t
     for (const auto& e : fs::directory_iterator(root)) CHECK(e.path().filename().string().rfind("random-", 0) == 0);
     CHECK(empty_dir(victim));
   }
-  CHECK(tool::sanitize_name("a/../../x") == "a_.._.._x");
-  CHECK(tool::sanitize_name("") == "model");
-  CHECK(tool::sanitize_name(".hidden") == "_hidden");
+  CHECK(eval::sanitize_name("a/../../x") == "a_.._.._x");
+  CHECK(eval::sanitize_name("") == "model");
+  CHECK(eval::sanitize_name(".hidden") == "_hidden");
 
   // The random model loads, and a second resolve replaces it in place.
   nlohmann::json j = nlohmann::json::parse(kValidConfig);
   const std::string cfg = td.str("tiny.json");
   { std::ofstream(cfg) << j.dump(); }
-  const std::string d1 = tool::ModelSource{"", cfg, 3}.resolve();
-  const std::string d2 = tool::ModelSource{"", cfg, 3}.resolve();
+  const std::string d1 = eval::ModelSource{"", cfg, 3}.resolve();
+  const std::string d2 = eval::ModelSource{"", cfg, 3}.resolve();
   CHECK(d1 == d2);
   CHECK(Policy::load(d1) != nullptr);
 
   // A link planted at the predictable path $TMPDIR/evla-random-<name>-<seed> is never followed.
   fs::create_directory_symlink(victim, tmp + "/evla-random-tiny-5");
-  tool::ModelSource{"", cfg, 5}.resolve();
+  eval::ModelSource{"", cfg, 5}.resolve();
   CHECK(empty_dir(victim));
   // A planted link (or a foreign or open folder) in place of the private folder is refused.
   fs::remove_all(root);
   fs::create_directory_symlink(victim, root);
-  CHECK(has(error_of([&] { tool::ModelSource{"", cfg, 5}.resolve(); }), "refusing to use it"));
+  CHECK(has(error_of([&] { eval::ModelSource{"", cfg, 5}.resolve(); }), "refusing to use it"));
   CHECK(empty_dir(victim));
   fs::remove(root);
   fs::create_directory(root);
   fs::permissions(root, fs::perms::all);
-  CHECK(has(error_of([&] { tool::ModelSource{"", cfg, 5}.resolve(); }), "refusing to use it"));
+  CHECK(has(error_of([&] { eval::ModelSource{"", cfg, 5}.resolve(); }), "refusing to use it"));
   fs::permissions(root, fs::perms::owner_all);
-  CHECK(fs::exists(tool::ModelSource{"", cfg, 5}.resolve() + "/config.json"));
+  CHECK(fs::exists(eval::ModelSource{"", cfg, 5}.resolve() + "/config.json"));
   // A link planted inside the private folder (only this user can) is replaced, not followed.
   fs::remove_all(root + "/random-tiny-6");
   fs::create_directory_symlink(victim, root + "/random-tiny-6");
-  const std::string d6 = tool::ModelSource{"", cfg, 6}.resolve();
+  const std::string d6 = eval::ModelSource{"", cfg, 6}.resolve();
   CHECK(!fs::is_symlink(d6));
   CHECK(empty_dir(victim));
 }
@@ -931,7 +931,7 @@ TEST_CASE("hostile input: a config's weights are estimated before allocation and
   const int vocab = static_cast<int>(default_vocabulary().size());
   double want = 0;
   for (const NamedTensor& t : random_weights(small, vocab, 1)) want += 4.0 * static_cast<double>(t.data.size());
-  CHECK(tool::estimate_model_memory(small, vocab).bytes == want);
+  CHECK(eval::estimate_model_memory(small, vocab).bytes == want);
   for (const char* ddim : {"flow_dit", "ddim_dit"}) {
     nlohmann::json j = nlohmann::json::parse(kValidConfig);
     j["head"]["type"] = ddim;
@@ -941,7 +941,7 @@ TEST_CASE("hostile input: a config's weights are estimated before allocation and
     const ModelConfig c = parse_config(j.dump(), "c.json");
     double w = 0;
     for (const NamedTensor& t : random_weights(c, vocab, 1)) w += 4.0 * static_cast<double>(t.data.size());
-    CHECK(tool::estimate_model_memory(c, vocab).bytes == w);
+    CHECK(eval::estimate_model_memory(c, vocab).bytes == w);
   }
   // Huge layer counts, widths and images: refused at once, the field that drives it named.
   struct Case {
@@ -957,7 +957,7 @@ TEST_CASE("hostile input: a config's weights are estimated before allocation and
     j[nlohmann::json::json_pointer(k.ptr)] = k.value;
     const ModelConfig c = parse_config(j.dump(), "huge.json");
     const auto t0 = std::chrono::steady_clock::now();
-    const std::string msg = error_of([&] { tool::check_memory_limit(c, "huge.json", 1073741824.0); });
+    const std::string msg = error_of([&] { eval::check_memory_limit(c, "huge.json", 1073741824.0); });
     CHECK(std::chrono::steady_clock::now() - t0 < std::chrono::seconds(5));
     CHECK(has(msg, "huge.json: the weights need about"));
     CHECK(has(msg, "--memory-limit"));
@@ -972,13 +972,13 @@ TEST_CASE("hostile input: a config's weights are estimated before allocation and
   j["llm"]["mlp"] = 16384;
   const std::string cfg = td.str("big.json");
   { std::ofstream(cfg) << j.dump(); }
-  tool::ModelSource src{"", cfg, 1};
+  eval::ModelSource src{"", cfg, 1};
   CHECK(has(error_of([&] { src.resolve(); }), "llm.layers (100000)"));
   src.memory_limit_mib = 1;
   CHECK(has(error_of([&] { src.resolve(); }), "more than the memory limit of 1 MiB"));
   const std::string root = td.str("evla-" + std::to_string(geteuid()));
   CHECK((!std::filesystem::exists(root) || empty_dir(root)));
-  tool::ModelSource ok{"", cfg, 1};
+  eval::ModelSource ok{"", cfg, 1};
   nlohmann::json j2 = nlohmann::json::parse(kValidConfig);
   { std::ofstream(cfg) << j2.dump(); }
   ok.memory_limit_mib = 1;  // the tiny model fits in 1 MiB
@@ -989,7 +989,7 @@ TEST_CASE("hostile input: an observation file without input.state says so") {
   test::TempDir td("hostile-obs");
   const std::string p = td.str("obs.safetensors");
   write_safetensors(p, {{"input.image.0", {2, 2, 3}, std::vector<float>(12, 7.f)}}, {{"instruction", "pick"}});
-  const std::string msg = error_of([&] { tool::load_observation(p); });
+  const std::string msg = error_of([&] { eval::load_observation(p); });
   CHECK(has(msg, p + ": observation: no tensor 'input.state'"));
   CHECK(!has(msg, "missing from the weights file"));
 }

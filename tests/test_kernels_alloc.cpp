@@ -1,7 +1,7 @@
 // Every kernel of kernels/kernels.h runs without heap allocation once warmed up (they are called
 // inside the allocation-free Policy::step): all temporaries are on the stack or in the caller's
 // scratch. The first round warms up OpenBLAS's buffer pool and the thread pool.
-#include "tools/evla/alloc_counter.h"
+#include "eval/alloc_counter.h"
 #include "tests/test_kernels_common.h"
 
 using namespace evla;

@@ -7,7 +7,7 @@
 #include "sim/expert.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"
-#include "tools/evla/labeling_agent.h"
+#include "eval/labeling_agent.h"
 
 using namespace evla;
 
@@ -38,7 +38,7 @@ TEST_CASE("labeling agent: executes the learner, records the expert's chunk for 
   cfg.task = sim::TaskId::PickPlace;
   sim::Env env(cfg);
   ConstantLearner learner;
-  tool::LabelingAgent agent(learner, env);
+  eval::LabelingAgent agent(learner, env);
   sim::RunnerOptions ro;
   ro.execute_actions = 8;
   ro.max_ticks = 24;
@@ -83,7 +83,7 @@ TEST_CASE("labeling agent: label_every_tick records the expert's label at every 
 
   sim::Env env(cfg);
   ConstantLearner learner(0.01f);
-  tool::LabelingAgent agent(learner, env);
+  eval::LabelingAgent agent(learner, env);
   const sim::EpisodeResult sparse = sim::run_episode(env, agent, 7, ro);
   REQUIRE(sparse.steps.size() == 3);
   ro.label_every_tick = true;

@@ -39,7 +39,7 @@ TEST_CASE("model: the trained two-camera tiny-cogact-wrist (DDIM) agrees with Py
 
 TEST_CASE("model: results do not depend on the thread count") {
   const std::string dir = test::data_path("golden_flow");
-  tool::OwnedObservation obs = tool::load_observation(dir + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(dir + "/io.safetensors");
   std::vector<float> first;
   for (int threads : {1, 2, 3}) {
     PolicyOptions opt;

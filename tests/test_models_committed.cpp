@@ -15,7 +15,7 @@
 #include "sim/runner.h"
 #include "sim/tasks.h"
 #include "test_helpers.h"
-#include "tools/evla/policy_agent.h"
+#include "eval/policy_agent.h"
 
 using namespace evla;
 namespace fs = std::filesystem;
@@ -47,7 +47,7 @@ nlohmann::json run_short_episodes(Policy& p) {
     ro.max_ticks = 6;
     ro.execute_actions = 2;  // three policy calls in the 6 ticks
     ro.record_steps = true;
-    tool::PolicyAgent agent(p, nullptr, {}, 8);
+    eval::PolicyAgent agent(p, nullptr, {}, 8);
     sim::EpisodeResult r = sim::run_episode(env, agent, seed, ro);
     REQUIRE(!r.steps.empty());
     out.push_back({{"task", sim::task_name(task)}, {"seed", seed}, {"calls", r.calls},

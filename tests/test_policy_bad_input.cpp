@@ -10,8 +10,8 @@
 #include "runtime/policy.h"
 #include "runtime/safetensors.h"
 #include "test_helpers.h"
-#include "tools/evla/model_source.h"
-#include "tools/evla/policy_agent.h"
+#include "eval/model_source.h"
+#include "eval/policy_agent.h"
 
 using namespace evla;
 namespace fs = std::filesystem;
@@ -85,47 +85,47 @@ TEST_CASE("policy: missing model directory and unknown backend") {
 
 TEST_CASE("policy: bad observations name the field") {
   auto p = Policy::load(test::data_path("golden_flow"));
-  tool::OwnedObservation good = tool::load_observation(test::data_path("golden_flow/io.safetensors"));
+  eval::OwnedObservation good = eval::load_observation(test::data_path("golden_flow/io.safetensors"));
   ActionChunk chunk = p->make_chunk();
   p->step(good.view(), chunk);  // the good one works
 
   SUBCASE("image of the wrong size") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.views[1].width = 16;
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"observation.images[1]", "16x24"});
   }
   SUBCASE("wrong number of cameras") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.views.pop_back();
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"observation.images", "image.cameras"});
   }
   SUBCASE("NaN in the state") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.state[3] = std::numeric_limits<float>::quiet_NaN();
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"observation.state[3]", "NaN"});
   }
   SUBCASE("Inf in the state") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.state[0] = std::numeric_limits<float>::infinity();
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"observation.state[0]", "infinite"});
   }
   SUBCASE("state of the wrong length") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.state.pop_back();
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"observation.state", "state_dim"});
   }
   SUBCASE("empty instruction") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.instruction.clear();
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"instruction"});
   }
   SUBCASE("instruction of punctuation only") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.instruction = "?! ...";
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"instruction"});
   }
   SUBCASE("instruction longer than max_text_tokens") {
-    tool::OwnedObservation o = good;
+    eval::OwnedObservation o = good;
     o.instruction = "pick pick pick pick pick pick pick pick pick pick";
     test::check_error_mentions([&] { p->step(o.view(), chunk); }, {"instruction", "8"});
   }
@@ -133,7 +133,7 @@ TEST_CASE("policy: bad observations name the field") {
 
 TEST_CASE("policy agent: a simulator rendering fewer cameras than the model needs is an error naming both") {
   auto p = Policy::load(test::data_path("golden_flow"));  // two cameras
-  tool::PolicyAgent agent(*p, nullptr, sched::LadderOptions{}, 10);
+  eval::PolicyAgent agent(*p, nullptr, sched::LadderOptions{}, 10);
   agent.reset(1);
   sim::SimObservation o;
   o.height = o.width = p->model().config().image.height;
@@ -146,10 +146,10 @@ TEST_CASE("policy agent: a simulator rendering fewer cameras than the model need
 
 TEST_CASE("policy agent: a model with a non-square image cannot be simulated, and says so") {
   ModelConfig c = load_config(test::data_path("golden_flow") + "/config.json");  // 16x24
-  test::check_error_mentions([&] { tool::env_config_for(c, sim::TaskId::Stack, "visual_matching"); },
+  test::check_error_mentions([&] { eval::env_config_for(c, sim::TaskId::Stack, "visual_matching"); },
                              {"square", "16x24"});
   c.image.width = c.image.height;
-  const sim::EnvConfig ec = tool::env_config_for(c, sim::TaskId::Stack, "visual_matching");
+  const sim::EnvConfig ec = eval::env_config_for(c, sim::TaskId::Stack, "visual_matching");
   CHECK(ec.image_size == 16);
   CHECK(ec.wrist_camera);  // two cameras
 }

@@ -11,7 +11,7 @@
 #include "scheduler/image_change.h"
 #include "scheduler/scheduled_policy.h"
 #include "test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 using namespace evla;
 using namespace evla::sched;
@@ -28,7 +28,7 @@ struct GoldenFlow {
     o.threads = 1;
     return o;
   }());
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
   ActionChunk chunk = policy->make_chunk();
 };
 }  // namespace
@@ -200,7 +200,7 @@ TEST_CASE("threshold: b_max caps the backbone level, age_full gives a full step 
   // In closed loop on a model: the teacher as a scheduler is stride-3.
   GoldenFlow g;
   Policy* policy = g.policy.get();
-  tool::OwnedObservation& obs = g.obs;
+  eval::OwnedObservation& obs = g.obs;
   ActionChunk& chunk = g.chunk;
   auto a = make_scheduling_policy("threshold:rho1=0,rho2=0,rho3=0,rho4=0,b_max=3,age_full=0.5");
   auto b = make_scheduling_policy("stride-3");
@@ -222,7 +222,7 @@ TEST_CASE("threshold: b_max caps the backbone level, age_full gives a full step 
 TEST_CASE("scheduler: the age counts the steps since the last full backbone, / 4") {
   GoldenFlow g;
   Policy* policy = g.policy.get();
-  tool::OwnedObservation& obs = g.obs;
+  eval::OwnedObservation& obs = g.obs;
   ActionChunk& chunk = g.chunk;
   for (const char* spec : {"stride-3", "stride-2", "full"}) {
     INFO(spec);
@@ -244,7 +244,7 @@ TEST_CASE("scheduler: the age counts the steps since the last full backbone, / 4
 TEST_CASE("scheduler: the image change is measured against the frame of the last full backbone") {
   GoldenFlow g;
   Policy* policy = g.policy.get();
-  tool::OwnedObservation& obs = g.obs;
+  eval::OwnedObservation& obs = g.obs;
   ActionChunk& chunk = g.chunk;
   auto stride = make_scheduling_policy("stride-3");
   ScheduledPolicy s(*policy, *stride);
@@ -252,7 +252,7 @@ TEST_CASE("scheduler: the image change is measured against the frame of the last
   s.step(obs.view(), chunk);  // full: the anchor
   CHECK(s.record().decision.backbone == 0);
   CHECK(s.record().xi.img_front == 0.f);
-  tool::OwnedObservation moved = obs;
+  eval::OwnedObservation moved = obs;
   const int w = moved.views[0].width;
   for (int k = 0; k < 3; ++k) moved.pixels[0][size_t(w + 1) * 3 + k] = uint8_t(255 - moved.pixels[0][size_t(w + 1) * 3 + k]);
   s.step(moved.view(), chunk);  // reuse (stride): still against the first frame

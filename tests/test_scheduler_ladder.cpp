@@ -13,7 +13,7 @@
 #include "scheduler/scheduled_policy.h"
 #include "test_helpers.h"
 #include "tests/head_reuse_check.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 using namespace evla;
 using namespace evla::sched;
@@ -30,13 +30,13 @@ struct ScriptedPolicy : SchedulingPolicy {
 
 struct Fixture {
   std::unique_ptr<Policy> policy;
-  tool::OwnedObservation obs;
+  eval::OwnedObservation obs;
   ActionChunk chunk;
   explicit Fixture(const char* model = "golden_flow") {
     PolicyOptions opt;
     opt.threads = 2;
     policy = Policy::load(test::data_path(model), opt);
-    obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
+    obs = eval::load_observation(test::data_path(model) + "/io.safetensors");
     chunk = policy->make_chunk();
   }
   // "R" ran, "s" skipped, per segment of the plan.
@@ -127,7 +127,7 @@ TEST_CASE("scheduler: level 1 follows a changed observation, z_bar reuse does no
   sp.script = {{0, 0}, {1, 0}, {0, 0}, {2, 0}};
   ScheduledPolicy s(*f.policy, sp);
   s.reset(3, 100);
-  tool::OwnedObservation changed = f.obs;
+  eval::OwnedObservation changed = f.obs;
   for (auto& p : changed.pixels[0]) p = static_cast<uint8_t>(255 - p);
   s.step(f.obs.view(), f.chunk);
   s.step(changed.view(), f.chunk);
@@ -318,7 +318,7 @@ TEST_CASE("scheduler: CKA probe is 1 for an identical observation and lower for 
   s.step(f.obs.view(), f.chunk);
   s.step(f.obs.view(), f.chunk);
   CHECK(s.record().xi.rho == doctest::Approx(1.0).epsilon(1e-5));
-  tool::OwnedObservation changed = f.obs;
+  eval::OwnedObservation changed = f.obs;
   for (size_t i = 0; i < changed.pixels[1].size(); i += 2) changed.pixels[1][i] = 0;
   s.step(changed.view(), f.chunk);
   CHECK(s.record().xi.rho < 0.999f);

@@ -16,7 +16,7 @@
 #include "runtime/policy.h"
 #include "scheduler/compute_ladder.h"
 #include "test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 using namespace evla;
 using namespace evla::sched;
@@ -105,32 +105,32 @@ struct Override : ExecutionHooks {
 
 struct Rig {
   std::unique_ptr<Policy> policy, reference;
-  tool::OwnedObservation base;
+  eval::OwnedObservation base;
   ActionChunk chunk, ref_chunk;
   explicit Rig(const char* model) {
     PolicyOptions opt;
     opt.threads = 2;
     policy = Policy::load(test::data_path(model), opt);
     reference = Policy::load(test::data_path(model), opt);
-    base = tool::load_observation(test::data_path(model) + "/io.safetensors");
+    base = eval::load_observation(test::data_path(model) + "/io.safetensors");
     chunk = policy->make_chunk();
     ref_chunk = reference->make_chunk();
   }
   // Call t's observation: every image and the state differ from those of every other call.
-  tool::OwnedObservation observation(int t) const {
-    tool::OwnedObservation o = base;
+  eval::OwnedObservation observation(int t) const {
+    eval::OwnedObservation o = base;
     for (auto& px : o.pixels)
       for (size_t i = 0; i < px.size(); ++i) px[i] = static_cast<uint8_t>((px[i] * (1 + 2 * t) + 37 * t + i % 7 * t) & 0xff);
     for (size_t k = 0; k < o.state.size(); ++k) o.state[k] += 0.05f * t * (1 + int(k % 3));
     return o;
   }
-  void step(ComputeLadder& ladder, Spy& spy, const tool::OwnedObservation& o) {
+  void step(ComputeLadder& ladder, Spy& spy, const eval::OwnedObservation& o) {
     spy.clear();
     ladder.begin_step(o.state);
     policy->set_hooks(&spy);
     policy->step(o.view(), chunk);
   }
-  void reference_step(Override& ov, const tool::OwnedObservation& o) {
+  void reference_step(Override& ov, const eval::OwnedObservation& o) {
     reference->set_hooks(&ov);
     reference->step(o.view(), ref_chunk);
     reference->set_hooks(nullptr);

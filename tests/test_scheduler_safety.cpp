@@ -13,7 +13,7 @@
 #include "scheduler/policies.h"
 #include "tests/safety_helpers.h"
 #include "tests/test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 using namespace evla;
 using namespace evla::sched;
@@ -31,7 +31,7 @@ TEST_CASE("safety: a full step whose layer-0 output is non-finite leaves the reu
   std::vector<float> chunk4[2];
   for (int run = 0; run < 2; ++run) {
     auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
-    tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+    eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
     ActionChunk chunk = p->make_chunk();
     test::Level1Policy reuse;
     ComputeLadder ladder(p->model(), reuse);
@@ -53,7 +53,7 @@ TEST_CASE("safety: a full step whose layer-0 output is non-finite leaves the reu
 
 TEST_CASE("safety: an Inf state is an error naming the state, and the next steps run normally") {
   auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
   ActionChunk chunk = p->make_chunk();
   StridePolicy reuse(100);
   ComputeLadder ladder(p->model(), reuse);
@@ -64,7 +64,7 @@ TEST_CASE("safety: an Inf state is an error naming the state, and the next steps
     p->step(obs.view(), chunk);
   }
   const std::vector<float> before = chunk.data;
-  tool::OwnedObservation bad = obs;
+  eval::OwnedObservation bad = obs;
   bad.state[1] = INFINITY;
   ladder.begin_step(bad.state);
   try {
@@ -103,7 +103,7 @@ TEST_CASE("safety: weights that give a non-finite chunk raise an error and leave
   REQUIRE(poisoned);
   write_safetensors(dir.str("model.safetensors"), out);
   auto p = Policy::load(dir.str(), PolicyOptions{});
-  tool::OwnedObservation obs = tool::load_observation(src + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(src + "/io.safetensors");
   ActionChunk chunk = p->make_chunk();
   std::fill(chunk.data.begin(), chunk.data.end(), 0.25f);
   try {

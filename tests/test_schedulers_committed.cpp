@@ -19,7 +19,7 @@
 #include "sim/runner.h"
 #include "sim/tasks.h"
 #include "test_helpers.h"
-#include "tools/evla/policy_agent.h"
+#include "eval/policy_agent.h"
 
 using namespace evla;
 namespace fs = std::filesystem;
@@ -85,7 +85,7 @@ nlohmann::json replay(Policy& p, const Committed& c) {
     ro.max_ticks = 48;
     ro.execute_actions = kExecute;
     ro.record_steps = true;
-    tool::PolicyAgent agent(p, scheduler.get(), lopt, 60);
+    eval::PolicyAgent agent(p, scheduler.get(), lopt, 60);
     nlohmann::json levels = nlohmann::json::array();
     int forced = 0;
     agent.on_record = [&](const sched::StepRecord& r) {

@@ -90,7 +90,7 @@ TEST_CASE("serve mapping: a mapping file overrides keys; bad files are refused n
 
 TEST_CASE("serve mapping: the mapper reads images, state and prompt, and names the key of every bad one") {
   const ModelConfig c = golden_config();  // 2 cameras of 16x24, state 8
-  const tool::OwnedObservation o = test::golden_observation();
+  const eval::OwnedObservation o = test::golden_observation();
   serve::ObservationMapper mapper(serve::default_mapping(c), c);
   serve::MsgDocument d;
   const std::string good = test::openpi_observation(o).bytes();

@@ -86,7 +86,7 @@ void parse_response(const Frame& f, Response& r) {
   r.doc.parse(test::as_bytes(r.bytes));
 }
 
-std::vector<float> in_process_chunk(const tool::OwnedObservation& o, uint64_t seed) {
+std::vector<float> in_process_chunk(const eval::OwnedObservation& o, uint64_t seed) {
   PolicyOptions po;
   po.threads = 1;
   auto p = Policy::load(test::data_path("golden_flow"), po);
@@ -129,7 +129,7 @@ TEST_CASE("serve server: metadata on connect, then actions equal to an in-proces
   CHECK(meta.doc.bytes(meta.doc.next(meta.doc.first_child(cams))) == "observation/wrist_image");
   CHECK(meta.text(mapping, "prompt") == "prompt");
 
-  const tool::OwnedObservation o = test::golden_observation();
+  const eval::OwnedObservation o = test::golden_observation();
   const std::vector<float> expected = in_process_chunk(o, 9);
   for (int call = 0; call < 3; ++call) {
     INFO("call " << call);
@@ -162,7 +162,7 @@ TEST_CASE("serve server: metadata on connect, then actions equal to an in-proces
 
 TEST_CASE("serve server: bad input gets a text frame naming it and close 1011; another client goes on") {
   TestServer ts(3, "", "", size_t{256} << 10);
-  const tool::OwnedObservation o = test::golden_observation();
+  const eval::OwnedObservation o = test::golden_observation();
   const std::vector<float> expected = in_process_chunk(o, 0);
   WsClient steady(ts.port());
   REQUIRE(steady.open());
@@ -247,7 +247,7 @@ TEST_CASE("serve server: more clients than --max-clients get HTTP 503 at the han
   CHECK(c.body.find("--max-clients 2") != std::string::npos);
   CHECK(ts.server->counters().refused_busy == 1);
   // The two connected clients are unaffected; when one leaves, a new client gets its session.
-  const tool::OwnedObservation o = test::golden_observation();
+  const eval::OwnedObservation o = test::golden_observation();
   Response r;
   parse_response(b.infer(test::openpi_observation(o).bytes()), r);
   CHECK(r.actions() == in_process_chunk(o, 0));
@@ -291,8 +291,8 @@ TEST_CASE("serve server: GET /healthz answers 200 OK on the same port") {
 
 TEST_CASE("serve server: the reset key starts a new episode: the next step equals a fresh session's") {
   TestServer ts(3, "stride-3");
-  const tool::OwnedObservation a = test::golden_observation();
-  tool::OwnedObservation b = a;
+  const eval::OwnedObservation a = test::golden_observation();
+  eval::OwnedObservation b = a;
   for (auto& px : b.pixels)
     for (size_t i = 0; i < px.size(); i += 3) px[i] = uint8_t(px[i] + 40);
   b.state[0] += 0.02f;

@@ -10,7 +10,7 @@
 #include "serve/session.h"
 #include "serve/step_thread.h"
 #include "tests/serve_helpers.h"
-#include "tools/evla/alloc_counter.h"
+#include "eval/alloc_counter.h"
 
 using namespace evla;
 
@@ -41,7 +41,7 @@ std::vector<float> step(serve::Session& s, const test::MsgMap& obs) {
 }
 
 // The golden observation moved: another image and state, so a reused step cannot equal a fresh one.
-tool::OwnedObservation moved(tool::OwnedObservation o, float dx) {
+eval::OwnedObservation moved(eval::OwnedObservation o, float dx) {
   for (auto& px : o.pixels)
     for (size_t i = 0; i < px.size(); i += 3) px[i] = uint8_t(px[i] + 40);
   o.state[0] += dx;
@@ -52,7 +52,7 @@ tool::OwnedObservation moved(tool::OwnedObservation o, float dx) {
 }  // namespace
 
 TEST_CASE("serve session: a step equals an in-process Policy::step on the same observation and seed, bit for bit") {
-  const tool::OwnedObservation o = test::golden_observation();
+  const eval::OwnedObservation o = test::golden_observation();
   for (uint64_t seed : {uint64_t{0}, uint64_t{17}}) {
     INFO("seed " << seed);
     auto ref = golden_policy();
@@ -78,9 +78,9 @@ TEST_CASE("serve session: a step equals an in-process Policy::step on the same o
 }
 
 TEST_CASE("serve session: the reset key and a state jump start a new episode equal to a fresh session's") {
-  const tool::OwnedObservation a = test::golden_observation();
-  const tool::OwnedObservation b = moved(a, 0.02f);  // a small move: no state jump
-  const tool::OwnedObservation far = moved(a, 0.8f);  // beyond the default bound of 0.5 in state[0..2]
+  const eval::OwnedObservation a = test::golden_observation();
+  const eval::OwnedObservation b = moved(a, 0.02f);  // a small move: no state jump
+  const eval::OwnedObservation far = moved(a, 0.8f);  // beyond the default bound of 0.5 in state[0..2]
   serve::StepThread steps;
   auto fresh = golden_session("stride-3", 3, &steps);
   const std::vector<float> fresh_b = step(*fresh, test::openpi_observation(b));
@@ -124,7 +124,7 @@ TEST_CASE("serve session: policy steps on the step thread allocate nothing after
     MESSAGE("SKIPPED serve session allocations: malloc counting is unavailable under sanitizers");
     return;
   }
-  tool::OwnedObservation o = test::golden_observation();
+  eval::OwnedObservation o = test::golden_observation();
   for (const char* scheduler : {"", "threshold"}) {
     INFO("scheduler '" << std::string(scheduler) << "'");
     serve::StepThread steps;

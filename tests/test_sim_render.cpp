@@ -4,7 +4,7 @@
 #include <chrono>
 #include <cstdint>
 
-#include "tools/evla/alloc_counter.h"
+#include "eval/alloc_counter.h"
 #include "sim/tasks.h"
 
 using namespace evla::sim;

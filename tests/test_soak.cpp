@@ -5,14 +5,14 @@
 #include <filesystem>
 
 #include "tests/test_helpers.h"
-#include "tools/evla/soak.h"
+#include "eval/soak.h"
 
 using namespace evla;
 
 namespace {
 
-tool::SoakOptions short_soak(const char* scheduler, const char* tasks, int64_t steps, int64_t warmup) {
-  tool::SoakOptions o;
+eval::SoakOptions short_soak(const char* scheduler, const char* tasks, int64_t steps, int64_t warmup) {
+  eval::SoakOptions o;
   o.model = test::source_dir() + "/models/tiny-gr00t";
   o.scheduler = scheduler;
   o.tasks = tasks;
@@ -25,7 +25,7 @@ tool::SoakOptions short_soak(const char* scheduler, const char* tasks, int64_t s
 }  // namespace
 
 TEST_CASE("soak: short closed-loop run, no allocations after warm-up, first episode reproduced") {
-  const tool::SoakReport r = tool::run_soak(short_soak("threshold", "pick_place,close_drawer", 120, 30));
+  const eval::SoakReport r = eval::run_soak(short_soak("threshold", "pick_place,close_drawer", 120, 30));
   CHECK(r.scheduler == "threshold");
   CHECK(r.steps >= 120);
   CHECK(r.episodes >= 2);
@@ -41,11 +41,11 @@ TEST_CASE("soak: short closed-loop run, no allocations after warm-up, first epis
 }
 
 TEST_CASE("soak: the same seed gives the same first episode; another seed does not") {
-  tool::SoakOptions o = short_soak("stride-3", "open_drawer", 1, 0);
-  const uint64_t a = tool::run_soak(o).first_episode_checksum;
-  const uint64_t b = tool::run_soak(o).first_episode_checksum;
+  eval::SoakOptions o = short_soak("stride-3", "open_drawer", 1, 0);
+  const uint64_t a = eval::run_soak(o).first_episode_checksum;
+  const uint64_t b = eval::run_soak(o).first_episode_checksum;
   o.seed = 7;
-  const uint64_t c = tool::run_soak(o).first_episode_checksum;
+  const uint64_t c = eval::run_soak(o).first_episode_checksum;
   CHECK(a == b);
   CHECK(a != c);
 }
@@ -54,9 +54,9 @@ TEST_CASE("soak: auto picks the committed learned scheduler, or the threshold te
   // tiny-gr00t has a committed scheduler.safetensors (tests/test_schedulers_committed.cpp replays it).
   const std::string m = test::source_dir() + "/models/tiny-gr00t";
   REQUIRE(std::filesystem::exists(m + "/scheduler.safetensors"));
-  CHECK(tool::resolve_soak_scheduler("auto", m) == "learned:" + m + "/scheduler.safetensors");
+  CHECK(eval::resolve_soak_scheduler("auto", m) == "learned:" + m + "/scheduler.safetensors");
   // A model folder without one: the teacher.
   test::TempDir bare("soak-no-scheduler");
-  CHECK(tool::resolve_soak_scheduler("auto", bare.str()) == "threshold");
-  CHECK(tool::resolve_soak_scheduler("stride-2", m) == "stride-2");
+  CHECK(eval::resolve_soak_scheduler("auto", bare.str()) == "threshold");
+  CHECK(eval::resolve_soak_scheduler("stride-2", m) == "stride-2");
 }

@@ -5,11 +5,11 @@
 #include <new>
 
 #include "kernels/kernel_profile.h"
-#include "tools/evla/alloc_counter.h"
+#include "eval/alloc_counter.h"
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
 #include "test_helpers.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 using namespace evla;
 
@@ -22,7 +22,7 @@ TEST_CASE("policy: zero heap allocations in 100 steps after warm-up, both head t
     PolicyOptions opt;
     opt.threads = 2;
     auto p = Policy::load(test::data_path(name), opt);
-    tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
+    eval::OwnedObservation obs = eval::load_observation(test::data_path(name) + "/io.safetensors");
     ActionChunk chunk = p->make_chunk();
     const Observation o = obs.view();
     p->step(o, chunk);  // warm-up: tokenises the instruction once
@@ -55,7 +55,7 @@ TEST_CASE("policy: the allocation counter itself counts (the test above could fa
 TEST_CASE("policy: changing the instruction does not allocate either (episodes cycling over tasks)") {
   if (!diag::alloc_counting_available()) return;
   auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
   ActionChunk chunk = p->make_chunk();
   Observation o = obs.view();
   // Longer than any small-string buffer, so a copy of either would allocate.
@@ -76,7 +76,7 @@ TEST_CASE("scheduler: aligned head reuse allocates nothing per step either (delt
   if (!diag::alloc_counting_available()) return;
   for (const char* name : {"golden_flow", "golden_ddim", "golden_ddim_last"}) {
     auto p = Policy::load(test::data_path(name), PolicyOptions{});
-    tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
+    eval::OwnedObservation obs = eval::load_observation(test::data_path(name) + "/io.safetensors");
     sched::StridePolicy stride(2);  // reuse levels every other step
     sched::LadderOptions opt;
     opt.head_shift = 3;
@@ -100,7 +100,7 @@ TEST_CASE("scheduler: aligned head reuse allocates nothing per step either (delt
 TEST_CASE("policy: a step recorded by an installed kernel profile (--trace) allocates nothing either") {
   if (!diag::alloc_counting_available()) return;
   auto p = Policy::load(test::data_path("golden_flow"), PolicyOptions{});
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
   ActionChunk chunk = p->make_chunk();
   KernelProfile profile(4096);
   ScopedKernelProfile installed(&profile);

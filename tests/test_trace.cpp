@@ -14,7 +14,7 @@
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 #include "test_helpers.h"
-#include "tools/evla/trace.h"
+#include "eval/trace.h"
 
 using namespace evla;
 
@@ -22,15 +22,15 @@ TEST_CASE("trace: Chrome trace JSON with steps, segments and scheduler decisions
   PolicyOptions opt;
   opt.threads = 1;
   auto p = Policy::load(test::data_path("golden_flow"), opt);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
   auto sp = sched::make_scheduling_policy("stride-2");
   sched::ScheduledPolicy scheduled(*p, *sp);
   scheduled.reset(3, 10);
   test::TempDir dir("trace");
   const std::string path = dir.str("trace.json");
-  tool::TraceWriter tw(path, "test");
+  eval::TraceWriter tw(path, "test");
   const int steps = 4;
-  auto t = tool::time_steps_traced(*p, &scheduled, obs, steps, 1, &tw);
+  auto t = eval::time_steps_traced(*p, &scheduled, obs, steps, 1, &tw);
   CHECK(t.steps == steps);
   CHECK(t.mean_ms > 0);
   CHECK(KernelProfile::installed() == nullptr);  // only during the timed steps
@@ -69,7 +69,7 @@ TEST_CASE("trace: Chrome trace JSON with steps, segments and scheduler decisions
         CHECK(e["args"].contains("lH"));
         step_kernel_count[s] = e["args"]["kernels"];
       } else if (e["cat"] == "kernel") {
-        CHECK(e["tid"] == tool::TraceWriter::kKernelTid);
+        CHECK(e["tid"] == eval::TraceWriter::kKernelTid);
         kernels.push_back(e);
       } else {
         ++seg_events;

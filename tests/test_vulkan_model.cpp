@@ -14,8 +14,8 @@
 #include "tests/head_reuse_check.h"
 #include "tests/safety_helpers.h"
 #include "tests/state_since_vision_check.h"
-#include "tools/evla/alloc_counter.h"
-#include "tools/evla/trace.h"
+#include "eval/alloc_counter.h"
+#include "eval/trace.h"
 
 using namespace evla;
 using namespace evla::vk::testing;
@@ -35,7 +35,7 @@ PolicyOptions on_vulkan(const std::string& cpu_segments = "", bool f16 = false) 
 // One step from the golden observation and noise; the un-normalised chunk.
 std::vector<float> golden_chunk(const char* name, const PolicyOptions& opt) {
   auto p = Policy::load(test::data_path(name), opt);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path(name) + "/io.safetensors");
   p->reset(5);
   ActionChunk chunk = p->make_chunk();
   p->step(obs.view(), chunk);
@@ -113,7 +113,7 @@ __attribute__((noinline)) void check_ladder_parity(const char* model, sched::Lev
   INFO(what);
   sched::LadderOptions lopt;
   lopt.level1 = form;
-  tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path(model) + "/io.safetensors");
   PolicyOptions cpu;
   cpu.threads = 2;
   std::unique_ptr<Policy> pols[2] = {Policy::load(test::data_path(model), cpu),
@@ -164,7 +164,7 @@ EVLA_VK_TEST("vulkan: aligned head reuse on the device caches moves the deltas a
   for (const char* model : {"golden_flow", "golden_ddim"}) {
     INFO(model);
     auto p = Policy::load(test::data_path(model), on_vulkan());
-    tool::OwnedObservation obs = tool::load_observation(test::data_path(model) + "/io.safetensors");
+    eval::OwnedObservation obs = eval::load_observation(test::data_path(model) + "/io.safetensors");
     REQUIRE(p->model().device() != nullptr);
     REQUIRE(p->model().device()->ladder() != nullptr);
     for (int shift : {0, 3}) test::check_head_reuse_form(*p, obs, shift);
@@ -204,7 +204,7 @@ EVLA_VK_TEST("vulkan: no heap allocation by the runtime in 25 steps after warm-u
   // (docs/VULKAN.md, "Tests").
   for (const char* name : {"golden_flow", "golden_ddim"}) {
     auto p = Policy::load(test::data_path(name), on_vulkan());
-    tool::OwnedObservation obs = tool::load_observation(test::data_path(name) + "/io.safetensors");
+    eval::OwnedObservation obs = eval::load_observation(test::data_path(name) + "/io.safetensors");
     ActionChunk chunk = p->make_chunk();
     const Observation o = obs.view();
     p->step(o, chunk);
@@ -294,12 +294,12 @@ EVLA_VK_TEST("vulkan: a traced step has the device's dispatches inside their seg
   PolicyOptions opt = on_vulkan();
   opt.vulkan_context = &ctx;
   auto p = Policy::load(test::data_path("golden_flow"), opt);
-  tool::OwnedObservation obs = tool::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
   test::TempDir dir("vktrace");
   const std::string path = dir.str("trace.json");
   {
-    tool::TraceWriter tw(path, "test");
-    tool::time_steps_traced(*p, nullptr, obs, 2, 1, &tw);
+    eval::TraceWriter tw(path, "test");
+    eval::time_steps_traced(*p, nullptr, obs, 2, 1, &tw);
     tw.close();
   }
   std::ifstream f(path);

@@ -9,15 +9,18 @@
 #include "runtime/error.h"
 #include "runtime/output_file.h"
 #include "scheduler/factory.h"
-#include "tools/evla/bench_kernels.h"
-#include "tools/evla/bench_ladder.h"
-#include "tools/evla/bench_registry.h"
+#include "bench/bench_kernels.h"
+#include "bench/bench_ladder.h"
+#include "bench/bench_registry.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
-#include "tools/evla/model_source.h"
-#include "tools/evla/step_timing.h"
+#include "eval/model_source.h"
+#include "eval/step_timing.h"
 
 namespace evla::tool {
+using namespace evla::eval;
+using namespace evla::bench;
+
 namespace {
 
 struct BenchStepArgs {

@@ -6,12 +6,14 @@
 #include "runtime/error.h"
 #include "runtime/output_file.h"
 #include "tools/evla/backend_args.h"
-#include "tools/evla/bench_kernels.h"
-#include "tools/evla/bench_registry.h"
-#include "tools/evla/bench_schedules.h"
+#include "bench/bench_kernels.h"
+#include "bench/bench_registry.h"
+#include "bench/bench_schedules.h"
 #include "tools/evla/checked_options.h"
 
 namespace evla::tool {
+using namespace evla::bench;
+
 namespace {
 
 struct {

@@ -7,8 +7,8 @@
 
 #include "runtime/error.h"
 #include "runtime/output_file.h"
-#include "tools/evla/bench_kernels.h"
-#include "tools/evla/bench_registry.h"
+#include "bench/bench_kernels.h"
+#include "bench/bench_registry.h"
 #include "tools/evla/checked_options.h"
 #ifdef EVLA_HAVE_VULKAN
 #include "kernels/vulkan/bench.h"
@@ -16,6 +16,8 @@
 #endif
 
 namespace evla::tool {
+using namespace evla::bench;
+
 namespace {
 
 struct {

@@ -3,9 +3,11 @@
 #include <cstdio>
 
 #include "sim/bench.h"
-#include "tools/evla/bench_registry.h"
+#include "bench/bench_registry.h"
 
 namespace evla::tool {
+using namespace evla::bench;
+
 namespace {
 
 struct {

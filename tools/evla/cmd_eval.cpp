@@ -17,13 +17,15 @@
 #include "tools/evla/backend_args.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
-#include "tools/evla/eval_trace.h"
-#include "tools/evla/trace.h"
-#include "tools/evla/labeling_agent.h"
-#include "tools/evla/policy_agent.h"
-#include "tools/evla/schedule_plot.h"
+#include "eval/eval_trace.h"
+#include "eval/trace.h"
+#include "eval/labeling_agent.h"
+#include "eval/policy_agent.h"
+#include "eval/schedule_plot.h"
 
 namespace evla::tool {
+using namespace evla::eval;
+
 namespace {
 
 struct EvalArgs {

@@ -3,9 +3,11 @@
 
 #include "runtime/checksum.h"
 #include "tools/evla/command.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 namespace evla::tool {
+using namespace evla::eval;
+
 namespace {
 
 struct InfoArgs {

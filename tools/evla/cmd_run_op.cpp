@@ -11,6 +11,7 @@
 #include "tools/evla/command.h"
 
 namespace evla::tool {
+
 namespace {
 
 struct RunOpArgs {

@@ -11,9 +11,11 @@
 #include "serve/openpi_server.h"
 #include "serve/session_pool.h"
 #include "tools/evla/command.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 namespace evla::tool {
+using namespace evla::eval;
+
 namespace {
 
 struct ServeArgs {

@@ -6,6 +6,7 @@
 #include "tools/evla/command.h"
 
 namespace evla::tool {
+
 namespace {
 
 sim::BatchOptions sim_args;

@@ -16,14 +16,18 @@
 #include "runtime/output_file.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
-#include "tools/evla/soak.h"
+#include "eval/soak.h"
+#include "tools/evla/backend_args.h"
 
 extern char** environ;
 
 namespace evla::tool {
+using namespace evla::eval;
+
 namespace {
 
 SoakOptions opt;
+BackendArgs backend;
 std::string json_path;
 double max_growth_mib = 1.0;
 bool no_verify = false, quiet = false, checksum_only = false;
@@ -37,7 +41,7 @@ uint64_t fresh_process_checksum(const std::string& scheduler) {
                                 "--execute-actions", std::to_string(opt.execute_actions),
                                 "--max-reuse", std::to_string(opt.max_reuse), "--seed", std::to_string(opt.seed),
                                 "--steps", "1", "--warmup", "0", "--checksum-only"};
-  for (const std::string& b : opt.backend.argv()) a.push_back(b);
+  for (const std::string& b : backend.argv()) a.push_back(b);
   std::vector<char*> argv;
   for (auto& s : a) argv.push_back(s.data());
   argv.push_back(nullptr);
@@ -70,6 +74,7 @@ uint64_t fresh_process_checksum(const std::string& scheduler) {
 }
 
 int run_soak_cmd() {
+  backend.apply(opt.backend);
   if (checksum_only) {
     opt.progress = false;
     SoakReport r = run_soak(opt);
@@ -79,7 +84,7 @@ int run_soak_cmd() {
   opt.progress = !quiet;
   check_output_path("--json", json_path);  // before the soak, not after it
   std::printf("evla soak: model %s, scheduler %s, backend %s, %lld steps (warm-up %lld), tasks %s, threads %d\n",
-              opt.model.c_str(), resolve_soak_scheduler(opt.scheduler, opt.model).c_str(), opt.backend.backend.c_str(),
+              opt.model.c_str(), resolve_soak_scheduler(opt.scheduler, opt.model).c_str(), backend.backend.c_str(),
               (long long)opt.steps, (long long)opt.warmup, opt.tasks.c_str(), opt.threads);
   std::fflush(stdout);
   const SoakReport r = run_soak(opt);
@@ -141,7 +146,7 @@ Registrar reg{"soak",
                 c->add_option("--steps", opt.steps, "policy calls (whole episodes run until at least this many)");
                 c->add_option("--warmup", opt.warmup, "calls before memory and allocations are judged (at least one episode per task)");
                 c->add_option("--scheduler", opt.scheduler, "auto (learned:MODEL/scheduler.safetensors if present, else threshold) or any evla eval spec");
-                opt.backend.add_options(c);
+                backend.add_options(c);
                 c->add_option("--tasks", opt.tasks, "all, or a comma-separated list (episodes cycle over them)");
                 c->add_option("--variant", opt.variant, "visual_matching | variant_aggregation | perturbed");
                 c->add_option("--threads", opt.threads, "threads (default 1; 0: all cores)");

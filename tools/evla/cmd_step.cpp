@@ -9,11 +9,13 @@
 
 #include "tools/evla/backend_args.h"
 #include "tools/evla/command.h"
-#include "tools/evla/model_source.h"
-#include "tools/evla/step_timing.h"
-#include "tools/evla/trace.h"
+#include "eval/model_source.h"
+#include "eval/step_timing.h"
+#include "eval/trace.h"
 
 namespace evla::tool {
+using namespace evla::eval;
+
 namespace {
 
 struct StepArgs {

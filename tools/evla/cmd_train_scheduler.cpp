@@ -4,9 +4,11 @@
 
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
-#include "tools/evla/scheduler_trainer.h"
+#include "eval/scheduler_trainer.h"
 
 namespace evla::tool {
+using namespace evla::eval;
+
 namespace {
 
 TrainerOptions args;

@@ -10,7 +10,7 @@
 
 #include "scheduler/compute_ladder.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 // One call's line: episode (its seed), task, step (call index in the episode), lB, lH, rho (null
 // when not measured; signals rounded to 6 decimals), v_grip, v_trans, v_rot, progress, img_front,
@@ -33,4 +33,4 @@ class CallTraceFile {
   std::ofstream f_;
 };
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -5,7 +5,7 @@
 #include <string>
 #include <vector>
 
-namespace evla::tool {
+namespace evla::bench {
 
 struct BenchKind {
   std::string name;
@@ -25,4 +25,4 @@ struct BenchRegistrar {
   }
 };
 
-}  // namespace evla::tool
+}  // namespace evla::bench

@@ -15,7 +15,7 @@
 #include "scheduler/compute_ladder.h"
 #include "scheduler/ppo/maskable_ppo.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 struct TrainerOptions {
   std::string model, out = "scheduler.safetensors", init, resume, log;
@@ -50,4 +50,4 @@ float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const
 // Nothing when the episode sampled no decision.
 void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool success, float r_succ);
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -4,9 +4,9 @@
 #include <vector>
 
 #include "runtime/policy.h"
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 struct SegmentTiming {
   std::string name;  // e.g. "llm_layer(3)"
@@ -22,4 +22,4 @@ StepTiming time_steps(Policy& p, const OwnedObservation& obs, int steps, int war
 void print_step_timing(const StepTiming& t, bool per_segment);
 std::string segment_label(const SegmentId& s);
 
-}  // namespace evla::tool
+}  // namespace evla::eval

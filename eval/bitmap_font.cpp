@@ -1,8 +1,8 @@
-#include "tools/evla/bitmap_font.h"
+#include "eval/bitmap_font.h"
 
 #include <cctype>
 
-namespace evla::tool {
+namespace evla::eval {
 namespace {
 
 struct Glyph {
@@ -79,4 +79,4 @@ const uint8_t* glyph(char c) {
   return unknown;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -1,4 +1,4 @@
-#include "tools/evla/alloc_counter.h"
+#include "eval/alloc_counter.h"
 
 #include <cstddef>
 

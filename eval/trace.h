@@ -18,15 +18,15 @@
 
 #include "kernels/kernel_profile.h"
 #include "runtime/policy.h"
-#include "tools/evla/model_source.h"
-#include "tools/evla/policy_agent.h"
-#include "tools/evla/step_timing.h"
+#include "eval/model_source.h"
+#include "eval/policy_agent.h"
+#include "eval/step_timing.h"
 
 namespace evla::sched {
 class ScheduledPolicy;
 }
 
-namespace evla::tool {
+namespace evla::eval {
 
 class TraceWriter {
  public:
@@ -89,4 +89,4 @@ void add_policy_call(TraceWriter& trace, int index, const PolicyAgent& agent, co
 StepTiming time_steps_traced(Policy& p, sched::ScheduledPolicy* scheduled, const OwnedObservation& obs,
                              int steps, int warmup, TraceWriter* trace);
 
-}  // namespace evla::tool
+}  // namespace evla::eval

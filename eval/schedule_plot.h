@@ -14,9 +14,9 @@
 #include <vector>
 
 #include "scheduler/compute_ladder.h"
-#include "tools/evla/canvas.h"
+#include "eval/canvas.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 // Where everything lies, so that tests (and readers) can find a step's column or a value's row.
 struct ScheduleLayout {
@@ -46,4 +46,4 @@ std::vector<std::vector<double>> normalised_curves(const std::vector<sched::Step
 // Renders the timeline; title is printed at the top (upper-cased by the font).
 Canvas render_schedule(const std::vector<sched::StepRecord>& records, const std::string& title);
 
-}  // namespace evla::tool
+}  // namespace evla::eval

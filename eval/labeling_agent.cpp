@@ -1,8 +1,8 @@
-#include "tools/evla/labeling_agent.h"
+#include "eval/labeling_agent.h"
 
 #include "sim/expert.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 LabelingAgent::LabelingAgent(sim::Agent& learner, const sim::Env& env)
     : learner_(learner), expert_(sim::make_expert(env, learner.horizon())),
@@ -26,4 +26,4 @@ bool LabelingAgent::label(const sim::SimObservation& obs, float* chunk) {
   return true;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -11,7 +11,7 @@
 #include "runtime/policy.h"
 #include "sim/tasks.h"
 
-namespace evla::tool {
+namespace evla::bench {
 
 struct ScheduleBenchOptions {
   std::string model;
@@ -55,4 +55,4 @@ std::vector<ScheduleTiming> bench_schedules(const ScheduleBenchOptions& opt,
 // The q-quantile (0..1, nearest rank) of a list; 0 when it is empty. The list is copied.
 double percentile(std::vector<double> v, double q);
 
-}  // namespace evla::tool
+}  // namespace evla::bench

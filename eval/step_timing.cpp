@@ -1,10 +1,10 @@
-#include "tools/evla/step_timing.h"
+#include "eval/step_timing.h"
 
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 
-namespace evla::tool {
+namespace evla::eval {
 
 std::string segment_label(const SegmentId& s) {
   std::string n = segment_kind_name(s.kind);
@@ -58,4 +58,4 @@ void print_step_timing(const StepTiming& t, bool per_segment) {
               t.mean_ms > 0 ? t.flops / (t.mean_ms * 1e6) : 0.0);
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

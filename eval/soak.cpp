@@ -1,4 +1,4 @@
-#include "tools/evla/soak.h"
+#include "eval/soak.h"
 
 #include <unistd.h>
 
@@ -11,10 +11,10 @@
 #include "scheduler/factory.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"
-#include "tools/evla/alloc_counter.h"
-#include "tools/evla/policy_agent.h"
+#include "eval/alloc_counter.h"
+#include "eval/policy_agent.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 namespace {
 
@@ -73,9 +73,8 @@ SoakReport run_soak(const SoakOptions& opt) {
   if (opt.warmup < 0) throw Error("--warmup must be >= 0");
   SoakReport rep;
   rep.scheduler = resolve_soak_scheduler(opt.scheduler, opt.model);
-  PolicyOptions popt;
+  PolicyOptions popt = opt.backend;
   popt.threads = opt.threads;
-  opt.backend.apply(popt);
   auto policy = Policy::load(opt.model, popt);
   rep.backend_name = policy->backend_name();
   const bool on_vulkan = rep.backend_name.rfind("vulkan", 0) == 0;
@@ -177,4 +176,4 @@ SoakReport run_soak(const SoakOptions& opt) {
   return rep;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -3,7 +3,7 @@
 #pragma once
 #include <cstdint>
 
-namespace evla::tool {
+namespace evla::eval {
 
 constexpr int kGlyphWidth = 5, kGlyphHeight = 7;
 constexpr int kGlyphAdvance = kGlyphWidth + 1;  // one blank column between characters
@@ -12,4 +12,4 @@ constexpr int kGlyphAdvance = kGlyphWidth + 1;  // one blank column between char
 // use the upper-case glyphs; a character without a glyph gets '?'.
 const uint8_t* glyph(char c);
 
-}  // namespace evla::tool
+}  // namespace evla::eval

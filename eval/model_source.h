@@ -10,7 +10,7 @@
 #include "runtime/observation.h"
 #include "runtime/policy.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 struct ModelSource {
   std::string model_dir;    // --model
@@ -76,4 +76,4 @@ OwnedObservation synthetic_observation(const Policy& p, uint64_t seed);
 // input.image.{c} [H, W, 3] values 0..255, input.state, metadata "instruction").
 OwnedObservation load_observation(const std::string& path);
 
-}  // namespace evla::tool
+}  // namespace evla::eval

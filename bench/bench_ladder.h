@@ -10,10 +10,10 @@
 #include "runtime/policy.h"
 #include "scheduler/compute_ladder.h"
 #include "scheduler/policies.h"
-#include "tools/evla/model_source.h"
-#include "tools/evla/step_timing.h"
+#include "eval/model_source.h"
+#include "eval/step_timing.h"
 
-namespace evla::tool {
+namespace evla::bench {
 
 // Returns a fixed decision when the mask allows it, else the only valid backbone level (a reuse
 // window) and head level 0.
@@ -26,7 +26,7 @@ class ScriptedPolicy : public sched::SchedulingPolicy {
 
 struct LevelTiming {
   int backbone = 0, head = 0;
-  std::vector<SegmentTiming> segments;  // plan order; mean ms (0 when skipped), FLOPs executed
+  std::vector<eval::SegmentTiming> segments;  // plan order; mean ms (0 when skipped), FLOPs executed
   double mean_ms = 0, median_ms = 0, min_ms = 0, hz = 0;
   double flops = 0;            // executed, the scheduler's own included (StepRecord::flops)
   double scheduler_flops = 0;  // CKA probe + policy
@@ -45,7 +45,7 @@ struct LadderBench {
 };
 
 // reps timed steps per combination (each after an untimed full step).
-LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps,
+LadderBench bench_ladder_levels(Policy& p, const eval::OwnedObservation& obs, int reps,
                                 sched::ProbeMode probe = sched::ProbeMode::ProbeFirst);
 void print_ladder_bench(const LadderBench& b);
 
@@ -53,9 +53,9 @@ void print_ladder_bench(const LadderBench& b);
 size_t peak_rss_bytes();
 size_t current_rss_bytes();
 
-// Like ModelSource::resolve for --config, but reuses a random model written earlier under the
+// Like eval::ModelSource::resolve for --config, but reuses a random model written earlier under the
 // temp dir when its config.json is identical and the weights file is complete (writing the
 // GR00T-N1.5 shape's 6.9 GB of F32 weights costs minutes and ~7 GB of memory each time).
-std::string resolve_cached(const ModelSource& src, bool* reused = nullptr);
+std::string resolve_cached(const eval::ModelSource& src, bool* reused = nullptr);
 
-}  // namespace evla::tool
+}  // namespace evla::bench

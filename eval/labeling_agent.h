@@ -6,7 +6,7 @@
 #include "sim/agent.h"
 #include "sim/tasks.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 // Executes `learner`'s chunks; each call also asks the privileged expert of `env` what it would do
 // from this state and hands that chunk back as StepResult::label (what recordings store). The
@@ -26,4 +26,4 @@ class LabelingAgent : public sim::Agent {
   std::vector<float> label_;
 };
 
-}  // namespace evla::tool
+}  // namespace evla::eval

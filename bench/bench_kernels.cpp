@@ -1,4 +1,4 @@
-#include "tools/evla/bench_kernels.h"
+#include "bench/bench_kernels.h"
 
 #include <benchmark/benchmark.h>
 #include <cblas.h>
@@ -32,7 +32,8 @@
 
 extern "C" void openblas_set_num_threads(int);
 
-namespace evla::tool {
+namespace evla::bench {
+
 
 std::string load_average() {
   std::ifstream f("/proc/loadavg");
@@ -820,4 +821,4 @@ nlohmann::json kernel_bench_json(const KernelBenchReport& r) {
           {"peak_triad_gbps", r.triad_gbps}, {"peak_triad_l2_gbps", r.triad_l2_gbps}, {"notes", r.notes}, {"results", rows}};
 }
 
-}  // namespace evla::tool
+}  // namespace evla::bench

@@ -1,13 +1,13 @@
-#include "tools/evla/canvas.h"
+#include "eval/canvas.h"
 
 #include <algorithm>
 #include <cstdlib>
 
 #include "runtime/error.h"
 #include "sim/record.h"
-#include "tools/evla/bitmap_font.h"
+#include "eval/bitmap_font.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 Canvas::Canvas(int width, int height, Rgb bg) : w_(width), h_(height) {
   if (width < 1 || height < 1) throw Error("canvas: size must be positive");
@@ -73,4 +73,4 @@ int Canvas::text_width(const std::string& s, int scale) { return int(s.size()) *
 
 void Canvas::write_png(const std::string& path) const { sim::write_png(path, w_, h_, px_.data()); }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -1,11 +1,11 @@
-#include "tools/evla/schedule_plot.h"
+#include "eval/schedule_plot.h"
 
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <limits>
 
-namespace evla::tool {
+namespace evla::eval {
 namespace {
 
 constexpr Rgb kInk{30, 30, 30}, kGrid{215, 215, 215}, kFrame{150, 150, 150}, kForced{0, 0, 0};
@@ -162,4 +162,4 @@ Canvas render_schedule(const std::vector<sched::StepRecord>& r, const std::strin
   return c;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -1,4 +1,4 @@
-#include "tools/evla/trace.h"
+#include "eval/trace.h"
 
 #include <algorithm>
 #include <fstream>
@@ -7,7 +7,7 @@
 #include "runtime/error.h"
 #include "scheduler/scheduled_policy.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 TraceWriter::TraceWriter(const std::string& path, std::string process_name)
     : path_(path), f_(path), t0_(Clock::now()) {
@@ -192,4 +192,4 @@ StepTiming time_steps_traced(Policy& p, sched::ScheduledPolicy* scheduled, const
   return t;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -10,7 +10,7 @@
 #include <string>
 #include <vector>
 
-namespace evla::tool {
+namespace evla::bench {
 
 struct KernelBenchOptions {
   // Model configs whose shapes are benchmarked (matmul, MLPs, norms, RoPE, CKA). Missing files
@@ -57,4 +57,4 @@ nlohmann::json kernel_bench_json(const KernelBenchReport& r);
 // The three load averages of /proc/loadavg ("" where unavailable).
 std::string load_average();
 
-}  // namespace evla::tool
+}  // namespace evla::bench

@@ -1,10 +1,10 @@
-#include "tools/evla/eval_trace.h"
+#include "eval/eval_trace.h"
 
 #include <cmath>
 
 #include "runtime/error.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode, int step, const sched::StepRecord& r,
                                double wall_s, double deviation) {
@@ -45,4 +45,4 @@ void CallTraceFile::close() {
   f_.close();
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -1,4 +1,4 @@
-#include "tools/evla/policy_agent.h"
+#include "eval/policy_agent.h"
 
 #include <chrono>
 #include <cmath>
@@ -7,7 +7,7 @@
 
 #include "runtime/error.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 void AgentStats::merge(const AgentStats& o) {
   for (int i = 0; i < sched::kBackboneLevels; ++i) backbone_hist[i] += o.backbone_hist[i];
@@ -112,4 +112,4 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
   return sim::StepResult{wall, flops};
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -1,4 +1,4 @@
-#include "tools/evla/model_source.h"
+#include "eval/model_source.h"
 
 #include <sys/stat.h>
 #include <unistd.h>
@@ -17,7 +17,7 @@
 #include "runtime/safetensors.h"
 #include "runtime/weights.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 void ModelSource::add_options(CLI::App* app) {
   app->add_option("--model", model_dir, "model directory (config.json, model.safetensors, vocab.txt)");
@@ -221,4 +221,4 @@ OwnedObservation load_observation(const std::string& path) {
   return o;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

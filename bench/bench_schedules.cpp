@@ -1,4 +1,4 @@
-#include "tools/evla/bench_schedules.h"
+#include "bench/bench_schedules.h"
 
 #include <algorithm>
 #include <cmath>
@@ -8,9 +8,12 @@
 #include "runtime/error.h"
 #include "scheduler/factory.h"
 #include "sim/runner.h"
-#include "tools/evla/policy_agent.h"
+#include "eval/policy_agent.h"
 
-namespace evla::tool {
+namespace evla::bench {
+using namespace evla::eval;
+
+
 
 double percentile(std::vector<double> v, double q) {
   if (v.empty()) return 0;
@@ -122,4 +125,4 @@ std::vector<ScheduleTiming> bench_schedules(const ScheduleBenchOptions& opt,
   return out;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::bench

@@ -13,7 +13,7 @@
 #include "sim/agent.h"
 #include "sim/tasks.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 struct AgentStats {
   std::array<int64_t, sched::kBackboneLevels> backbone_hist{};
@@ -70,4 +70,4 @@ class PolicyAgent : public sim::Agent {
   std::chrono::steady_clock::time_point last_start_{};
 };
 
-}  // namespace evla::tool
+}  // namespace evla::eval

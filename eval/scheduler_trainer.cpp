@@ -1,4 +1,4 @@
-#include "tools/evla/scheduler_trainer.h"
+#include "eval/scheduler_trainer.h"
 
 #include <chrono>
 #include <cmath>
@@ -13,9 +13,9 @@
 #include "scheduler/learned.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"
-#include "tools/evla/policy_agent.h"
+#include "eval/policy_agent.h"
 
-namespace evla::tool {
+namespace evla::eval {
 namespace {
 
 using clock_type = std::chrono::steady_clock;
@@ -193,4 +193,4 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
   return rep;
 }
 
-}  // namespace evla::tool
+}  // namespace evla::eval

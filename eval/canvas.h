@@ -6,7 +6,7 @@
 #include <string>
 #include <vector>
 
-namespace evla::tool {
+namespace evla::eval {
 
 struct Rgb {
   uint8_t r = 0, g = 0, b = 0;
@@ -37,4 +37,4 @@ class Canvas {
   std::vector<uint8_t> px_;
 };
 
-}  // namespace evla::tool
+}  // namespace evla::eval

@@ -1,4 +1,4 @@
-#include "tools/evla/bench_ladder.h"
+#include "bench/bench_ladder.h"
 
 #include <sys/resource.h>
 #include <unistd.h>
@@ -14,7 +14,9 @@
 #include "runtime/random_model.h"
 #include "scheduler/scheduled_policy.h"
 
-namespace evla::tool {
+namespace evla::bench {
+using namespace evla::eval;
+
 
 sched::Decision ScriptedPolicy::decide(const sched::Signals&, const sched::ActionMask& m) {
   sched::Decision d = target;
@@ -169,4 +171,4 @@ void print_ladder_bench(const LadderBench& b) {
   std::printf("  arena %.2f MiB, ladder caches %.2f MiB\n", b.arena_bytes / 1048576.0, b.cache_bytes / 1048576.0);
 }
 
-}  // namespace evla::tool
+}  // namespace evla::bench

@@ -7,13 +7,13 @@
 #include <string>
 #include <vector>
 
-#include "tools/evla/backend_args.h"
+#include "runtime/policy.h"
 
-namespace evla::tool {
+namespace evla::eval {
 
 struct SoakOptions {
   std::string model, scheduler = "auto";  // auto: learned:MODEL/scheduler.safetensors if present, else threshold
-  BackendArgs backend;
+  PolicyOptions backend;  // backend, device and Vulkan fields (threads: below)
   std::string tasks = "all", variant = "visual_matching";
   int64_t steps = 20000;   // policy calls; whole episodes run until at least this many
   int64_t warmup = 500;    // calls before memory and allocations are judged (at least one episode per task)
@@ -51,4 +51,4 @@ SoakReport run_soak(const SoakOptions& opt);
 // Resident set size of this process (MiB), from /proc/self/statm.
 double resident_mib();
 
-}  // namespace evla::tool
+}  // namespace evla::eval
