@@ -51,10 +51,15 @@ if(EVLA_FUZZ)
 endif()
 
 # One library per folder (docs/ARCHITECTURE.md). Sources are globbed so each part's files stay local to it.
+# core/: error, tensor, arena, thread pool, noise, checked parsing, output files, f16 conversions.
+file(GLOB EVLA_CORE_SRC CONFIGURE_DEPENDS core/*.cpp)
+add_library(evla_core STATIC ${EVLA_CORE_SRC})
+target_include_directories(evla_core PUBLIC ${CMAKE_SOURCE_DIR})
+target_link_libraries(evla_core PUBLIC nlohmann_json::nlohmann_json Threads::Threads)
 file(GLOB EVLA_KERNELS_SRC CONFIGURE_DEPENDS kernels/*.cpp kernels/cpu/*.cpp)
 add_library(evla_kernels STATIC ${EVLA_KERNELS_SRC})
 target_include_directories(evla_kernels PUBLIC ${CMAKE_SOURCE_DIR})
-target_link_libraries(evla_kernels PUBLIC evla::openblas Eigen3::Eigen Threads::Threads)
+target_link_libraries(evla_kernels PUBLIC evla_core evla::openblas Eigen3::Eigen Threads::Threads)
 
 # The Vulkan backend (kernels/vulkan, shaders/) is defined in cmake/Vulkan.cmake: it adds the
 # target evla_kernels_vulkan (or nothing when EVLA_VULKAN is OFF / Vulkan is missing).
@@ -83,7 +88,7 @@ file(GLOB EVLA_SIM_SRC CONFIGURE_DEPENDS sim/*.cpp)
 if(EVLA_SIM_SRC)
   add_library(evla_sim STATIC ${EVLA_SIM_SRC})
   target_include_directories(evla_sim PUBLIC ${CMAKE_SOURCE_DIR})
-  target_link_libraries(evla_sim PUBLIC evla::ode evla::stb nlohmann_json::nlohmann_json Threads::Threads)
+  target_link_libraries(evla_sim PUBLIC evla_core evla::ode evla::stb nlohmann_json::nlohmann_json Threads::Threads)
   # Rendered bytes must not depend on whether the compiler fuses multiply-adds (-march=native).
   target_compile_options(evla_sim PRIVATE -ffp-contract=off)
 else()

@@ -27,8 +27,8 @@
 #include "kernels/cpu/panel_gemm.h"
 #include "kernels/kernels.h"
 #include "runtime/config.h"
-#include "runtime/error.h"
-#include "runtime/thread_pool.h"
+#include "core/error.h"
+#include "core/thread_pool.h"
 
 extern "C" void openblas_set_num_threads(int);
 

@@ -10,7 +10,7 @@
 #include <fstream>
 #include <sstream>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/random_model.h"
 #include "scheduler/scheduled_policy.h"
 

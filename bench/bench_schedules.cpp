@@ -5,7 +5,7 @@
 #include <cstdio>
 #include <memory>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "scheduler/factory.h"
 #include "sim/runner.h"
 #include "eval/policy_agent.h"

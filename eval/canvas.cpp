@@ -3,7 +3,7 @@
 #include <algorithm>
 #include <cstdlib>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "sim/record.h"
 #include "eval/bitmap_font.h"
 

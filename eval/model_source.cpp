@@ -11,8 +11,8 @@
 #include <filesystem>
 #include <fstream>
 
-#include "runtime/error.h"
-#include "runtime/noise.h"
+#include "core/error.h"
+#include "core/noise.h"
 #include "runtime/random_model.h"
 #include "runtime/safetensors.h"
 #include "runtime/weights.h"

@@ -5,7 +5,7 @@
 #include <cstring>
 #include <limits>
 
-#include "runtime/error.h"
+#include "core/error.h"
 
 namespace evla::eval {
 

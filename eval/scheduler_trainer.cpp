@@ -6,8 +6,8 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 #include "runtime/safetensors.h"
 #include "scheduler/factory.h"
 #include "scheduler/learned.h"

@@ -7,7 +7,7 @@
 #include <filesystem>
 #include <memory>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "scheduler/factory.h"
 #include "sim/runner.h"
 #include "sim/tasks.h"

@@ -4,7 +4,7 @@
 #include <fstream>
 #include <vector>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "scheduler/scheduled_policy.h"
 
 namespace evla::eval {

@@ -5,8 +5,8 @@
 #pragma once
 #include <cstdint>
 
-#include "runtime/tensor.h"
-#include "runtime/thread_pool.h"
+#include "core/tensor.h"
+#include "core/thread_pool.h"
 
 namespace evla::cpu {
 

@@ -10,8 +10,8 @@
 #include <fstream>
 #include <vector>
 
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 
 namespace evla {
 

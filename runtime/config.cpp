@@ -17,8 +17,8 @@
 #include <vector>
 
 #include "kernels/kernels.h"
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 
 namespace evla {
 

@@ -4,7 +4,7 @@
 #include <chrono>
 #include <cstdint>
 
-#include "runtime/tensor.h"
+#include "core/tensor.h"
 
 namespace evla {
 

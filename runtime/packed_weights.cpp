@@ -6,7 +6,7 @@
 #include <vector>
 
 #include "kernels/cpu/panel_gemm.h"
-#include "runtime/error.h"
+#include "core/error.h"
 
 namespace evla {
 

@@ -7,8 +7,8 @@
 
 #include "kernels/kernels.h"
 #include "runtime/checksum.h"
-#include "runtime/error.h"
-#include "runtime/noise.h"
+#include "core/error.h"
+#include "core/noise.h"
 #include "runtime/vulkan_graph.h"
 #if EVLA_HAVE_VULKAN
 #include "kernels/vulkan/backend.h"

@@ -9,7 +9,7 @@
 
 #include "runtime/hooks.h"
 #include "runtime/observation.h"
-#include "runtime/thread_pool.h"
+#include "core/thread_pool.h"
 #include "runtime/tokenizer.h"
 #include "runtime/vla_model.h"
 
@@ -48,7 +48,7 @@ class Policy {
   // Loads <dir>/config.json, model.safetensors, vocab.txt; every error names the file.
   static std::unique_ptr<Policy> load(const std::string& dir, const PolicyOptions& options = {});
 
-  // Starts an episode: fills the initial-noise buffer x^0 from the seed (runtime/noise.h),
+  // Starts an episode: fills the initial-noise buffer x^0 from the seed (core/noise.h),
   // times noise_scale().
   void reset(uint64_t seed);
   // Sets x^0 explicitly (golden tests, replay), used as given (not scaled). n = horizon * action_dim.

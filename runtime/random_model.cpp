@@ -3,7 +3,7 @@
 #include <filesystem>
 #include <fstream>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/safetensors.h"
 #include "runtime/weights.h"
 

@@ -8,7 +8,7 @@
 #include <string>
 #include <vector>
 
-#include "runtime/tensor.h"
+#include "core/tensor.h"
 
 namespace evla {
 
@@ -67,10 +67,5 @@ void write_safetensors(const std::string& path, const std::vector<NamedTensor>& 
 // Same, with chosen storage dtype per tensor (F16/BF16 rounding to nearest even), for tests.
 void write_safetensors_dtype(const std::string& path, const std::vector<NamedTensor>& tensors,
                              DType dtype);
-
-float f16_to_f32(uint16_t h);
-float bf16_to_f32(uint16_t h);
-uint16_t f32_to_f16(float f);
-uint16_t f32_to_bf16(float f);
 
 }  // namespace evla

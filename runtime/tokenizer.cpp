@@ -6,8 +6,8 @@
 #include <iostream>
 #include <sstream>
 
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 
 namespace evla {
 

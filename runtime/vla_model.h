@@ -6,7 +6,7 @@
 #include <string>
 #include <vector>
 
-#include "runtime/arena.h"
+#include "core/arena.h"
 #include "runtime/config.h"
 #include "runtime/hooks.h"
 #include "kernels/kernels.h"
@@ -14,7 +14,7 @@
 #include "runtime/packed_weights.h"
 #include "runtime/safetensors.h"
 #include "runtime/segment_device.h"
-#include "runtime/thread_pool.h"
+#include "core/thread_pool.h"
 #include "runtime/weights.h"
 
 namespace evla {

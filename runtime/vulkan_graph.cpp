@@ -7,7 +7,8 @@
 
 #include "kernels/vulkan/context.h"
 #include "kernels/vulkan/ops.h"
-#include "runtime/error.h"
+#include "core/error.h"
+#include "core/f16.h"
 
 namespace evla {
 
@@ -139,7 +140,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
       if (p.real()) {
         std::vector<uint16_t> h(size_t(rows) * cols);  // load time only
         for (uint32_t r = 0; r < rows; ++r)
-          for (uint32_t j = 0; j < cols; ++j) h[size_t(r) * cols + j] = vk::f32_to_f16(t.row(r)[j]);
+          for (uint32_t j = 0; j < cols; ++j) h[size_t(r) * cols + j] = f32_to_f16(t.row(r)[j]);
         ctx.upload(b, h.data(), h.size() * 2);
       }
       return m;

@@ -4,8 +4,8 @@
 #include <deque>
 #include <set>
 
-#include "runtime/error.h"
-#include "runtime/noise.h"
+#include "core/error.h"
+#include "core/noise.h"
 
 namespace evla {
 namespace {

@@ -7,7 +7,7 @@
 
 #include "runtime/config.h"
 #include "runtime/safetensors.h"
-#include "runtime/tensor.h"
+#include "core/tensor.h"
 
 namespace evla {
 

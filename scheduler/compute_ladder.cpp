@@ -5,7 +5,7 @@
 #include <cstring>
 
 #include "kernels/kernels.h"
-#include "runtime/error.h"
+#include "core/error.h"
 
 namespace evla::sched {
 

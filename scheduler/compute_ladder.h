@@ -7,7 +7,7 @@
 #include <span>
 #include <string>
 
-#include "runtime/arena.h"
+#include "core/arena.h"
 #include "runtime/hooks.h"
 #include "runtime/vla_model.h"
 #include "scheduler/image_change.h"

@@ -2,8 +2,8 @@
 
 #include <cmath>
 
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 #include "scheduler/learned.h"
 
 namespace evla::sched {

@@ -4,7 +4,7 @@
 #include <cmath>
 #include <cstring>
 
-#include "runtime/noise.h"
+#include "core/noise.h"
 
 namespace evla::sched {
 

@@ -2,7 +2,7 @@
 
 #include <algorithm>
 
-#include "runtime/noise.h"
+#include "core/noise.h"
 
 namespace evla::sched {
 

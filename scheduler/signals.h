@@ -7,9 +7,9 @@
 #include <span>
 
 #include "runtime/segment_device.h"
-#include "runtime/arena.h"
-#include "runtime/tensor.h"
-#include "runtime/thread_pool.h"
+#include "core/arena.h"
+#include "core/tensor.h"
+#include "core/thread_pool.h"
 
 namespace evla::sched {
 

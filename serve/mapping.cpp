@@ -5,8 +5,8 @@
 
 #include <nlohmann/json.hpp>
 
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 #include "runtime/policy.h"
 #include "serve/msgpack_numpy.h"
 

@@ -4,7 +4,7 @@
 
 #include <msgpack.hpp>
 
-#include "runtime/error.h"
+#include "core/error.h"
 
 namespace evla::serve {
 

@@ -10,7 +10,7 @@
 #include <string_view>
 #include <vector>
 
-#include "runtime/checked_input.h"
+#include "core/checked_input.h"
 
 namespace evla::serve {
 
@@ -31,7 +31,7 @@ struct MsgNode {
 
 struct MsgLimits {
   size_t max_bytes = size_t{16} << 20;  // a whole message
-  int max_depth = kMaxJsonDepth;        // the project's one nesting limit (runtime/checked_input.h)
+  int max_depth = kMaxJsonDepth;        // the project's one nesting limit (core/checked_input.h)
   uint32_t max_values = 1u << 16;       // msgpack values of all kinds in one message
 };
 

@@ -3,7 +3,7 @@
 #include <chrono>
 #include <cmath>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "scheduler/factory.h"
 
 namespace evla::serve {

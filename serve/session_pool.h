@@ -10,7 +10,7 @@
 #include <vector>
 
 #include "runtime/policy.h"
-#include "runtime/thread_pool.h"
+#include "core/thread_pool.h"
 #include "serve/mapping.h"
 #include "serve/session.h"
 #include "serve/step_thread.h"

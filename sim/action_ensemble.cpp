@@ -6,7 +6,7 @@
 #include <cstdlib>
 #include <cstring>
 
-#include "runtime/number_parse.h"
+#include "core/number_parse.h"
 #include "sim/types.h"
 
 namespace evla::sim {

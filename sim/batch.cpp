@@ -6,7 +6,7 @@
 #include <filesystem>
 #include <nlohmann/json.hpp>
 
-#include "runtime/output_file.h"
+#include "core/output_file.h"
 #include "sim/expert.h"
 #include "sim/record.h"
 

@@ -11,7 +11,7 @@
 #include <nlohmann/json.hpp>
 #include <sstream>
 
-#include "runtime/json_depth.h"
+#include "core/json_depth.h"
 #include "sim/types.h"
 
 namespace evla::sim {

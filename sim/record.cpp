@@ -11,7 +11,7 @@
 #define STB_IMAGE_WRITE_IMPLEMENTATION
 #include <stb_image_write.h>
 
-#include "runtime/output_file.h"
+#include "core/output_file.h"
 
 namespace evla::sim {
 

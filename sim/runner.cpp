@@ -8,7 +8,7 @@
 #include <memory>
 #include <string_view>
 
-#include "runtime/number_parse.h"
+#include "core/number_parse.h"
 
 namespace evla::sim {
 

@@ -4,9 +4,9 @@
 #include <cstdint>
 #include <vector>
 
-#include "runtime/arena.h"
-#include "runtime/error.h"
-#include "runtime/thread_pool.h"
+#include "core/arena.h"
+#include "core/error.h"
+#include "core/thread_pool.h"
 
 using namespace evla;
 

@@ -3,7 +3,7 @@
 // ones defined. Wall time itself is never checked.
 #include <doctest/doctest.h>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "scheduler/factory.h"
 #include "sim/runner.h"
 #include "test_helpers.h"

@@ -11,7 +11,7 @@
 #include <vector>
 
 #include "runtime/config.h"
-#include "runtime/error.h"
+#include "core/error.h"
 
 using namespace evla;
 using json = nlohmann::json;

@@ -12,7 +12,7 @@
 #include <vector>
 
 #include "kernels/kernels.h"
-#include "runtime/tensor.h"
+#include "core/tensor.h"
 
 namespace evla::ktest {
 

@@ -7,7 +7,7 @@
 #include <set>
 
 #include "kernels/cpu/op_registry.h"
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/safetensors.h"
 #include "tests/test_kernels_common.h"
 

@@ -13,7 +13,8 @@
 #include <string>
 #include <vector>
 
-#include "runtime/error.h"
+#include "core/error.h"
+#include "core/f16.h"
 #include "runtime/safetensors.h"
 #include "test_helpers.h"
 

@@ -4,7 +4,7 @@
 
 #include <cmath>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/safetensors.h"
 #include "scheduler/factory.h"
 #include "scheduler/ppo/actor_critic.h"

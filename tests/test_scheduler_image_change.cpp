@@ -5,7 +5,7 @@
 #include <cmath>
 #include <vector>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/policy.h"
 #include "scheduler/factory.h"
 #include "scheduler/image_change.h"

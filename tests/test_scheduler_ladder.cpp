@@ -7,7 +7,7 @@
 #include <limits>
 #include <vector>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/policy.h"
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"

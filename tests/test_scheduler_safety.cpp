@@ -6,7 +6,7 @@
 #include <cmath>
 #include <filesystem>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/policy.h"
 #include "runtime/safetensors.h"
 #include "scheduler/compute_ladder.h"

@@ -7,7 +7,7 @@
 #include <nlohmann/json.hpp>
 
 #include "runtime/config.h"
-#include "runtime/error.h"
+#include "core/error.h"
 #include "serve/mapping.h"
 #include "tests/serve_helpers.h"
 

@@ -6,7 +6,7 @@
 #include <cstring>
 #include <nlohmann/json.hpp>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "serve/msgpack_doc.h"
 #include "serve/msgpack_numpy.h"
 #include "tests/serve_helpers.h"
@@ -87,7 +87,7 @@ TEST_CASE("serve msgpack: empty, truncated, malformed, trailing, too deep, too m
   }
   test::check_error_mentions([&] { parse(d, std::string("\x92\x01\xc1", 3)); }, {"msgpack: malformed message at byte 2"});
   test::check_error_mentions([&] { parse(d, good + "\x01\x02"); }, {"2 trailing bytes"});
-  parse(d, nested_arrays(64));  // the project's nesting limit (runtime/checked_input.h) holds ...
+  parse(d, nested_arrays(64));  // the project's nesting limit (core/checked_input.h) holds ...
   CHECK(d.size() == 65);
   test::check_error_mentions([&] { parse(d, nested_arrays(65)); }, {"nested deeper than 64 levels"});  // ... and no more
   test::check_error_mentions([&] { parse(d, nested_arrays(100000)); }, {"nested deeper than 64 levels"});

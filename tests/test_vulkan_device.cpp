@@ -7,7 +7,7 @@
 
 #include "kernels/vulkan/context.h"
 #include "kernels/vulkan/ops.h"
-#include "kernels/vulkan/testing.h"
+#include "tests/vulkan_testing.h"
 
 using namespace evla::vk;
 using namespace evla::vk::testing;

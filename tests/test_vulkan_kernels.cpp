@@ -9,12 +9,15 @@
 #include <vector>
 
 #include "kernels/kernels.h"
+#include "core/f16.h"
 #include "kernels/vulkan/ops.h"
-#include "kernels/vulkan/testing.h"
-#include "runtime/thread_pool.h"
+#include "tests/vulkan_testing.h"
+#include "core/thread_pool.h"
 
 using namespace evla::vk;
 using namespace evla::vk::testing;
+using evla::f16_to_f32;
+using evla::f32_to_f16;
 using evla::cpu::AttentionShape;
 using evla::cpu::Epilogue;
 

@@ -7,7 +7,7 @@
 #include <map>
 #include <nlohmann/json.hpp>
 
-#include "kernels/vulkan/testing.h"
+#include "tests/vulkan_testing.h"
 #include "runtime/vulkan_graph.h"
 #include "scheduler/scheduled_policy.h"
 #include "tests/golden_check.h"

@@ -8,7 +8,7 @@
 #include "kernels/kernel_profile.h"
 #include "kernels/vulkan/context.h"
 #include "kernels/vulkan/ops.h"
-#include "kernels/vulkan/testing.h"
+#include "tests/vulkan_testing.h"
 
 using namespace evla;
 using namespace evla::vk;

@@ -9,8 +9,8 @@
 
 #include "kernels/kernels.h"
 #include "kernels/vulkan/ops.h"
-#include "kernels/vulkan/testing.h"
-#include "runtime/thread_pool.h"
+#include "tests/vulkan_testing.h"
+#include "core/thread_pool.h"
 
 using namespace evla::vk;
 using namespace evla::vk::testing;

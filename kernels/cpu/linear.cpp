@@ -15,7 +15,7 @@
 #include "kernels/cpu/skinny_gemm.h"
 #include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
-#include "runtime/error.h"
+#include "core/error.h"
 
 extern "C" void openblas_set_num_threads(int);
 extern "C" char* openblas_get_corename(void);

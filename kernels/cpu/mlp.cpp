@@ -10,7 +10,7 @@
 #include "kernels/cpu/parallel_inl.h"
 #include "kernels/kernel_profile.h"
 #include "kernels/kernels.h"
-#include "runtime/error.h"
+#include "core/error.h"
 
 namespace evla::cpu {
 

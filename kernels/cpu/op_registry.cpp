@@ -9,8 +9,8 @@
 #include <set>
 
 #include "kernels/kernels.h"
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 
 namespace evla::cpu {
 namespace {

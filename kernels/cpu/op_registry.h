@@ -8,8 +8,8 @@
 #include <string>
 #include <vector>
 
-#include "runtime/tensor.h"
-#include "runtime/thread_pool.h"
+#include "core/tensor.h"
+#include "core/thread_pool.h"
 
 namespace evla::cpu {
 

@@ -8,7 +8,7 @@
 #include "kernels/kernel_profile.h"
 #include "kernels/vulkan/loader.h"
 #include "kernels/vulkan/spirv.h"
-#include "runtime/number_parse.h"
+#include "core/number_parse.h"
 
 namespace evla::vk {
 

@@ -6,6 +6,8 @@
 #include <string>
 #include <vector>
 
+#include "core/f16.h"
+
 namespace evla::vk {
 
 namespace {
@@ -82,51 +84,6 @@ Mat Mat::row_slice(uint32_t r0, uint32_t n) const {
 
 Mat alloc_mat(Context& ctx, uint32_t rows, uint32_t cols) {
   return Mat(ctx.alloc_floats(uint64_t(rows) * cols), rows, cols, cols);
-}
-
-uint16_t f32_to_f16(float f) {
-  uint32_t x;
-  std::memcpy(&x, &f, 4);
-  const uint32_t sign = (x >> 16) & 0x8000u;
-  const uint32_t exp = (x >> 23) & 0xFFu;
-  uint32_t man = x & 0x7FFFFFu;
-  if (exp == 0xFF) return static_cast<uint16_t>(sign | 0x7C00u | (man ? 0x200u : 0));  // inf/nan
-  int e = int(exp) - 127 + 15;
-  if (e >= 31) return static_cast<uint16_t>(sign | 0x7C00u);  // overflow -> inf
-  if (e <= 0) {  // subnormal or zero
-    if (e < -10) return static_cast<uint16_t>(sign);
-    man |= 0x800000u;
-    const int shift = 14 - e;
-    uint32_t h = man >> shift;
-    const uint32_t rem = man & ((1u << shift) - 1), halfway = 1u << (shift - 1);
-    if (rem > halfway || (rem == halfway && (h & 1))) ++h;
-    return static_cast<uint16_t>(sign | h);
-  }
-  uint32_t h = (uint32_t(e) << 10) | (man >> 13);
-  const uint32_t rem = man & 0x1FFFu;
-  if (rem > 0x1000u || (rem == 0x1000u && (h & 1))) ++h;  // may carry into the exponent: fine
-  return static_cast<uint16_t>(sign | h);
-}
-
-float f16_to_f32(uint16_t h) {
-  const uint32_t sign = uint32_t(h & 0x8000u) << 16;
-  uint32_t exp = (h >> 10) & 0x1Fu, man = h & 0x3FFu;
-  uint32_t x;
-  if (exp == 0) {
-    if (man == 0) x = sign;
-    else {  // subnormal: normalise
-      int e = -1;
-      do { ++e; man <<= 1; } while (!(man & 0x400u));
-      x = sign | (uint32_t(127 - 15 - e) << 23) | ((man & 0x3FFu) << 13);
-    }
-  } else if (exp == 31) {
-    x = sign | 0x7F800000u | (man << 13);
-  } else {
-    x = sign | ((exp + 127 - 15) << 23) | (man << 13);
-  }
-  float f;
-  std::memcpy(&f, &x, 4);
-  return f;
 }
 
 Mat upload_f16(Context& ctx, const float* data, uint32_t rows, uint32_t cols, Pool* pool) {

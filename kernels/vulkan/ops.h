@@ -33,9 +33,6 @@ struct Mat {
 // A contiguous [rows, cols] matrix from the context's default pool.
 Mat alloc_mat(Context& ctx, uint32_t rows, uint32_t cols);
 
-// F32 <-> F16 (IEEE binary16, round to nearest even; overflow to inf), for F16 weights.
-uint16_t f32_to_f16(float f);
-float f16_to_f32(uint16_t h);
 // Uploads host F32 [rows, cols] as a contiguous F16 matrix (from the default pool, or `pool`).
 Mat upload_f16(Context& ctx, const float* data, uint32_t rows, uint32_t cols, Pool* pool = nullptr);
 

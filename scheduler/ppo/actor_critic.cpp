@@ -4,8 +4,8 @@
 #include <limits>
 #include <nlohmann/json.hpp>
 
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
+#include "core/checked_input.h"
+#include "core/error.h"
 #include "runtime/safetensors.h"
 
 namespace evla::sched {

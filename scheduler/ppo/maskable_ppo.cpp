@@ -4,8 +4,8 @@
 #include <cmath>
 #include <numeric>
 
-#include "runtime/error.h"
-#include "runtime/noise.h"
+#include "core/error.h"
+#include "core/noise.h"
 
 namespace evla::sched {
 

@@ -15,9 +15,9 @@
 
 #include "kernels/cpu/op_registry.h"
 #include "runtime/config.h"
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/safetensors.h"
-#include "runtime/thread_pool.h"
+#include "core/thread_pool.h"
 #include "runtime/tokenizer.h"
 #include "serve/mapping.h"
 #include "serve/msgpack_doc.h"

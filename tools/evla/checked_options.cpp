@@ -5,9 +5,9 @@
 #include <cstdint>
 #include <string>
 
-#include "runtime/checked_input.h"
-#include "runtime/error.h"
-#include "runtime/output_file.h"
+#include "core/checked_input.h"
+#include "core/error.h"
+#include "core/output_file.h"
 
 namespace evla::tool {
 

@@ -1,5 +1,5 @@
 // Every numeric command-line option goes through the runtime's one checked number parser
-// (runtime/checked_input.h): CLI11 alone takes " 8", "0x40", "010" (octal 8), "-1" for an
+// (core/checked_input.h): CLI11 alone takes " 8", "0x40", "010" (octal 8), "-1" for an
 // unsigned option, and "nan", "inf" or "1e999" for a float one.
 #pragma once
 #include <CLI/CLI.hpp>

@@ -6,8 +6,8 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
-#include "runtime/error.h"
-#include "runtime/output_file.h"
+#include "core/error.h"
+#include "core/output_file.h"
 #include "scheduler/factory.h"
 #include "bench/bench_kernels.h"
 #include "bench/bench_ladder.h"

@@ -3,8 +3,8 @@
 #include <cstdio>
 #include <nlohmann/json.hpp>
 
-#include "runtime/error.h"
-#include "runtime/output_file.h"
+#include "core/error.h"
+#include "core/output_file.h"
 #include "tools/evla/backend_args.h"
 #include "bench/bench_kernels.h"
 #include "bench/bench_registry.h"

@@ -5,8 +5,8 @@
 #include <filesystem>
 #include <fstream>
 
-#include "runtime/error.h"
-#include "runtime/output_file.h"
+#include "core/error.h"
+#include "core/output_file.h"
 #include "bench/bench_kernels.h"
 #include "bench/bench_registry.h"
 #include "tools/evla/checked_options.h"

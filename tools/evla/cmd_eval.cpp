@@ -7,8 +7,8 @@
 #include <memory>
 #include <nlohmann/json.hpp>
 
-#include "runtime/error.h"
-#include "runtime/output_file.h"
+#include "core/error.h"
+#include "core/output_file.h"
 #include "scheduler/factory.h"
 #include "sim/batch.h"
 #include "sim/record.h"

@@ -6,7 +6,7 @@
 
 #include "kernels/cpu/op_registry.h"
 #include "kernels/kernels.h"
-#include "runtime/error.h"
+#include "core/error.h"
 #include "runtime/safetensors.h"
 #include "tools/evla/command.h"
 

@@ -6,7 +6,7 @@
 #include <ctime>
 #include <pthread.h>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "scheduler/factory.h"
 #include "serve/openpi_server.h"
 #include "serve/session_pool.h"

@@ -12,8 +12,8 @@
 #include <vector>
 
 #include "runtime/checksum.h"
-#include "runtime/error.h"
-#include "runtime/output_file.h"
+#include "core/error.h"
+#include "core/output_file.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 #include "eval/soak.h"

@@ -3,7 +3,7 @@
 #include <cstdio>
 #include <memory>
 
-#include "runtime/checked_input.h"
+#include "core/checked_input.h"
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 

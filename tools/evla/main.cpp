@@ -7,7 +7,7 @@
 #include <sstream>
 #include <string>
 
-#include "runtime/error.h"
+#include "core/error.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 

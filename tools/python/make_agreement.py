@@ -5,7 +5,7 @@
         --out tests/data/agreement_tiny_gr00t
 
 Takes one recorded observation (camera image(s), state, instruction of agent call `--call` of a
-recorded episode), x^0 = the runtime's per-episode noise for --noise-seed (runtime/noise.h,
+recorded episode), x^0 = the runtime's per-episode noise for --noise-seed (core/noise.h,
 reproduced bit-exactly here) times the config's head.noise_scale, as Policy::reset does, and runs one control step of the trained model in float64 with
 exactly the stored F32 weights. A two-camera model (image.cameras 2) takes the front image and
 the episode's wrist.npy (recorded with --wrist-camera). Writes OUT/io.safetensors with the layout of
@@ -42,7 +42,7 @@ def _splitmix64(x):
 
 
 def runtime_noise(seed, n):
-    """x^0 exactly as runtime/noise.h fill_normal(seed) (SplitMix64 + Box-Muller), as float32,
+    """x^0 exactly as core/noise.h fill_normal(seed) (SplitMix64 + Box-Muller), as float32,
     so that `evla step --observation io.safetensors --seed S` starts from the same x^0."""
     out = np.zeros(n, np.float32)
     for i in range(0, n, 2):
@@ -63,7 +63,7 @@ def main():
     ap.add_argument("--episode", required=True, help="a recorded episode folder (evla sim --record)")
     ap.add_argument("--call", type=int, default=0, help="agent call (row of images.npy)")
     ap.add_argument("--noise-seed", type=int, default=7,
-                    help="x^0 = runtime/noise.h fill_normal(seed), the x^0 of Policy::reset(seed)")
+                    help="x^0 = core/noise.h fill_normal(seed), the x^0 of Policy::reset(seed)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--case", default=None)
     ap.add_argument("--evla", default=None,

@@ -1,6 +1,6 @@
 // The checked number parser's core, header-only so that every library (the simulator and the
 // Vulkan backend, which do not link the runtime) parses numbers from flags, specs and the
-// environment the same way; runtime/checked_input.h adds range checks and errors naming the
+// environment the same way; core/checked_input.h adds range checks and errors naming the
 // field. Whole string only: no leading or trailing spaces, no '+', no base prefix or hex float.
 #pragma once
 #include <charconv>

@@ -1,4 +1,4 @@
-#include "runtime/checked_input.h"
+#include "core/checked_input.h"
 
 #include <fcntl.h>
 #include <sys/stat.h>
@@ -12,9 +12,9 @@
 #include <nlohmann/json.hpp>
 #include <sstream>
 
-#include "runtime/error.h"
-#include "runtime/json_depth.h"
-#include "runtime/number_parse.h"
+#include "core/error.h"
+#include "core/json_depth.h"
+#include "core/number_parse.h"
 
 namespace evla {
 

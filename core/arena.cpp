@@ -1,10 +1,10 @@
-#include "runtime/arena.h"
+#include "core/arena.h"
 
 #include <cstdlib>
 #include <cstring>
 #include <new>
 
-#include "runtime/error.h"
+#include "core/error.h"
 
 namespace evla {
 

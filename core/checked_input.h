@@ -10,7 +10,7 @@
 
 #include <nlohmann/json_fwd.hpp>
 
-#include "runtime/number_parse.h"
+#include "core/number_parse.h"
 
 namespace evla {
 
@@ -37,7 +37,7 @@ std::string json_excerpt(const nlohmann::json& v, size_t max_bytes = 40);
 int64_t parse_int(std::string_view s, const std::string& what, int64_t lo, int64_t hi);
 // The whole string as a finite decimal number in [lo, hi] (no nan, inf, hex floats).
 double parse_float(std::string_view s, const std::string& what, double lo, double hi);
-// try_parse_int / try_parse_float: the same rules without a throw (runtime/number_parse.h).
+// try_parse_int / try_parse_float: the same rules without a throw (core/number_parse.h).
 
 // a * b when it fits in int64 and both are >= 0; otherwise false.
 bool checked_mul(int64_t a, int64_t b, int64_t& out);
