@@ -41,10 +41,7 @@ std::vector<ScheduleTiming> bench_schedules(const ScheduleBenchOptions& opt,
   if (opt.episodes < 1) throw Error("bench eval: --episodes must be >= 1");
   if (opt.warmup_episodes < 0) throw Error("bench eval: --warmup-episodes must be >= 0");
   if (opt.call_every < 1) throw Error("bench eval: --call-every must be >= 1");
-  sched::LadderOptions lopt;
-  lopt.probe = sched::parse_probe_mode(opt.probe);
-  lopt.level1 = sched::parse_level1_form(opt.level1);
-  sched::apply_head_reuse(opt.head_reuse, opt.call_every, lopt);
+  const sched::LadderOptions lopt = opt.ladder.options(opt.call_every);
   sim::RunnerOptions ro;
   ro.execute_actions = opt.call_every;
   ro.ensemble = sim::parse_ensemble(opt.ensemble);

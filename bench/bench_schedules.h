@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "runtime/policy.h"
+#include "scheduler/ladder_spec.h"
 #include "sim/tasks.h"
 
 namespace evla::bench {
@@ -22,7 +23,8 @@ struct ScheduleBenchOptions {
   int warmup_episodes = 1;  // untimed, per task and scheduler, before the timed ones
   int64_t seed = 0;
   int call_every = 8;
-  std::string ensemble = "none", head_reuse = "fixed", probe = "probe-first", level1 = "residual";
+  std::string ensemble = "none";
+  sched::LadderSpec ladder;
   std::string latency = "none", profile = "robot-72ms";
   PolicyOptions policy;  // threads, backend (each scheduler's Policy is loaded with these)
 };

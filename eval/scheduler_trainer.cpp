@@ -32,7 +32,7 @@ struct TaskSlot {
 void save_checkpoint(const std::string& path, const sched::ActorCritic& net, const sched::MaskablePpo& ppo,
                      int iteration, const TrainerOptions& o) {
   nlohmann::json info = {{"iteration", iteration}, {"stage", o.stage}, {"updates", ppo.updates()},
-                         {"head_reuse", o.head_reuse}, {"probe", o.probe}, {"execute_actions", o.execute_actions},
+                         {"head_reuse", o.ladder.head_reuse}, {"probe", o.ladder.probe}, {"level1", o.ladder.level1}, {"max_reuse", o.ladder.max_reuse}, {"execute_actions", o.execute_actions},
                          {"ensemble", o.ensemble}, {"reward_per_tick", o.reward_per_tick}};
   net.save(path, info.dump());
 }
@@ -89,9 +89,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
   sched::MaskablePpo ppo(net, o.ppo);
   sched::PpoSamplingPolicy sampler(net, ppo, static_cast<uint64_t>(o.seed) + start_iteration);
   sched::ThresholdPolicy teacher(sched::parse_threshold_params(o.teacher, "teacher " + o.teacher));
-  sched::LadderOptions lopt;
-  sched::apply_head_reuse(o.head_reuse, o.execute_actions, lopt);
-  lopt.probe = sched::parse_probe_mode(o.probe);
+  const sched::LadderOptions lopt = o.ladder.options(o.execute_actions);
 
   std::vector<TaskSlot> slots;
   for (sim::TaskId t : sim::parse_task_list(o.tasks)) {

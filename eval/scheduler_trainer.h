@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "scheduler/compute_ladder.h"
+#include "scheduler/ladder_spec.h"
 #include "scheduler/ppo/maskable_ppo.h"
 
 namespace evla::eval {
@@ -21,9 +22,8 @@ struct TrainerOptions {
   std::string model, out = "scheduler.safetensors", init, resume, log;
   std::string tasks = "all", variant = "visual_matching", latency = "flops", profile = "robot-72ms";
   std::string obs = "cka,speed,progress";
-  std::string head_reuse = "fixed";  // fixed | aligned | within (sched::apply_head_reuse)
   std::string ensemble = "none";     // sim::parse_ensemble
-  std::string probe = "probe-first"; // probe-first | last-probe (sched::parse_probe_mode)
+  sched::LadderSpec ladder;          // the ladder the scheduler is trained under
   bool reward_per_tick = false;
   std::string teacher;  // stage-1 teacher's threshold parameters ("rho1=...,trans_fresh=..."; "" = defaults)
   int stage = 1, iterations = 20, eval_every = 5, eval_episodes = 2, threads = 0, execute_actions = 8, hidden = 64;

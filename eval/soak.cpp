@@ -81,8 +81,7 @@ SoakReport run_soak(const SoakOptions& opt) {
   if (on_vulkan) rep.alloc_scope = "stepping thread, outside driver calls";
   std::unique_ptr<sched::SchedulingPolicy> scheduler;
   if (rep.scheduler != "full") scheduler = sched::make_scheduling_policy(rep.scheduler);
-  sched::LadderOptions lopt;
-  lopt.max_reuse_steps = opt.max_reuse;
+  const sched::LadderOptions lopt = opt.ladder.options(opt.execute_actions);
   const ModelConfig& c = policy->model().config();
   const std::vector<sim::TaskId> tasks = sim::parse_task_list(opt.tasks);
 

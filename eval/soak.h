@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "runtime/policy.h"
+#include "scheduler/ladder_spec.h"
 
 namespace evla::eval {
 
@@ -17,7 +18,8 @@ struct SoakOptions {
   std::string tasks = "all", variant = "visual_matching";
   int64_t steps = 20000;   // policy calls; whole episodes run until at least this many
   int64_t warmup = 500;    // calls before memory and allocations are judged (at least one episode per task)
-  int threads = 1, execute_actions = 8, max_reuse = 0;
+  int threads = 1, execute_actions = 8;
+  sched::LadderSpec ladder;  // --probe, --level1, --head-reuse, --max-reuse
   uint64_t seed = 0;
   bool progress = true;
 };

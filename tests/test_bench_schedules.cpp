@@ -33,8 +33,8 @@ bench::ScheduleBenchOptions main_job_options() {
   o.seed = 5000000;
   o.call_every = 1;
   o.ensemble = "act:-0.5";
-  o.head_reuse = "aligned";
-  o.probe = "last-probe";
+  o.ladder.head_reuse = "aligned";
+  o.ladder.probe = "last-probe";
   o.latency = "flops";
   o.policy.threads = 1;
   return o;
@@ -75,9 +75,7 @@ TEST_CASE("bench eval: interleaved episodes equal separate runs, ratios as defin
   popt.threads = 1;
   auto policy = Policy::load(o.model, popt);
   auto scheduler = sched::make_scheduling_policy("stride-3");
-  sched::LadderOptions lopt;
-  lopt.probe = sched::parse_probe_mode(o.probe);
-  sched::apply_head_reuse(o.head_reuse, o.call_every, lopt);
+  const sched::LadderOptions lopt = o.ladder.options(o.call_every);
   const ModelConfig& c = policy->model().config();
   sim::Env env(eval::env_config_for(c, o.tasks[0], o.variant));
   std::vector<int> ids;

@@ -7,6 +7,7 @@
 #include "core/error.h"
 #include "runtime/safetensors.h"
 #include "scheduler/factory.h"
+#include "scheduler/ladder_spec.h"
 #include "scheduler/ppo/actor_critic.h"
 #include "tests/test_helpers.h"
 
@@ -83,6 +84,33 @@ TEST_CASE("scheduler bad input: --probe and --level1 values are checked, naming 
   CHECK(sched::parse_level1_form("plain") == sched::Level1Form::PlainReuse);
   test::check_error_mentions([] { sched::parse_probe_mode("first"); }, {"--probe", "'first'"});
   test::check_error_mentions([] { sched::parse_level1_form("delta"); }, {"--level1", "'delta'"});
+}
+
+TEST_CASE("scheduler: one LadderSpec gives every command's ladder options, derived shift included") {
+  sched::LadderSpec s;
+  const sched::LadderOptions d = s.options(8);  // the defaults are LadderOptions' own
+  const sched::LadderOptions ref;
+  CHECK(d.probe == ref.probe);
+  CHECK(d.level1 == ref.level1);
+  CHECK(d.max_reuse_steps == 0);
+  CHECK(d.head_shift == 0);
+  CHECK(!d.head_within);
+  s = {"last-probe", "plain", "aligned", 5};
+  const sched::LadderOptions a = s.options(3);
+  CHECK(a.probe == sched::ProbeMode::LastProbe);
+  CHECK(a.level1 == sched::Level1Form::PlainReuse);
+  CHECK(a.max_reuse_steps == 5);
+  CHECK(a.head_shift == 3);  // aligned: shifted by the executed actions per call
+  CHECK(!a.head_within);
+  s.head_reuse = "within";
+  const sched::LadderOptions w = s.options(3);
+  CHECK(w.head_shift == 0);
+  CHECK(w.head_within);
+  test::check_error_mentions([] { sched::LadderSpec{"first"}.options(1); }, {"--probe", "'first'"});
+  test::check_error_mentions([] { sched::LadderSpec{"probe-first", "delta"}.options(1); }, {"--level1", "'delta'"});
+  test::check_error_mentions([] { sched::LadderSpec{"probe-first", "residual", "shifted"}.options(1); }, {"--head-reuse", "'shifted'"});
+  test::check_error_mentions([] { sched::LadderSpec{"probe-first", "residual", "aligned"}.options(0); }, {"--head-reuse aligned"});
+  test::check_error_mentions([] { sched::LadderSpec{"probe-first", "residual", "fixed", -1}.options(1); }, {"--max-reuse", "-1"});
 }
 
 TEST_CASE("scheduler: threshold parameters from the spec; bad ones are named") {

@@ -10,6 +10,7 @@
 #include "bench/bench_registry.h"
 #include "bench/bench_schedules.h"
 #include "tools/evla/checked_options.h"
+#include "tools/evla/ladder_args.h"
 
 namespace evla::tool {
 using namespace evla::bench;
@@ -34,15 +35,15 @@ int run() {
               "variant %s, every %d tick(s), ensemble %s, head reuse %s, %s, latency %s, %d thread(s)\n",
               opt.model.c_str(), opt.schedulers.size(), opt.episodes, opt.warmup_episodes,
               static_cast<long long>(opt.seed), opt.variant.c_str(), opt.call_every, opt.ensemble.c_str(),
-              opt.head_reuse.c_str(), opt.probe.c_str(), opt.latency.c_str(), args.threads);
+              opt.ladder.head_reuse.c_str(), opt.ladder.probe.c_str(), opt.latency.c_str(), args.threads);
   const auto rows = bench_schedules(opt, [](const std::string& s) { std::fprintf(stderr, "\r  %-40s", s.c_str()); });
   std::fprintf(stderr, "\n");
   std::printf("%-40s %8s %7s %10s %8s %9s %9s %9s %9s %9s\n", "scheduler", "success", "calls", "MFLOP/call",
               "FLOPs", "mean ms", "median ms", "p90 ms", "wall mean", "wall med");
   nlohmann::json out = {{"model", opt.model}, {"variant", opt.variant}, {"episodes_per_task", opt.episodes},
                         {"warmup_episodes", opt.warmup_episodes}, {"seed", opt.seed}, {"tasks", args.tasks},
-                        {"call_every", opt.call_every}, {"ensemble", opt.ensemble}, {"head_reuse", opt.head_reuse},
-                        {"probe", opt.probe}, {"level1", opt.level1}, {"latency", opt.latency},
+                        {"call_every", opt.call_every}, {"ensemble", opt.ensemble}, {"head_reuse", opt.ladder.head_reuse},
+                        {"probe", opt.ladder.probe}, {"level1", opt.ladder.level1}, {"max_reuse", opt.ladder.max_reuse}, {"latency", opt.latency},
                         {"profile", opt.profile}, {"threads", args.threads}, {"backend", args.backend.backend},
                         {"load_average_before", load_before}};
   nlohmann::json rs = nlohmann::json::array();
@@ -87,9 +88,7 @@ BenchRegistrar reg{"eval", [](CLI::App& bench) {
   c->add_option("--variant", o.variant, "visual_matching | variant_aggregation | perturbed");
   c->add_option("--call-every,--execute-actions", o.call_every, "cadence: the policy is called every N control ticks");
   c->add_option("--ensemble", o.ensemble, "none | act[:m] | adaptive[:alpha] (as evla eval)");
-  c->add_option("--head-reuse", o.head_reuse, "fixed | aligned | within (as evla eval)");
-  c->add_option("--probe", o.probe, "probe-first | last-probe");
-  c->add_option("--level1", o.level1, "residual | plain");
+  add_ladder_options(c, o.ladder);
   c->add_option("--latency", o.latency, "none | measured | flops (the simulated latency in the loop)");
   c->add_option("--profile", o.profile, "device profile for --latency flops");
   c->add_option("--threads", args.threads, "threads per policy (default 1)");

@@ -17,6 +17,7 @@
 #include "tools/evla/backend_args.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
+#include "tools/evla/ladder_args.h"
 #include "eval/eval_trace.h"
 #include "eval/trace.h"
 #include "eval/labeling_agent.h"
@@ -30,10 +31,11 @@ namespace {
 
 struct EvalArgs {
   std::string model, tasks = "all", variant = "visual_matching", scheduler = "full";
-  std::string probe = "probe-first", level1 = "residual", head_reuse = "fixed", latency = "none", profile = "robot-72ms";
+  std::string latency = "none", profile = "robot-72ms";
+  sched::LadderSpec ladder;
   std::string json, markdown, trace, calls, plot, record_expert, ensemble = "none";
   BackendArgs backend;
-  int episodes = 10, threads = 0, execute_actions = 8, max_reuse = 0, plot_episodes = 1;
+  int episodes = 10, threads = 0, execute_actions = 8, plot_episodes = 1;
   int64_t seed = 0;
   float noise_scale = -1.f;  // < 0: the model's head.noise_scale
   bool deviation = false, wrist = false, replan_on_grip = false, label_every_tick = false;
@@ -139,18 +141,14 @@ int run_eval() {
   if (args.deviation && args.scheduler != "full") shadow = Policy::load(args.model, popt);
   std::unique_ptr<sched::SchedulingPolicy> scheduler;
   if (args.scheduler != "full") scheduler = sched::make_scheduling_policy(args.scheduler);
-  sched::LadderOptions lopt;
-  lopt.probe = sched::parse_probe_mode(args.probe);
-  lopt.level1 = sched::parse_level1_form(args.level1);
-  lopt.max_reuse_steps = args.max_reuse;
-  sched::apply_head_reuse(args.head_reuse, args.execute_actions, lopt);
+  const sched::LadderOptions lopt = args.ladder.options(args.execute_actions);
   const sim::EnsembleOptions ensemble = sim::parse_ensemble(args.ensemble);
   if (ensemble.enabled() && args.replan_on_grip) throw Error("--ensemble and --replan-on-grip exclude each other");
   if (args.execute_actions < 1) throw Error("--execute-actions must be >= 1");
 
   const ModelConfig& c = policy->model().config();
   std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g, %d actions per call, ensemble %s%s\n",
-              c.name.c_str(), args.scheduler.c_str(), args.probe.c_str(), args.level1.c_str(), args.head_reuse.c_str(), args.episodes,
+              c.name.c_str(), args.scheduler.c_str(), args.ladder.probe.c_str(), args.ladder.level1.c_str(), args.ladder.head_reuse.c_str(), args.episodes,
               static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str(), policy->noise_scale(),
               args.execute_actions, sim::ensemble_name(ensemble).c_str(), args.replan_on_grip ? " (replan on gripper change)" : "");
   std::vector<TaskResult> results;
@@ -284,8 +282,8 @@ int run_eval() {
                   (double)j["hz"], dev < 0 ? "-" : std::to_string(dev).substr(0, 7).c_str());
     md += mrow;
   }
-  nlohmann::json doc = {{"model", c.name}, {"scheduler", args.scheduler}, {"probe", args.probe},
-                        {"level1", args.level1}, {"head_reuse", args.head_reuse}, {"variant", args.variant}, {"latency", args.latency},
+  nlohmann::json doc = {{"model", c.name}, {"scheduler", args.scheduler}, {"probe", args.ladder.probe},
+                        {"level1", args.ladder.level1}, {"head_reuse", args.ladder.head_reuse}, {"max_reuse", args.ladder.max_reuse}, {"variant", args.variant}, {"latency", args.latency},
                         {"profile", args.profile}, {"episodes_per_task", args.episodes}, {"seed", args.seed},
                         {"execute_actions", args.execute_actions}, {"ensemble", sim::ensemble_name(ensemble)}, {"replan_on_grip", args.replan_on_grip}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
   if (!args.json.empty()) {
@@ -322,10 +320,7 @@ Registrar reg{"eval",
                 c->add_option("--seed", args.seed, "first episode seed (evaluation seeds: 0..99999)");
                 c->add_option("--variant", args.variant, "visual_matching | variant_aggregation");
                 c->add_option("--scheduler", args.scheduler, "full | random[:p] | stride-K | threshold[:rho1=..,grip=..,trans_fresh=..] | learned:FILE | force-llm-full[:INNER] | force-ah-full[:INNER]");
-                c->add_option("--probe", args.probe, "probe-first | last-probe");
-                c->add_option("--level1", args.level1, "residual | plain (level-1 form)");
-                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned (cached deltas and x^0 follow the executed actions) | within (a reused step adds this call's first delta; docs/SCHEDULER.md)");
-                c->add_option("--max-reuse", args.max_reuse, "cap on consecutive steps without a full backbone (0: none)");
+                add_ladder_options(c, args.ladder);
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops (robot-72ms, <N>ms)");
                 c->add_option("--execute-actions,--call-every", args.execute_actions,

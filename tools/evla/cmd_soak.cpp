@@ -16,6 +16,7 @@
 #include "core/output_file.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
+#include "tools/evla/ladder_args.h"
 #include "eval/soak.h"
 #include "tools/evla/backend_args.h"
 
@@ -39,7 +40,8 @@ uint64_t fresh_process_checksum(const std::string& scheduler) {
                                 "--tasks", opt.tasks, "--variant", opt.variant,
                                 "--threads", std::to_string(opt.threads),
                                 "--execute-actions", std::to_string(opt.execute_actions),
-                                "--max-reuse", std::to_string(opt.max_reuse), "--seed", std::to_string(opt.seed),
+                                "--max-reuse", std::to_string(opt.ladder.max_reuse), "--probe", opt.ladder.probe,
+                                "--level1", opt.ladder.level1, "--head-reuse", opt.ladder.head_reuse, "--seed", std::to_string(opt.seed),
                                 "--steps", "1", "--warmup", "0", "--checksum-only"};
   for (const std::string& b : backend.argv()) a.push_back(b);
   std::vector<char*> argv;
@@ -151,7 +153,7 @@ Registrar reg{"soak",
                 c->add_option("--variant", opt.variant, "visual_matching | variant_aggregation | perturbed");
                 c->add_option("--threads", opt.threads, "threads (default 1; 0: all cores)");
                 c->add_option("--execute-actions", opt.execute_actions, "actions of each chunk executed per call");
-                c->add_option("--max-reuse", opt.max_reuse, "cap on consecutive steps without a full backbone (0: none)");
+                add_ladder_options(c, opt.ladder);
                 c->add_option("--seed", opt.seed, "first episode seed");
                 c->add_option("--max-rss-growth", max_growth_mib, "allowed resident-memory growth after warm-up, MiB");
                 c->add_option("--json", json_path, "write the report as JSON");

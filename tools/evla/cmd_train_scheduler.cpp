@@ -4,6 +4,7 @@
 
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
+#include "tools/evla/ladder_args.h"
 #include "eval/scheduler_trainer.h"
 
 namespace evla::tool {
@@ -43,10 +44,9 @@ Registrar reg{"train-scheduler",
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops");
                 c->add_option("--obs", args.obs, "scheduler inputs: cka,speed,progress,image or a subset (default cka,speed,progress)");
-                c->add_option("--head-reuse", args.head_reuse, "fixed | aligned | within: the head-reuse form the scheduler is trained under (docs/SCHEDULER.md)");
                 c->add_option("--execute-actions,--call-every", args.execute_actions, "cadence: a call every N control ticks")
                     ->check(CLI::PositiveNumber);
-                c->add_option("--probe", args.probe, "probe-first | last-probe (as evla eval --probe; evaluate with the same)");
+                add_ladder_options(c, args.ladder);  // as evla eval; evaluate with the same
                 c->add_option("--ensemble", args.ensemble, "temporal ensembling of overlapping chunks (evla eval --ensemble)");
                 c->add_flag("--reward-per-tick", args.reward_per_tick,
                             "scale the per-decision terms by N/8 (N the cadence): penalties per simulated 0.8 s, not per call");
