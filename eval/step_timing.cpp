@@ -13,6 +13,17 @@ std::string segment_label(const SegmentId& s) {
   return n;
 }
 
+void summarise_step_times(std::vector<double> ms, StepTiming& t) {
+  if (ms.empty()) return;
+  double sum = 0;
+  for (double v : ms) sum += v;
+  t.mean_ms = sum / ms.size();
+  std::sort(ms.begin(), ms.end());
+  t.median_ms = ms[ms.size() / 2];
+  t.min_ms = ms.front();
+  t.hz = 1e3 / t.mean_ms;
+}
+
 StepTiming time_steps(Policy& p, const OwnedObservation& obs, int steps, int warmup) {
   ActionChunk chunk = p.make_chunk();
   const Observation o = obs.view();
@@ -34,15 +45,7 @@ StepTiming time_steps(Policy& p, const OwnedObservation& obs, int steps, int war
     }
   }
   for (const auto& sg : t.segments) t.flops += sg.flops;
-  if (!totals.empty()) {
-    double sum = 0;
-    for (double v : totals) sum += v;
-    t.mean_ms = sum / totals.size();
-    std::sort(totals.begin(), totals.end());
-    t.median_ms = totals[totals.size() / 2];
-    t.min_ms = totals.front();
-    t.hz = 1e3 / t.mean_ms;
-  }
+  summarise_step_times(totals, t);
   return t;
 }
 

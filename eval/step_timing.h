@@ -18,6 +18,8 @@ struct StepTiming {
   int steps = 0;
 };
 
+// mean, median, min and Hz of per-step times in milliseconds (unchanged when there are none).
+void summarise_step_times(std::vector<double> ms, StepTiming& t);
 StepTiming time_steps(Policy& p, const OwnedObservation& obs, int steps, int warmup);
 void print_step_timing(const StepTiming& t, bool per_segment);
 std::string segment_label(const SegmentId& s);

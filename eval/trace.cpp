@@ -180,15 +180,7 @@ StepTiming time_steps_traced(Policy& p, sched::ScheduledPolicy* scheduled, const
     if (trace) trace->add_step(s, t0, ms * 1e3, p.model(), args);
   }
   t.flops = steps > 0 ? flops_sum / steps : 0;
-  if (!totals.empty()) {
-    double sum = 0;
-    for (double v : totals) sum += v;
-    t.mean_ms = sum / totals.size();
-    std::sort(totals.begin(), totals.end());
-    t.median_ms = totals[totals.size() / 2];
-    t.min_ms = totals.front();
-    t.hz = 1e3 / t.mean_ms;
-  }
+  summarise_step_times(totals, t);
   return t;
 }
 
