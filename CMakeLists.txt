@@ -90,11 +90,11 @@ else()
   add_library(evla_sim INTERFACE)
 endif()
 
-# serve/: evla serve, the policy behind a network protocol (openpi's websocket server today).
+# serve/: evla serve, the policy behind a network protocol (openpi's websocket, GR00T's ZeroMQ).
 file(GLOB EVLA_SERVE_SRC CONFIGURE_DEPENDS serve/*.cpp)
 add_library(evla_serve STATIC ${EVLA_SERVE_SRC})
 target_link_libraries(evla_serve PUBLIC evla_scheduler evla_runtime evla::msgpack nlohmann_json::nlohmann_json
-                      PRIVATE evla::beast)
+                      PRIVATE evla::beast evla::zmq)
 target_compile_definitions(evla_serve PRIVATE EVLA_VERSION="${PROJECT_VERSION}")
 
 # tools/evla: cmd_*.cpp are the subcommands (self-registering) and main.cpp; the other files are
@@ -125,7 +125,7 @@ if(NOT TARGET evla_kernels_vulkan)
   list(FILTER EVLA_TEST_SRC EXCLUDE REGEX "/test_vulkan_[^/]*\\.cpp$")
 endif()
 add_executable(evla_tests ${EVLA_TEST_SRC})
-target_link_libraries(evla_tests PRIVATE evla_tool evla_alloc_counter evla::doctest evla::beast)
+target_link_libraries(evla_tests PRIVATE evla_tool evla_alloc_counter evla::doctest evla::beast evla::zmq)
 target_compile_definitions(evla_tests PRIVATE EVLA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 add_test(NAME evla_tests COMMAND evla_tests)
 set(EVLA_TEST_ENV "EVLA_SOURCE_DIR=${CMAKE_SOURCE_DIR}")

@@ -58,6 +58,52 @@ std::vector<std::string> get_string_list(const json& v, const std::string& sourc
   return out;
 }
 
+std::vector<KeyDim> get_key_dims(const json& v, const std::string& source, const std::string& field, int total,
+                                 const char* what) {
+  if (!v.is_array() || v.empty())
+    fail(source, field, "expected a non-empty list of {\"key\": ..., \"dim\": n}, found " + json_type(v));
+  std::vector<KeyDim> out;
+  int sum = 0;
+  for (size_t i = 0; i < v.size(); ++i) {
+    const std::string f = field + "[" + std::to_string(i) + "]";
+    const json& e = v[i];
+    if (!e.is_object() || e.size() != 2 || !e.contains("key") || !e.contains("dim"))
+      fail(source, f, "expected {\"key\": ..., \"dim\": n}, found " + json_type(e));
+    KeyDim kd;
+    kd.key = get_key(e["key"], source, f + ".key");
+    const json& d = e["dim"];
+    if (!d.is_number_integer() || d.get<int64_t>() < 1 || d.get<int64_t>() > total)
+      fail(source, f + ".dim", "expected an integer in [1, " + std::to_string(total) + "], found " + json_type(d));
+    kd.dim = d.get<int>();
+    for (const KeyDim& o : out)
+      if (o.key == kd.key) fail(source, f + ".key", "key '" + kd.key + "' is used twice");
+    sum += kd.dim;
+    out.push_back(kd);
+  }
+  if (sum != total)
+    fail(source, field, "the dims add up to " + std::to_string(sum) + ", the model's " + what + " is " + std::to_string(total));
+  return out;
+}
+
+void parse_gr00t(const json& g, const std::string& source, const ModelConfig& c, Gr00tKeys& k) {
+  if (!g.is_object()) fail(source, "gr00t", "expected an object, found " + json_type(g));
+  for (auto it = g.begin(); it != g.end(); ++it)
+    if (it.key() != "video" && it.key() != "state" && it.key() != "language" && it.key() != "action")
+      fail(source, "gr00t." + it.key(), "unknown key (allowed: video, state, language, action)");
+  if (g.contains("video")) {
+    k.video = get_key_list(g["video"], source, "gr00t.video", false);
+    if (static_cast<int>(k.video.size()) != c.image.cameras)
+      fail(source, "gr00t.video", std::to_string(k.video.size()) + " key(s), the model has " +
+                                      std::to_string(c.image.cameras) + " camera(s) (image.cameras)");
+    for (size_t i = 0; i < k.video.size(); ++i)
+      for (size_t j = 0; j < i; ++j)
+        if (k.video[i] == k.video[j]) fail(source, "gr00t.video[" + std::to_string(i) + "]", "key '" + k.video[i] + "' is used twice");
+  }
+  if (g.contains("state")) k.state = get_key_dims(g["state"], source, "gr00t.state", c.head.state_dim, "head.state_dim");
+  if (g.contains("action")) k.action = get_key_dims(g["action"], source, "gr00t.action", c.head.action_dim, "head.action_dim");
+  if (g.contains("language")) k.language = get_key(g["language"], source, "gr00t.language");
+}
+
 [[noreturn]] void fail_obs(std::string_view key, const std::string& msg) { throw Error(excerpt(key, 160) + ": " + msg); }
 
 }  // namespace
@@ -69,11 +115,17 @@ Mapping default_mapping(const ModelConfig& c) {
   for (int i = 0; i < c.image.cameras; ++i)
     m.cameras.push_back(i == 0 ? "observation/image" : i == 1 ? "observation/wrist_image" : "observation/image_" + std::to_string(i));
   m.state = {"observation/state"};
+  for (int i = 0; i < c.image.cameras; ++i)
+    m.gr00t.video.push_back(i == 0 ? "front" : i == 1 ? "wrist" : "camera_" + std::to_string(i));
+  m.gr00t.state = {{"state", c.head.state_dim}};
+  m.gr00t.action = {{"action", c.head.action_dim}};
   // The simulator's robot (docs/SIM.md): state [0..2] is the TCP position in metres, which
   // moves at most 0.05 m per 100 ms control tick; 0.5 m between two calls is a new episode.
   if (c.head.state_dim == 8 && c.head.action_dim == 7) {
     m.state_jump.indices = {0, 1, 2};
     m.state_jump.max = 0.5;
+    m.gr00t.state = {{"eef", 6}, {"gripper", 2}};    // TCP position + orientation; opening, command
+    m.gr00t.action = {{"eef", 6}, {"gripper", 1}};   // TCP delta (position, rotation vector); gripper
     m.action_names = {"dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"};
     m.action_units = {"m per tick, base frame", "m per tick, base frame", "m per tick, base frame",
                       "rad per tick, rotation vector, base frame", "rad per tick, rotation vector, base frame",
@@ -106,7 +158,7 @@ Mapping parse_mapping(std::string_view text, const std::string& source, const Mo
 
   Mapping m = default_mapping(c);
   static const char* const kAllowed[] = {"cameras", "state", "prompt", "default_prompt", "reset", "actions",
-                                         "state_jump", "control_hz", "action_names", "action_units"};
+                                         "state_jump", "control_hz", "action_names", "action_units", "gr00t"};
   for (auto it = j.begin(); it != j.end(); ++it) {
     bool ok = false;
     for (const char* a : kAllowed) ok = ok || it.key() == a;
@@ -166,6 +218,7 @@ Mapping parse_mapping(std::string_view text, const std::string& source, const Mo
       fail(source, "control_hz", "expected a positive number, found " + json_type(v));
     m.control_hz = v.get<double>();
   }
+  if (j.contains("gr00t")) parse_gr00t(j["gr00t"], source, c, m.gr00t);
   const size_t A = static_cast<size_t>(c.head.action_dim);
   if (j.contains("action_names")) m.action_names = get_string_list(j["action_names"], source, "action_names", A);
   if (j.contains("action_units")) m.action_units = get_string_list(j["action_units"], source, "action_units", A);
@@ -190,6 +243,13 @@ nlohmann::json mapping_to_json(const Mapping& m) {
   json j = {{"cameras", m.cameras}, {"state", m.state}, {"prompt", m.prompt}, {"default_prompt", m.default_prompt},
             {"reset", m.reset},     {"actions", m.actions}, {"control_hz", m.control_hz},
             {"action_names", m.action_names}, {"action_units", m.action_units}};
+  auto key_dims = [](const std::vector<KeyDim>& v) {
+    json a = json::array();
+    for (const KeyDim& k : v) a.push_back({{"key", k.key}, {"dim", k.dim}});
+    return a;
+  };
+  j["gr00t"] = {{"video", m.gr00t.video}, {"state", key_dims(m.gr00t.state)}, {"language", m.gr00t.language},
+                {"action", key_dims(m.gr00t.action)}};
   j["state_jump"] = m.state_jump.enabled() ? json{{"indices", m.state_jump.indices}, {"max", m.state_jump.max}} : json(nullptr);
   return j;
 }

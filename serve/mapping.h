@@ -23,6 +23,23 @@ struct StateJump {
   bool enabled() const { return max > 0 && !indices.empty(); }
 };
 
+// One key of GR00T's nested observation or action dict and the values it holds (its last
+// dimension D of (B, T, D)).
+struct KeyDim {
+  std::string key;
+  int dim = 0;
+};
+
+// GR00T's keys (the "gr00t" object of the mapping file, docs/SERVE.md "GR00T"): one video key
+// per model camera (observation["video"][key]), the state keys whose values are concatenated in
+// order into the model's state, the language key, and the action keys the chunk is split into
+// (consecutive action columns, in order).
+struct Gr00tKeys {
+  std::vector<std::string> video;
+  std::vector<KeyDim> state, action;
+  std::string language = "annotation.human.task_description";
+};
+
 struct Mapping {
   std::vector<std::string> cameras;  // one key per model camera, in the model's order
   std::vector<std::string> state;    // float arrays concatenated in this order into the state
@@ -33,6 +50,7 @@ struct Mapping {
   StateJump state_jump;
   double control_hz = 10;                               // reported in the metadata
   std::vector<std::string> action_names, action_units;  // reported in the metadata ({} or action_dim each)
+  Gr00tKeys gr00t;                                      // --protocol gr00t
 };
 
 // The defaults for a model (the camera keys for its camera count; the simulator's action names,

@@ -25,12 +25,6 @@ constexpr DTypeInfo kDTypes[] = {{DType::Bool, "|b1", 1}, {DType::U8, "|u1", 1},
   throw Error(excerpt(field, 160) + ": " + msg);
 }
 
-std::string known_dtypes() {
-  std::string s;
-  for (const DTypeInfo& d : kDTypes) s += (s.empty() ? "" : ", ") + std::string(d.name);
-  return s;
-}
-
 template <class T>
 T load(const uint8_t* p) {
   T v;
@@ -50,6 +44,21 @@ int dtype_size(DType t) {
   for (const DTypeInfo& d : kDTypes)
     if (d.type == t) return d.size;
   return 1;
+}
+
+std::string known_dtypes() {
+  std::string s;
+  for (const DTypeInfo& d : kDTypes) s += (s.empty() ? "" : ", ") + std::string(d.name);
+  return s;
+}
+
+bool parse_dtype(std::string_view name, DType& out) {
+  for (const DTypeInfo& d : kDTypes)
+    if (name == d.name) {
+      out = d.type;
+      return true;
+    }
+  return false;
 }
 
 int64_t NdArray::count() const {

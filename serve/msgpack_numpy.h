@@ -23,13 +23,17 @@ namespace evla::serve {
 enum class DType : uint8_t { Bool, U8, I8, I32, I64, F32, F64 };
 const char* dtype_name(DType t);  // "|b1", "|u1", "|i1", "<i4", "<i8", "<f4", "<f8"
 int dtype_size(DType t);
+// The known dtype named `name` (numpy's dtype.str); false when it is none of them.
+bool parse_dtype(std::string_view name, DType& out);
+std::string known_dtypes();  // "|b1, |u1, ..." for error messages
 
-constexpr int kMaxArrayRank = 4;
+constexpr int kMaxArrayRank = 4;  // openpi's arrays (an image HxWx3 at most)
+constexpr int kMaxStoredRank = 5;  // what NdArray holds: GR00T's videos are (B, T, H, W, C)
 
 struct NdArray {
   DType dtype = DType::U8;
   int rank = 0;
-  std::array<int64_t, kMaxArrayRank> shape{};
+  std::array<int64_t, kMaxStoredRank> shape{};
   std::span<const uint8_t> data;  // count() * dtype_size(dtype) bytes, inside the message
   int64_t count() const;
   // Element i as double (any dtype; unaligned data is read through memcpy).

@@ -23,6 +23,7 @@
 #include "runtime/checked_input.h"
 #include "runtime/error.h"
 #include "serve/openpi_protocol.h"
+#include "serve/secret.h"
 
 namespace evla::serve {
 
@@ -38,18 +39,6 @@ using Clock = std::chrono::steady_clock;
 int64_t now_ns() { return std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now().time_since_epoch()).count(); }
 int64_t after_ns(double seconds) { return now_ns() + static_cast<int64_t>(seconds * 1e9); }
 double ms_since(Clock::time_point t) { return std::chrono::duration<double, std::milli>(Clock::now() - t).count(); }
-
-// Equal strings, in time that depends only on their lengths (an API key is not found byte by
-// byte through response times).
-bool same_secret(std::string_view a, std::string_view b) {
-  unsigned diff = a.size() != b.size();
-  const size_t n = std::max(a.size(), b.size());
-  for (size_t i = 0; i < n; ++i) {
-    const unsigned char x = i < a.size() ? a[i] : 0, y = i < b.size() ? b[i] : 0;
-    diff |= x ^ y;
-  }
-  return diff == 0;
-}
 
 constexpr const char* kCloseReason = "Internal server error. Error message included in previous frame.";
 

@@ -59,7 +59,7 @@ void Session::reset() {
   have_last_state_ = false;
 }
 
-void Session::step_policy(const Observation& obs) {
+void Session::step_policy(const Observation& obs, std::string_view prompt_field) {
   const auto t0 = std::chrono::steady_clock::now();
   try {
     if (scheduled_) scheduled_->step(obs, chunk_);
@@ -67,7 +67,7 @@ void Session::step_policy(const Observation& obs) {
   } catch (const Error& e) {
     // The tokenizer names the field "instruction": say which observation key that is.
     const std::string msg = e.what();
-    if (msg.rfind("instruction", 0) == 0) throw Error(excerpt(mapper_.mapping().prompt, 160) + " (the " + msg + ")");
+    if (msg.rfind("instruction", 0) == 0) throw Error(excerpt(prompt_field.empty() ? std::string_view(mapper_.mapping().prompt) : prompt_field, 160) + " (the " + msg + ")");
     throw;
   }
   info_.step_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
@@ -87,16 +87,19 @@ void Session::step_policy(const Observation& obs) {
 
 const StepInfo& Session::step(const MsgDocument& observation) {
   mapper_.map(observation);
-  const Observation obs = mapper_.observation();
+  return step(mapper_.observation(), mapper_.reset_requested());
+}
+
+const StepInfo& Session::step(const Observation& obs, bool reset_requested, std::string_view prompt_field) {
   ResetReason reason = ResetReason::None;
-  if (mapper_.reset_requested()) {
+  if (reset_requested) {
     reason = ResetReason::Key;
   } else if (const StateJump& j = mapper_.mapping().state_jump; j.enabled() && have_last_state_) {
     for (int i : j.indices)
       if (std::fabs(double(obs.state[i]) - double(last_state_[i])) > j.max) reason = ResetReason::StateJump;
   }
   if (reason != ResetReason::None) reset();
-  on_step_thread([&] { step_policy(obs); });
+  on_step_thread([&] { step_policy(obs, prompt_field); });
   info_.reset = reason;
   info_.episode_step = episode_calls_++;
   std::copy(obs.state.begin(), obs.state.end(), last_state_.begin());

@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <memory>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include "runtime/policy.h"
@@ -47,6 +48,9 @@ class Session {
   // One request: maps the observation (Error naming the key), starts a new episode when the
   // reset key is true or the state jumped, runs the policy step on the step thread.
   const StepInfo& step(const MsgDocument& observation);
+  // The same for an observation another protocol has mapped (its views valid during the call).
+  // `prompt_field` names the instruction in errors ("" : the mapping's prompt key).
+  const StepInfo& step(const Observation& obs, bool reset_requested, std::string_view prompt_field = {});
   // A new episode (fresh caches, the episode noise from the seed).
   void reset();
 
@@ -64,7 +68,7 @@ class Session {
     if (steps_) steps_->run(fn);
     else fn();
   }
-  void step_policy(const Observation& obs);  // on the step thread
+  void step_policy(const Observation& obs, std::string_view prompt_field = {});  // on the step thread
 
   std::unique_ptr<Policy> policy_;
   SessionOptions opt_;

@@ -29,7 +29,8 @@ const Target kTargets[] = {{"safetensors", evla::fuzz::safetensors},
                            {"tokenizer", evla::fuzz::tokenizer},
                            {"episode", evla::fuzz::episode},
                            {"run_op", evla::fuzz::run_op},
-                           {"serve", evla::fuzz::serve}};
+                           {"serve", evla::fuzz::serve},
+                           {"serve_gr00t", evla::fuzz::serve_gr00t}};
 
 std::vector<uint8_t> read_bytes(const fs::path& p) {
   std::ifstream f(p, std::ios::binary);

@@ -18,8 +18,9 @@
 #   -j N           parallel build jobs (default: nproc).
 #
 # What it does: adds the arm64 dpkg architecture, installs the cross compiler, qemu-user and the
-# arm64 -dev packages that are missing (OpenBLAS, Vulkan loader, Mesa lavapipe; the header-only
-# libraries, msgpack-c++ and Boost's Beast/Asio of evla serve included, come from the host packages), extracts ODE for arm64 into <build dir>/arm64-deps (it
+# arm64 -dev packages that are missing (OpenBLAS, Vulkan loader, Mesa lavapipe, ZeroMQ's libzmq
+# for evla serve --protocol gr00t; the header-only libraries, msgpack-c++, Boost's Beast/Asio and
+# cppzmq's zmq.hpp of evla serve included, come from the host packages), extracts ODE for arm64 into <build dir>/arm64-deps (it
 # cannot be installed next to the host's ODE), configures with cmake/toolchains/aarch64-linux-gnu.cmake
 # (Release, EVLA_NATIVE=OFF, shaders compiled by the HOST glslangValidator) and builds.
 set -euo pipefail
@@ -68,13 +69,13 @@ if [ "$install" = 1 ]; then
   fi
   host_pkgs=(cmake ninja-build pkg-config ccache crossbuild-essential-arm64 qemu-user glslang-tools
              libeigen3-dev nlohmann-json3-dev libcli11-dev doctest-dev libstb-dev libvulkan-dev
-             libmsgpack-cxx-dev libboost-dev)
+             libmsgpack-cxx-dev libboost-dev cppzmq-dev)
   # Only Multi-Arch: same packages are installed for arm64 (they coexist with the amd64 ones).
   # NEVER libode-dev:arm64 / libode8:arm64: they are not Multi-Arch: same, and installing them
   # removes the host's libode-dev (breaking every host build on the machine); they are extracted
   # into the build dir below instead. libccd2 is ODE's dependency (Multi-Arch: same).
   arm_pkgs=(libopenblas-dev:arm64 libvulkan-dev:arm64 mesa-vulkan-drivers:arm64 libbenchmark-dev:arm64
-            libccd2:arm64 libstdc++6:arm64 libc6:arm64)
+            libccd2:arm64 libstdc++6:arm64 libc6:arm64 libzmq3-dev:arm64)
   missing=()
   for p in "${host_pkgs[@]}" "${arm_pkgs[@]}"; do installed "$p" || missing+=("$p"); done
   if [ "${#missing[@]}" -gt 0 ]; then

@@ -19,6 +19,8 @@
 #include "runtime/safetensors.h"
 #include "runtime/thread_pool.h"
 #include "runtime/tokenizer.h"
+#include "serve/gr00t_observation.h"
+#include "serve/gr00t_protocol.h"
 #include "serve/mapping.h"
 #include "serve/msgpack_doc.h"
 #include "sim/episode_reader.h"
@@ -203,6 +205,46 @@ inline Outcome serve(const uint8_t* data, size_t size) {
   try {
     doc.parse({data, size});
     mapper.map(doc);
+  } catch (const Error&) {
+    return Outcome::Rejected;
+  }
+  const Observation o = mapper.observation();
+  const size_t image_bytes = size_t(config.image.height) * config.image.width * 3;
+  volatile unsigned sink = 0;
+  for (const ImageView& im : o.images) {
+    if (im.data < data || im.data + image_bytes > data + size) throw PropertyViolation("image view outside the message");
+    for (size_t i = 0; i < image_bytes; ++i) sink = sink + im.data[i];
+  }
+  (void)sink;
+  if (o.state.size() != 8) throw PropertyViolation("state size");
+  for (float v : o.state)
+    if (!std::isfinite(v)) throw PropertyViolation("non-finite state accepted");
+  if (o.instruction.empty() || o.instruction.size() > serve::max_prompt_bytes()) throw PropertyViolation("prompt size");
+  return Outcome::Accepted;
+}
+
+// evla serve --protocol gr00t's request router and observation decoder (serve/gr00t_protocol.h,
+// gr00t_observation.h, gr00t_msgpack.h): a request routed without a session and, for get_action,
+// its observation mapped by the default mapping of the model above (video front / wrist, state
+// eef (6) + gripper (2); the seeds' layout: tests/fuzz/msgpack_min.py). An accepted observation's
+// image views lie inside the message and are read in full, its state is finite, its prompt
+// non-empty and within the limit.
+inline Outcome serve_gr00t(const uint8_t* data, size_t size) {
+  static const ModelConfig config = [] {
+    ModelConfig c;
+    c.image = ImageConfig{4, 6, 2};
+    c.head.state_dim = 8;
+    c.head.action_dim = 7;
+    return c;
+  }();
+  static serve::Gr00tObservationMapper mapper(serve::default_mapping(config), config);
+  static serve::MsgDocument doc;
+  serve::Gr00tRequest r;
+  try {
+    bool unauthorized = false;
+    r = serve::route_gr00t_request(doc, {data, size}, serve::Gr00tProtocolOptions{}, unauthorized);
+    if (r.endpoint != serve::Gr00tEndpoint::GetAction) return Outcome::Accepted;
+    mapper.map(doc, r.observation);
   } catch (const Error&) {
     return Outcome::Rejected;
   }

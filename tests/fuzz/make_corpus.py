@@ -85,9 +85,27 @@ def serve_seeds():
     put("serve", "reject_missing_prompt", m.pack(m.observation(prompt=None)))
 
 
+def serve_gr00t_seeds():
+    # evla serve --protocol gr00t's router and observation decoder (tests/fuzz/harness.h serve_gr00t).
+    m = msgpack_min
+    put("serve_gr00t", "get_action", m.pack(m.gr00t_request()))
+    put("serve_gr00t", "get_action_two_frames", m.pack(m.gr00t_request(observation=m.gr00t_observation(frames=2))))
+    put("serve_gr00t", "ping", m.pack(m.gr00t_request("ping")))
+    put("serve_gr00t", "reset", m.pack({"endpoint": "reset", "data": {"options": None}}))
+    put("serve_gr00t", "get_modality_config", m.pack(m.gr00t_request("get_modality_config")))
+    put("serve_gr00t", "state_f64", m.pack(m.gr00t_request(observation=m.gr00t_observation(
+        state__eef=m.gr00t_array("<f8", (1, 1, 6), m.f64(*m.STATE[:6]))))))
+    put("serve_gr00t", "reject_pickle", b"\x80\x04\x95" + bytes(20))
+    put("serve_gr00t", "reject_nan_state", m.pack(m.gr00t_request(observation=m.gr00t_observation(
+        state__eef=m.gr00t_array("<f4", (1, 1, 6), m.f32(*([float("nan")] * 6)))))))
+    put("serve_gr00t", "reject_batch_2", m.pack(m.gr00t_request(observation=m.gr00t_observation(
+        video__front=m.gr00t_array("|u1", (2, 1, m.H, m.W, 3), bytes(2 * m.H * m.W * 3))))))
+
+
 def main():
     run_op_seeds()
     serve_seeds()
+    serve_gr00t_seeds()
     if len(sys.argv) != 2:
         sys.exit(__doc__)
     ep = sys.argv[1]

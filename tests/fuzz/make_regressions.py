@@ -41,6 +41,26 @@ def npy(descr, shape, payload, version=1):
     return b"\x93NUMPY" + bytes([version, 0]) + struct.pack("<H", len(h)) + h + payload
 
 
+def serve_gr00t_regressions():
+    # evla serve --protocol gr00t: the guards of serve/gr00t_msgpack.cpp (the .npy header) and gr00t_protocol.cpp.
+    m = msgpack_min
+
+    def with_eef(arr):
+        return m.pack(m.gr00t_request(observation=m.gr00t_observation(state__eef=arr)))
+    put("serve_gr00t", "reject_npy_header_past_end", with_eef({"__ndarray_class__": True, "as_npy": b"\x93NUMPY\x01\x00\xff\x00{'descr"}))
+    put("serve_gr00t", "reject_npy_header_too_long", with_eef({"__ndarray_class__": True, "as_npy": b"\x93NUMPY\x02\x00\xff\xff\xff\xff"}))
+    put("serve_gr00t", "reject_npy_shape_overflow", with_eef(m.gr00t_array("<f4", (1 << 40, 1 << 40, 6), b"")))
+    put("serve_gr00t", "reject_npy_rank_6", with_eef(m.gr00t_array("<f4", (1, 1, 1, 1, 1, 6), m.f32(*m.STATE[:6]))))
+    put("serve_gr00t", "reject_npy_object", with_eef(m.gr00t_array("|O", (1, 1, 6), bytes(48))))
+    put("serve_gr00t", "reject_npy_fortran", with_eef(m.gr00t_array("<f4", (1, 2, 3), m.f32(*m.STATE[:6]), fortran=True)))
+    put("serve_gr00t", "reject_npy_truncated", with_eef(m.gr00t_array("<f4", (1, 1, 6), m.f32(*m.STATE[:5]))))
+    put("serve_gr00t", "reject_npy_unterminated", with_eef({"__ndarray_class__": True, "as_npy": b"\x93NUMPY\x01\x00\x06\x00{'desc"}))
+    put("serve_gr00t", "reject_torch_zip", b"PK\x03\x04" + bytes(30))
+    put("serve_gr00t", "reject_unknown_endpoint", m.pack({"endpoint": "kill"}))
+    put("serve_gr00t", "reject_language_empty_list", m.pack(m.gr00t_request(observation=m.gr00t_observation(
+        language__annotation_human=None, **{"language__annotation.human.task_description": [[]]}))))
+
+
 def serve_regressions():
     # evla serve's observation decoder: the guards of serve/msgpack_doc.cpp, msgpack_numpy.cpp, mapping.cpp.
     m = msgpack_min
@@ -63,6 +83,7 @@ def serve_regressions():
 
 def main():
     serve_regressions()
+    serve_gr00t_regressions()
     # safetensors
     # 2^32 x 2^32 x 16 floats: the element count wraps a 64-bit product (the overflow guard).
     put("safetensors", "reject_shape_overflow",

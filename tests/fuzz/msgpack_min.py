@@ -70,3 +70,39 @@ def observation(**over):
         else:
             obs[k] = v
     return obs
+
+
+# GR00T requests (evla serve --protocol gr00t; tests/fuzz/harness.h serve_gr00t): arrays as
+# {"__ndarray_class__": True, "as_npy": <a .npy file>}, with str keys as GR00T's MsgSerializer writes them.
+def npy(descr, shape, data, fortran=False):
+    dims = ", ".join(str(d) for d in shape) + ("," if len(shape) == 1 else "")
+    h = "{'descr': '%s', 'fortran_order': %s, 'shape': (%s), }" % (descr, "True" if fortran else "False", dims)
+    h += " " * ((64 - (10 + len(h) + 1) % 64) % 64) + "\n"
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(h)) + h.encode() + data
+
+
+def gr00t_array(descr, shape, data, fortran=False):
+    return {"__ndarray_class__": True, "as_npy": npy(descr, shape, data, fortran)}
+
+
+def gr00t_observation(frames=1, **over):
+    obs = {"video": {"front": gr00t_array("|u1", (1, frames, H, W, 3), bytes(range(H * W * 3)) * frames),
+                     "wrist": gr00t_array("|u1", (1, frames, H, W, 3), bytes(frames * H * W * 3))},
+           "state": {"eef": gr00t_array("<f4", (1, frames, 6), f32(*STATE[:6]) * frames),
+                     "gripper": gr00t_array("<f4", (1, frames, 2), f32(*STATE[6:]) * frames)},
+           "language": {"annotation.human.task_description": [["put the red cube on the plate"]]}}
+    for k, v in over.items():
+        modality, key = k.split("__", 1)
+        if v is None:
+            obs[modality].pop(key, None)
+        else:
+            obs[modality][key] = v
+    return obs
+
+
+def gr00t_request(endpoint="get_action", observation=None, **extra):
+    r = {"endpoint": endpoint}
+    if endpoint == "get_action":
+        r["data"] = {"observation": observation if observation is not None else gr00t_observation(), "options": None}
+    r.update(extra)
+    return r
