@@ -192,20 +192,79 @@ NdArray parse_npy(std::span<const uint8_t> file, std::string_view field) {
   return a;
 }
 
-NdArray decode_gr00t_array(const MsgDocument& doc, uint32_t i, std::string_view field) {
+namespace {
+
+// msgpack_numpy's {b"nd": true, b"type": "<f4", b"kind": b"", b"shape": [..], b"data": <bin>}.
+NdArray decode_nd(const MsgDocument& doc, uint32_t i, uint32_t flag, std::string_view field) {
+  if (doc.node(flag).type != MsgType::Bool) fail(field, "nd must be true or false, got " + describe(doc, flag));
+  if (!doc.node(flag).v.b) fail(field, "a numpy scalar (nd false) where an array is expected");
+  if (const uint32_t k = doc.find(i, "kind", field); k != MsgDocument::kNone) {
+    const MsgType t = doc.node(k).type;
+    if (t != MsgType::Bin && t != MsgType::Str) fail(field, "kind must be bytes, got " + describe(doc, k));
+    const std::string_view kind = doc.bytes(k);
+    if (kind == "O") fail(field, "an object array (kind 'O'): msgpack_numpy pickles it, and this server never unpickles");
+    if (!kind.empty()) fail(field, "kind '" + excerpt(kind, 8) + "' (a structured dtype); send a plain array");
+  }
+  const uint32_t type = doc.find(i, "type", field);
+  const uint32_t shape = doc.find(i, "shape", field);
+  const uint32_t data = doc.find(i, "data", field);
+  if (type == MsgDocument::kNone) fail(field, "array without the key 'type'");
+  if (shape == MsgDocument::kNone) fail(field, "array without the key 'shape'");
+  if (data == MsgDocument::kNone) fail(field, "array without the key 'data'");
+  const MsgType tt = doc.node(type).type;
+  if (tt != MsgType::Str && tt != MsgType::Bin) fail(field, "array type must be a dtype string, got " + describe(doc, type));
+  NdArray a;
+  const std::string_view name = doc.bytes(type);
+  if (!parse_dtype(name, a.dtype)) {
+    if (!name.empty() && name[0] == '>') fail(field, "dtype '" + excerpt(name) + "' is big-endian; send little-endian ('<') data");
+    fail(field, "dtype '" + excerpt(name) + "' is not supported (known: " + known_dtypes() + ")");
+  }
+  const MsgNode& s = doc.node(shape);
+  if (s.type != MsgType::Array) fail(field, "array shape must be a list of integers, got " + describe(doc, shape));
+  if (s.count > kGr00tMaxArrayRank)
+    fail(field, "array of rank " + std::to_string(s.count) + ", more than the limit of " + std::to_string(kGr00tMaxArrayRank));
+  a.rank = static_cast<int>(s.count);
+  int64_t bytes = dtype_size(a.dtype);
+  uint32_t d = doc.first_child(shape);
+  for (int k = 0; k < a.rank; ++k, d = doc.next(d)) {
+    const MsgNode& e = doc.node(d);
+    if (e.type != MsgType::UInt || e.v.u > (uint64_t{1} << 40))
+      fail(field, "shape[" + std::to_string(k) + "] must be a non-negative integer (at most 2^40), got " + describe(doc, d));
+    a.shape[k] = static_cast<int64_t>(e.v.u);
+    if (!checked_mul(bytes, a.shape[k], bytes)) {
+      a.rank = k + 1;
+      fail(field, "shape " + a.shape_text() + "... overflows");
+    }
+  }
+  if (doc.node(data).type != MsgType::Bin) fail(field, "array data must be binary (bytes), got " + describe(doc, data));
+  const uint64_t have = doc.node(data).count;
+  if (static_cast<uint64_t>(bytes) != have) {
+    const std::string what = have < static_cast<uint64_t>(bytes) ? " (truncated)" : " (too many bytes)";
+    fail(field, "shape " + a.shape_text() + " of " + dtype_name(a.dtype) + " needs " + std::to_string(bytes) +
+                    " bytes, data has " + std::to_string(have) + what);
+  }
+  a.data = {reinterpret_cast<const uint8_t*>(doc.node(data).v.p), static_cast<size_t>(have)};
+  return a;
+}
+
+}  // namespace
+
+NdArray decode_gr00t_array(const MsgDocument& doc, uint32_t i, std::string_view field, ArrayForm* form) {
   const MsgNode& m = doc.node(i);
   if (m.type != MsgType::Map)
     fail(field, "expected a GR00T array ({'__ndarray_class__': True, 'as_npy': <np.save bytes>}), got " + describe(doc, i));
   const uint32_t flag = doc.find(i, "__ndarray_class__", field);
   if (flag == MsgDocument::kNone) {
+    if (const uint32_t nd = doc.find(i, "nd", field); nd != MsgDocument::kNone) {
+      if (form) *form = ArrayForm::MsgpackNumpy;
+      return decode_nd(doc, i, nd, field);
+    }
     if (doc.find(i, "__ndarray__", field) != MsgDocument::kNone)
       fail(field, "an openpi msgpack-numpy array (__ndarray__); the GR00T protocol sends "
                   "{'__ndarray_class__': True, 'as_npy': <np.save bytes>}");
-    if (doc.find(i, "nd", field) != MsgDocument::kNone)
-      fail(field, "a msgpack-numpy array (nd, type, shape, data); this server speaks the "
-                  "{'__ndarray_class__': True, 'as_npy': <np.save bytes>} form of GR00T's MsgSerializer");
-    fail(field, "expected a GR00T array, got a map without the key __ndarray_class__");
+    fail(field, "expected a GR00T array, got a map without the key __ndarray_class__ (or nd)");
   }
+  if (form) *form = ArrayForm::Npy;
   if (doc.node(flag).type != MsgType::Bool || !doc.node(flag).v.b)
     fail(field, "__ndarray_class__ must be true, got " + describe(doc, flag));
   const uint32_t npy = doc.find(i, "as_npy", field);
@@ -215,8 +274,31 @@ NdArray decode_gr00t_array(const MsgDocument& doc, uint32_t i, std::string_view 
   return parse_npy({reinterpret_cast<const uint8_t*>(b.v.p), b.count}, field);
 }
 
-void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shape) {
+namespace {
+void pack_bin(Packer& pk, const void* p, size_t n) {
+  pk.pack_bin(static_cast<uint32_t>(n));
+  pk.pack_bin_body(static_cast<const char*>(p), static_cast<uint32_t>(n));
+}
+}  // namespace
+
+void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shape, ArrayForm form) {
   int64_t n = 1;
+  if (form == ArrayForm::MsgpackNumpy) {
+    for (int64_t d : shape) n *= d;
+    pk.pack_map(5);
+    pack_bin(pk, "nd", 2);
+    pk.pack_true();
+    pack_bin(pk, "type", 4);
+    pack_str(pk, "<f4");
+    pack_bin(pk, "kind", 4);
+    pack_bin(pk, "", 0);
+    pack_bin(pk, "shape", 5);
+    pk.pack_array(static_cast<uint32_t>(shape.size()));
+    for (int64_t d : shape) pk.pack_uint64(static_cast<uint64_t>(d));
+    pack_bin(pk, "data", 4);
+    pack_bin(pk, data, static_cast<size_t>(n) * sizeof(float));
+    return;
+  }
   char dims[160];
   size_t d = 0;
   for (size_t k = 0; k < shape.size(); ++k) {

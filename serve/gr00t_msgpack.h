@@ -3,8 +3,11 @@
 // allow_pickle=False>}, i.e. a whole .npy file (magic, a Python-literal header naming dtype,
 // order and shape, then the C-order data). The decoder reads that header with a small strict
 // parser (no evaluation), the dtypes of msgpack_numpy.h, at most 5 dimensions; the data stays a
-// view into the message. GR00T's N1.5 serialised requests with torch.save / pickle: such a
-// payload is recognised and refused by name, never unpickled. docs/SERVE.md, "GR00T".
+// view into the message. Later GR00T clients (msgpack_numpy's packb) send the map
+// {b"nd": true, b"type": "<f4", b"kind": b"", b"shape": [..], b"data": <bin>} instead: read too,
+// and a reply can be written in either form (the one the request used). GR00T's N1.5 serialised
+// requests with torch.save / pickle: such a payload is recognised and refused by name, never
+// unpickled; so is msgpack_numpy's pickled object array (kind "O"). docs/SERVE.md, "GR00T".
 #pragma once
 #include <cstdint>
 #include <span>
@@ -25,13 +28,20 @@ constexpr size_t kMaxNpyHeaderBytes = 10000;   // numpy's own default (np.load m
 // 2^40 or an overflowing size, data shorter or longer than the shape needs.
 NdArray parse_npy(std::span<const uint8_t> file, std::string_view field);
 
-// Decodes the GR00T array at node `i` (Error naming `field`; a map in another array encoding,
-// openpi's __ndarray__ or msgpack-numpy's nd, is named as such).
-NdArray decode_gr00t_array(const MsgDocument& doc, uint32_t i, std::string_view field);
+enum class ArrayForm : uint8_t {
+  Npy,           // {"__ndarray_class__": true, "as_npy": <.npy file>}
+  MsgpackNumpy,  // {b"nd": true, b"type", b"kind", b"shape", b"data"}
+};
 
-// Writes a float32 array as a GR00T array: str keys, as_npy a .npy 1.0 file (its header padded
-// to numpy's 64-byte alignment) holding the raw little-endian floats.
-void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shape);
+// Decodes the GR00T array at node `i` in either form, which `form` receives (Error naming
+// `field`; openpi's __ndarray__ map is named as such; an nd map with a pickled object, a
+// structured dtype or a scalar where an array belongs is refused).
+NdArray decode_gr00t_array(const MsgDocument& doc, uint32_t i, std::string_view field, ArrayForm* form = nullptr);
+
+// Writes a float32 array as a GR00T array. Npy: str keys, as_npy a .npy 1.0 file (its header
+// padded to numpy's 64-byte alignment) holding the raw little-endian floats. MsgpackNumpy: bin
+// keys, as msgpack_numpy writes them.
+void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shape, ArrayForm form = ArrayForm::Npy);
 
 // A non-empty description ("a pickle payload (protocol 4)", "a torch.save (zip) payload") when
 // `bytes` is a pickle or torch.save stream rather than msgpack; "" otherwise. Unambiguous: a

@@ -70,7 +70,9 @@ void Gr00tObservationMapper::map(const MsgDocument& doc, uint32_t obs) {
     if (n == MsgDocument::kNone)
       fail(field, "missing key (camera " + std::to_string(c) + " of " + std::to_string(k_.video.size()) +
                       ", mapping gr00t.video)");
-    const NdArray a = decode_gr00t_array(doc, n, field);
+    ArrayForm form = ArrayForm::Npy;
+    const NdArray a = decode_gr00t_array(doc, n, field, &form);
+    if (c == 0) form_ = form;
     if (a.dtype != DType::U8) fail(field, std::string("dtype ") + dtype_name(a.dtype) + ", video must be |u1 (uint8 RGB)");
     if (a.rank != 5 || a.shape[4] != 3)
       fail(field, "shape " + a.shape_text() + ", expected (B, T, height, width, 3) = (1, T, " + std::to_string(height_) +

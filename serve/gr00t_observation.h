@@ -9,6 +9,7 @@
 
 #include "runtime/config.h"
 #include "runtime/observation.h"
+#include "serve/gr00t_msgpack.h"
 #include "serve/mapping.h"
 #include "serve/msgpack_doc.h"
 
@@ -25,6 +26,7 @@ class Gr00tObservationMapper {
   void map(const MsgDocument& doc, uint32_t obs);
   Observation observation() const { return Observation{images_, state_, prompt_}; }
   std::string_view prompt_field() const { return k_.language; }  // "language.<key>", for errors
+  ArrayForm form() const { return form_; }  // the encoding of the first camera's array (the reply's)
 
  private:
   Gr00tKeys k_;
@@ -32,6 +34,7 @@ class Gr00tObservationMapper {
   std::vector<ImageView> images_;
   std::vector<float> state_;
   std::string_view prompt_;
+  ArrayForm form_ = ArrayForm::Npy;
 };
 
 }  // namespace evla::serve

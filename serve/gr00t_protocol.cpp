@@ -24,7 +24,9 @@ double now_ms() {
 }
 
 json modality(std::vector<int> delta_indices, const json& keys, const json& action_configs = nullptr) {
+  // Both markers: GR00T N1.6's MsgSerializer looks for the first, later ones for the second.
   return json{{"__ModalityConfig_class__", true},
+              {"__ModalityConfig__", true},
               {"as_json",
                {{"delta_indices", delta_indices},
                 {"modality_keys", keys},
@@ -204,7 +206,7 @@ void Gr00tExchange::get_action(Session& session, uint32_t observation, double t0
       for (int d = 0; d < k.dim; ++d) split_[size_t(t) * k.dim + d] = chunk.data[size_t(t) * chunk.action_dim + col + d];
     pack_str(pk, k.key);
     const int64_t shape[3] = {1, chunk.horizon, k.dim};
-    pack_gr00t_f32(pk, split_.data(), shape);
+    pack_gr00t_f32(pk, split_.data(), shape, mapper_.form());  // in the form the request used
     col += k.dim;
   }
   pk.pack_map(9);

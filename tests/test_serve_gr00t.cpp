@@ -59,6 +59,33 @@ std::string gr00t_array(const std::string& npy_file) {
         }));
   return m.bytes();
 }
+// {b"nd": True, b"type": descr, b"kind": b"", b"shape": [...], b"data": <bytes>}, as msgpack_numpy
+// (later GR00T clients) writes it: bin keys.
+std::string nd_array(const std::string& descr, const std::vector<int64_t>& shape, const void* data, size_t bytes,
+                     const std::string& kind = "") {
+  return packed([&](auto& pk) {
+    auto bin = [&](const std::string& b) {
+      pk.pack_bin(uint32_t(b.size()));
+      pk.pack_bin_body(b.data(), uint32_t(b.size()));
+    };
+    pk.pack_map(5);
+    bin("nd");
+    pk.pack_true();
+    bin("type");
+    pk.pack(descr);
+    bin("kind");
+    bin(kind);
+    bin("shape");
+    pk.pack_array(uint32_t(shape.size()));
+    for (int64_t d : shape) pk.pack_int64(d);
+    bin("data");
+    bin(std::string(static_cast<const char*>(data), bytes));
+  });
+}
+// An array in either form.
+std::string any_array(bool nd, const std::string& descr, const std::vector<int64_t>& shape, const void* data, size_t bytes) {
+  return nd ? nd_array(descr, shape, data, bytes) : gr00t_array(npy(descr, shape, data, bytes));
+}
 std::string f32_array(const std::vector<int64_t>& shape, const float* v, size_t n) {
   return gr00t_array(npy("<f4", shape, v, n * 4));
 }
@@ -77,20 +104,20 @@ std::string str_list_list(const std::string& s) {
 struct Gr00tObs {
   test::MsgMap video, state, language;
 };
-Gr00tObs gr00t_observation(const tool::OwnedObservation& o, int frames = 1) {
+Gr00tObs gr00t_observation(const tool::OwnedObservation& o, int frames = 1, bool nd = false) {
   Gr00tObs g;
   const int h = o.views[0].height, w = o.views[0].width;
   const char* cams[2] = {"front", "wrist"};
   for (size_t c = 0; c < 2; ++c) {
     std::string px(size_t(frames - 1) * h * w * 3, '\0');
     px.append(reinterpret_cast<const char*>(o.pixels[c].data()), size_t(h) * w * 3);
-    g.video.raw(cams[c], gr00t_array(npy("|u1", {1, frames, h, w, 3}, px.data(), px.size())));
+    g.video.raw(cams[c], any_array(nd, "|u1", {1, frames, h, w, 3}, px.data(), px.size()));
   }
   std::vector<float> eef(size_t(frames) * 6, 0.f), grip(size_t(frames) * 2, 0.f);
   std::copy(o.state.begin(), o.state.begin() + 6, eef.end() - 6);
   std::copy(o.state.begin() + 6, o.state.begin() + 8, grip.end() - 2);
-  g.state.raw("eef", f32_array({1, frames, 6}, eef.data(), eef.size()));
-  g.state.raw("gripper", f32_array({1, frames, 2}, grip.data(), grip.size()));
+  g.state.raw("eef", any_array(nd, "<f4", {1, frames, 6}, eef.data(), eef.size() * 4));
+  g.state.raw("gripper", any_array(nd, "<f4", {1, frames, 2}, grip.data(), grip.size() * 4));
   g.language.raw("annotation.human.task_description", str_list_list(o.instruction));
   return g;
 }
@@ -172,15 +199,18 @@ void parse_reply(const std::string& bytes, Reply& r) {
 }
 
 // The action chunk [horizon x 7] of a get_action reply, reassembled from eef (6) and gripper (1).
-std::vector<float> reply_chunk(const Reply& r, int horizon = 6) {
+std::vector<float> reply_chunk(const Reply& r, int horizon = 6, serve::ArrayForm expect_form = serve::ArrayForm::Npy) {
   REQUIRE_MESSAGE(r.error().empty(), r.error());
   const serve::MsgDocument& d = r.doc();
   REQUIRE(d.node(0).type == serve::MsgType::Array);
   REQUIRE(d.node(0).count == 2);
   const uint32_t action = d.first_child(0);
   REQUIRE(d.node(action).count == 2);
-  const serve::NdArray eef = serve::decode_gr00t_array(d, d.find(action, "eef", "a"), "eef");
-  const serve::NdArray grip = serve::decode_gr00t_array(d, d.find(action, "gripper", "a"), "gripper");
+  serve::ArrayForm form = serve::ArrayForm::Npy, form2 = serve::ArrayForm::Npy;
+  const serve::NdArray eef = serve::decode_gr00t_array(d, d.find(action, "eef", "a"), "eef", &form);
+  const serve::NdArray grip = serve::decode_gr00t_array(d, d.find(action, "gripper", "a"), "gripper", &form2);
+  CHECK(form == expect_form);
+  CHECK(form2 == expect_form);
   CHECK(eef.dtype == serve::DType::F32);
   CHECK(eef.shape_text() == "[1, " + std::to_string(horizon) + ", 6]");
   CHECK(grip.shape_text() == "[1, " + std::to_string(horizon) + ", 1]");
@@ -310,6 +340,35 @@ TEST_CASE("serve gr00t msgpack: npy arrays decode with dtype, shape and exact by
   CHECK(back.shape_text() == "[1, 2, 3]");
   CHECK(std::memcmp(back.data.data(), v, sizeof v) == 0);
 
+  // msgpack_numpy's form: decoded the same, and written back in it.
+  const std::string nd = nd_array("<f4", {1, 2, 3}, v, sizeof v);
+  serve::MsgDocument nd_doc;
+  nd_doc.parse(test::as_bytes(nd));
+  serve::ArrayForm form = serve::ArrayForm::Npy;
+  const serve::NdArray from_nd = serve::decode_gr00t_array(nd_doc, 0, "a", &form);
+  CHECK(form == serve::ArrayForm::MsgpackNumpy);
+  CHECK(from_nd.shape_text() == "[1, 2, 3]");
+  CHECK(std::memcmp(from_nd.data.data(), v, sizeof v) == 0);
+  msgpack::sbuffer nb;
+  serve::Packer npk(nb);
+  serve::pack_gr00t_f32(npk, v, shape, serve::ArrayForm::MsgpackNumpy);
+  serve::MsgDocument nd_back;
+  nd_back.parse({reinterpret_cast<const uint8_t*>(nb.data()), nb.size()});
+  CHECK(nd_back.node(nd_back.first_child(0)).type == serve::MsgType::Bin);  // bin keys, as msgpack_numpy writes them
+  CHECK(std::memcmp(serve::decode_gr00t_array(nd_back, 0, "a", &form).data.data(), v, sizeof v) == 0);
+  CHECK(form == serve::ArrayForm::MsgpackNumpy);
+  auto nd_refuses = [](const std::string& bytes, const std::vector<std::string>& fragments) {
+    test::OwnedDoc od;
+    od.parse(bytes);
+    test::check_error_mentions([&] { serve::decode_gr00t_array(od.doc, 0, "state.eef"); }, fragments);
+  };
+  nd_refuses(nd_array("|O", {1}, v, 8, "O"), {"state.eef: an object array (kind 'O'): msgpack_numpy pickles it, and this server never unpickles"});
+  nd_refuses(nd_array("<f4", {1, 2, 3}, v, 20), {"needs 24 bytes, data has 20 (truncated)"});
+  nd_refuses(nd_array("<f4", {1, 1, 1, 1, 1, 1}, v, 4), {"array of rank 6, more than the limit of 5"});
+  nd_refuses(nd_array(">f4", {1}, v, 4), {"big-endian"});
+  nd_refuses(test::MsgMap().boolean("nd", false).raw("type", packed([](auto& pk) { pk.pack(std::string("<f4")); })).bytes(),
+             {"a numpy scalar (nd false) where an array is expected"});
+
   const std::string pickle("\x80\x04\x95", 3), zip("PK\x03\x04", 4), empty_map("\x80", 1), ping = request("ping");
   CHECK(serve::pickle_payload(test::as_bytes(pickle)) == "a pickle payload (protocol 4)");
   CHECK(serve::pickle_payload(test::as_bytes(zip)) == "a torch.save (zip) payload");
@@ -380,6 +439,7 @@ TEST_CASE("serve gr00t server: ping, get_modality_config, then get_action equal 
     const uint32_t m = mc.find(0, modality);
     REQUIRE(m != serve::MsgDocument::kNone);
     CHECK(d.node(d.find(m, "__ModalityConfig_class__", "m")).v.b);
+    CHECK(d.node(d.find(m, "__ModalityConfig__", "m")).v.b);
     return d.find(m, "as_json", "m");
   };
   auto strings = [&](uint32_t list) {
@@ -417,16 +477,23 @@ TEST_CASE("serve gr00t server: ping, get_modality_config, then get_action equal 
     CHECK(r.number(info, "server_infer_ms") >= r.number(info, "policy_infer_ms"));
     CHECK(r.text(info, "reset") == "none");
   }
+  // Arrays in msgpack_numpy's form (later GR00T clients): the same chunk, answered in that form.
+  for (int frames : {1, 2}) {
+    Reply r;
+    parse_reply(c.call(get_action(observation_map(gr00t_observation(o, frames, true)))), r);
+    const std::vector<float> got = reply_chunk(r, 6, serve::ArrayForm::MsgpackNumpy);
+    CHECK(std::memcmp(got.data(), expected.data(), got.size() * sizeof(float)) == 0);
+  }
   // The endpoint defaults to get_action, as in GR00T's server.
   test::MsgMap no_endpoint;
   no_endpoint.raw("data", test::MsgMap().raw("observation", observation_map(gr00t_observation(o))).bytes());
   Reply r;
   parse_reply(c.call(no_endpoint.bytes()), r);
   CHECK(reply_chunk(r).size() == expected.size());
-  CHECK(ts.server->counters().actions == 4);
+  CHECK(ts.server->counters().actions == 6);
   CHECK(ts.server->counters().errors == 0);
-  CHECK(ts.server->take_server_latency().count == 4);
-  CHECK(ts.server->take_policy_latency().count == 4);
+  CHECK(ts.server->take_server_latency().count == 6);
+  CHECK(ts.server->take_policy_latency().count == 6);
 }
 
 TEST_CASE("serve gr00t server: reset starts a new episode: the next step equals a fresh session's") {

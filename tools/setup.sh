@@ -18,7 +18,7 @@ pkgs=(cmake ninja-build g++ pkg-config ccache libeigen3-dev libopenblas-dev nloh
       clang libclang-rt-14-dev jq)  # clang: the libFuzzer targets (tools/fuzz); jq: tools/results
 # matplotlib: bench-report plots; websockets, msgpack: tools/python/serve_client.py (evla serve);
 # zmq, msgpack: tools/python/gr00t_client.py (evla serve --protocol gr00t)
-[ "$python" = 1 ] && pkgs+=(python3-torch python3-numpy python3-matplotlib python3-websockets python3-msgpack python3-zmq)
+[ "$python" = 1 ] && pkgs+=(python3-torch python3-numpy python3-matplotlib python3-websockets python3-msgpack python3-zmq python3-msgpack-numpy)
 
 missing=()
 for p in "${pkgs[@]}"; do

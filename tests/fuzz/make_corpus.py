@@ -95,6 +95,10 @@ def serve_gr00t_seeds():
     put("serve_gr00t", "get_modality_config", m.pack(m.gr00t_request("get_modality_config")))
     put("serve_gr00t", "state_f64", m.pack(m.gr00t_request(observation=m.gr00t_observation(
         state__eef=m.gr00t_array("<f8", (1, 1, 6), m.f64(*m.STATE[:6]))))))
+    nd = lambda dtype, shape, data: {b"nd": True, b"type": dtype, b"kind": b"", b"shape": list(shape), b"data": data}
+    put("serve_gr00t", "msgpack_numpy_form", m.pack(m.gr00t_request(observation=m.gr00t_observation(
+        video__front=nd("|u1", (1, 1, m.H, m.W, 3), bytes(m.H * m.W * 3)),
+        state__eef=nd("<f4", (1, 1, 6), m.f32(*m.STATE[:6]))))))
     put("serve_gr00t", "reject_pickle", b"\x80\x04\x95" + bytes(20))
     put("serve_gr00t", "reject_nan_state", m.pack(m.gr00t_request(observation=m.gr00t_observation(
         state__eef=m.gr00t_array("<f4", (1, 1, 6), m.f32(*([float("nan")] * 6)))))))

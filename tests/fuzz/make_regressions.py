@@ -55,6 +55,8 @@ def serve_gr00t_regressions():
     put("serve_gr00t", "reject_npy_fortran", with_eef(m.gr00t_array("<f4", (1, 2, 3), m.f32(*m.STATE[:6]), fortran=True)))
     put("serve_gr00t", "reject_npy_truncated", with_eef(m.gr00t_array("<f4", (1, 1, 6), m.f32(*m.STATE[:5]))))
     put("serve_gr00t", "reject_npy_unterminated", with_eef({"__ndarray_class__": True, "as_npy": b"\x93NUMPY\x01\x00\x06\x00{'desc"}))
+    put("serve_gr00t", "reject_nd_object", with_eef({b"nd": True, b"type": "|O", b"kind": b"O", b"shape": [1, 1, 6],
+                                                     b"data": b"\x80\x04N."}))
     put("serve_gr00t", "reject_torch_zip", b"PK\x03\x04" + bytes(30))
     put("serve_gr00t", "reject_unknown_endpoint", m.pack({"endpoint": "kill"}))
     put("serve_gr00t", "reject_language_empty_list", m.pack(m.gr00t_request(observation=m.gr00t_observation(

@@ -3,15 +3,18 @@
 its PolicyClient does (gr00t.policy.server_client, msgpack form of N1.6 and later).
 
     /usr/bin/python3 tools/python/gr00t_client.py --port 5555 [--requests 300] [--api-token T]
+                                                  [--form npy|msgpack-numpy]
 
-A REQ socket; each request is a msgpack map {"endpoint", "data", "api_token"}; numpy arrays go
-as {"__ndarray_class__": True, "as_npy": <np.save bytes, allow_pickle=False>}, and the replies'
-arrays are read back with np.load(allow_pickle=False), so this also checks that numpy reads the
-server's .npy output. It pings, prints get_modality_config, sends --requests get_action calls
+A REQ socket; each request is a msgpack map {"endpoint", "data", "api_token"}. --form npy (N1.6's
+MsgSerializer): numpy arrays go as {"__ndarray_class__": True, "as_npy": <np.save bytes,
+allow_pickle=False>}, and the replies' arrays are read back with np.load(allow_pickle=False), so
+this also checks that numpy reads the server's .npy output. --form msgpack-numpy (later GR00T
+clients): msgpack_numpy's packb / unpackb, as they call it. It pings, prints get_modality_config, sends --requests get_action calls
 (random uint8 video (1, 1, H, W, 3) per camera, the state keys as float32 (1, 1, D), the
 instruction as [[text]]), resets once, and prints the wire round trip (send to receive, measured
 here) against the server's server_infer_ms and policy_infer_ms: p50 / p90 / p99 / max in ms.
-Debian packages: python3-zmq python3-msgpack python3-numpy (tools/setup.sh --with-python).
+Debian packages: python3-zmq python3-msgpack python3-numpy, python3-msgpack-numpy for
+--form msgpack-numpy (tools/setup.sh --with-python).
 Never needed to build or test.
 """
 import argparse
@@ -34,13 +37,23 @@ def encode(obj):
 def decode(obj):
     if "__ndarray_class__" in obj:
         return np.load(io.BytesIO(obj["as_npy"]), allow_pickle=False)
-    if "__ModalityConfig_class__" in obj:
+    if "__ModalityConfig_class__" in obj or "__ModalityConfig__" in obj:
         return obj["as_json"]  # GR00T's client builds a ModalityConfig from it
     return obj
 
 
+def codec(form):
+    """(pack, unpack) of a request / reply in the array form `form`."""
+    if form == "npy":
+        return (lambda r: msgpack.packb(r, default=encode, use_bin_type=True),
+                lambda m: msgpack.unpackb(m, object_hook=decode, raw=False))
+    import msgpack_numpy as mnp
+    return (lambda r: mnp.packb(r), lambda m: mnp.unpackb(m, object_hook=decode, raw=False))
+
+
 class Client:
-    def __init__(self, host, port, api_token, timeout_ms):
+    def __init__(self, host, port, api_token, timeout_ms, form="npy"):
+        self.pack, self.unpack = codec(form)
         self.ctx = zmq.Context()
         self.sock = self.ctx.socket(zmq.REQ)
         self.sock.setsockopt(zmq.LINGER, 0)
@@ -55,13 +68,13 @@ class Client:
             request["data"] = data
         if self.api_token:
             request["api_token"] = self.api_token
-        payload = msgpack.packb(request, default=encode, use_bin_type=True)
+        payload = self.pack(request)
         t0 = time.perf_counter()
         self.sock.send(payload)
         message = self.sock.recv()
         if timed is not None:
             timed.append((time.perf_counter() - t0) * 1e3)
-        reply = msgpack.unpackb(message, object_hook=decode, raw=False)
+        reply = self.unpack(message)
         if isinstance(reply, dict) and "error" in reply:
             raise RuntimeError("Server error: %s" % reply["error"])
         return reply
@@ -82,8 +95,9 @@ def main():
     ap.add_argument("--api-token", default="")
     ap.add_argument("--timeout-ms", type=int, default=15000)
     ap.add_argument("--prompt", default="put the red cube on the plate")
+    ap.add_argument("--form", choices=("npy", "msgpack-numpy"), default="npy", help="the arrays' encoding")
     args = ap.parse_args()
-    c = Client(args.host, args.port, args.api_token, args.timeout_ms)
+    c = Client(args.host, args.port, args.api_token, args.timeout_ms, args.form)
     print("ping:", c.call("ping"))
     mc = c.call("get_modality_config")
     ev = mc["evla"]
