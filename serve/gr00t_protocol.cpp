@@ -88,6 +88,11 @@ json gr00t_modality_config(const Session& s, const MsgLimits& limits) {
 
 Gr00tExchange::Gr00tExchange(const Session& s) : mapper_(s.mapping(), s.policy().model().config()) {
   const ModelConfig& c = s.policy().model().config();
+  int cols = 0;
+  for (const KeyDim& k : s.mapping().gr00t.action) cols += k.dim;
+  if (cols != c.head.action_dim)
+    throw Error("mapping: gr00t.action holds " + std::to_string(cols) + " values, the model's head.action_dim is " +
+                std::to_string(c.head.action_dim));
   split_.resize(size_t(c.head.horizon) * size_t(c.head.action_dim));
 }
 

@@ -19,6 +19,7 @@ struct Gr00tServer::Impl {
   SessionPool& pool;
   Gr00tServerOptions opt;
   Session* session = nullptr;
+  std::unique_ptr<Gr00tExchange> ex;  // made with the session, before the thread starts
   zmq::context_t ctx{1};
   zmq::socket_t sock{ctx, zmq::socket_type::rep};
   int bound_port = 0;
@@ -67,6 +68,12 @@ Gr00tServer::Gr00tServer(SessionPool& pool, Gr00tServerOptions opt) : impl_(std:
   }
   im.session = pool.acquire();
   if (!im.session) throw Error("gr00t server: no free session in the pool");
+  try {
+    im.ex = std::make_unique<Gr00tExchange>(*im.session);
+  } catch (...) {
+    pool.release(im.session);
+    throw;
+  }
 }
 
 Gr00tServer::~Gr00tServer() { stop(); }
@@ -129,7 +136,7 @@ void Gr00tServer::Impl::answer(Gr00tExchange& ex, const zmq::message_t& msg, siz
 }
 
 void Gr00tServer::Impl::serve() {
-  Gr00tExchange ex(*session);
+  Gr00tExchange& ex = *this->ex;
   zmq::message_t msg, extra;
   while (!stopping) {
     try {

@@ -67,7 +67,10 @@ void Session::step_policy(const Observation& obs, std::string_view prompt_field)
   } catch (const Error& e) {
     // The tokenizer names the field "instruction": say which observation key that is.
     const std::string msg = e.what();
-    if (msg.rfind("instruction", 0) == 0) throw Error(excerpt(prompt_field.empty() ? std::string_view(mapper_.mapping().prompt) : prompt_field, 160) + " (the " + msg + ")");
+    if (msg.rfind("instruction", 0) == 0) {
+      const std::string_view field = prompt_field.empty() ? std::string_view(mapper_.mapping().prompt) : prompt_field;
+      throw Error(excerpt(field, 160) + " (the " + msg + ")");
+    }
     throw;
   }
   info_.step_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
