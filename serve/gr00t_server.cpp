@@ -119,20 +119,23 @@ void Gr00tServer::Impl::answer(Gr00tExchange& ex, const zmq::message_t& msg, siz
     out = ex.respond(*session, {static_cast<const uint8_t*>(msg.data()), msg.size()},
                      Gr00tProtocolOptions{opt.api_key, opt.limits});
   }
-  sock.send(zmq::const_buffer(out.data(), out.size()), zmq::send_flags::none);
+  // Counted and logged before the reply goes out: a client that has its reply sees them.
   ++n_requests;
   if (!ex.error().empty()) {
     ++n_errors;
     if (ex.unauthorized()) ++n_unauthorized;
-    log("serve gr00t: error: " + excerpt(ex.error(), 400));
-    return;
-  }
-  if (ex.endpoint() == Gr00tEndpoint::Reset) ++n_resets;
-  if (ex.endpoint() == Gr00tEndpoint::GetAction) {
+    try {
+      log("serve gr00t: error: " + excerpt(ex.error(), 400));
+    } catch (const std::exception&) {  // out of memory for the line: the reply still goes out
+    }
+  } else if (ex.endpoint() == Gr00tEndpoint::Reset) {
+    ++n_resets;
+  } else if (ex.endpoint() == Gr00tEndpoint::GetAction) {
     ++n_actions;
     server_lat.add(ex.last_server_ms());
     policy_lat.add(session->info().step_ms);
   }
+  sock.send(zmq::const_buffer(out.data(), out.size()), zmq::send_flags::none);
 }
 
 void Gr00tServer::Impl::serve() {

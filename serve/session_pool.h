@@ -1,7 +1,8 @@
 // The sessions of a server, created and warmed up once at start: one per allowed client, each
 // with its own Policy, all on one shared thread pool and one step thread. A connection takes a
 // free session and gives it back (with a new episode) when it ends; when none is free the
-// client is refused. Protocol-independent (openpi today; GR00T's ZeroMQ server later).
+// client is refused. Protocol-independent (the openpi server takes one per connection; the GR00T
+// server holds one for its life).
 #pragma once
 #include <condition_variable>
 #include <memory>
