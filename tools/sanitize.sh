@@ -24,7 +24,8 @@ case "$kind" in
   tsan)
     dir="$here/build-tsan"
     cmake -S "$here" -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DEVLA_TSAN=ON -DEVLA_VULKAN=OFF >/dev/null
-    export TSAN_OPTIONS="${TSAN_OPTIONS:-halt_on_error=1:second_deadlock_stack=1}"
+    # libzmq's internal hand-offs are invisible to TSan: tests/tsan.supp.
+    export TSAN_OPTIONS="${TSAN_OPTIONS:-halt_on_error=1:second_deadlock_stack=1:suppressions=$here/tests/tsan.supp}"
     ;;
   *) echo "usage: tools/sanitize.sh asan|tsan [doctest options]" >&2; exit 2 ;;
 esac
