@@ -1,5 +1,5 @@
 // An RGB raster canvas with the few primitives the PNG plots need: pixels, filled rectangles,
-// one-pixel lines and 5x7 bitmap text (tools/evla/bitmap_font.h). Everything outside the canvas
+// one-pixel lines and 5x7 bitmap text (eval/bitmap_font.h). Everything outside the canvas
 // is clipped, so callers may draw past its edges.
 #pragma once
 #include <cstdint>

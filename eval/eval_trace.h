@@ -1,6 +1,6 @@
 // `evla eval --calls FILE`: one JSON object per line per policy call (JSON Lines), so that a long
 // evaluation streams to disk and `grep`/`jq -c` work on it line by line. (`evla eval --trace` is
-// the Chrome trace of tools/evla/trace.h, whose call events carry the same keys as their args.)
+// the Chrome trace of eval/trace.h, whose call events carry the same keys as their args.)
 // Keys of a line: README.md, "evla eval --calls".
 #pragma once
 #include <cstdint>

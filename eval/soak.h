@@ -35,7 +35,7 @@ struct SoakReport {
   int64_t allocs_after_warmup = 0;  // heap allocations inside the agent's calls after the warm-up
   int64_t allocs_warmup = 0;
   // Whose allocations: the whole process (CPU backend), or the stepping thread outside driver
-  // calls (Vulkan: a software driver allocates inside vkQueueSubmit; tools/evla/alloc_counter.h).
+  // calls (Vulkan: a software driver allocates inside vkQueueSubmit; eval/alloc_counter.h).
   std::string alloc_scope = "process";
   std::string backend_name;  // Policy::backend_name()
   int64_t forced_full = 0;          // steps forced to full compute (non-finite signals)

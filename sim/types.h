@@ -35,7 +35,7 @@ struct StepResult {
   double flops = 0;         // executed FLOPs of the call (0 for the expert)
   // When set (horizon x kActionDim floats, valid until the next call), recordings store this
   // chunk as the call's label instead of the executed one: DAgger, the learner acts and an
-  // expert labels the states it visits (tools/evla/labeling_agent.h).
+  // expert labels the states it visits (eval/labeling_agent.h).
   const float* label = nullptr;
 };
 

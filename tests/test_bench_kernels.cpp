@@ -1,4 +1,4 @@
-// evla bench kernels (tools/evla/bench_kernels.h): a quick run produces every selected kernel with
+// evla bench kernels (bench/bench_kernels.h): a quick run produces every selected kernel with
 // its same-run baseline, the measured peaks and a well-formed JSON report. Wall time is never checked.
 #include <doctest/doctest.h>
 

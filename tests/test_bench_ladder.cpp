@@ -1,4 +1,4 @@
-// evla bench step --levels (tools/evla/bench_ladder.h): every ladder level combination runs as
+// evla bench step --levels (bench/bench_ladder.h): every ladder level combination runs as
 // asked, and the executed FLOPs follow the ladder's definition. Wall time is never checked.
 #include <doctest/doctest.h>
 

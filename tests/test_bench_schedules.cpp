@@ -1,4 +1,4 @@
-// evla bench eval (tools/evla/bench_schedules.h): interleaving the schedulers episode by episode
+// evla bench eval (bench/bench_schedules.h): interleaving the schedulers episode by episode
 // changes none of their episodes, each scheduler's state is its own, and the ratios are the
 // ones defined. Wall time itself is never checked.
 #include <doctest/doctest.h>

@@ -1,4 +1,4 @@
-// `evla eval --calls` lines (tools/evla/eval_trace.h), the per-call records PolicyAgent hands to
+// `evla eval --calls` lines (eval/eval_trace.h), the per-call records PolicyAgent hands to
 // on_record, with and without a scheduler, and `evla eval --trace`'s Chrome trace of the calls.
 #include <doctest/doctest.h>
 

@@ -1,4 +1,4 @@
-// DAgger labelling (tools/evla/labeling_agent.h): the learner's chunks are executed, the expert's
+// DAgger labelling (eval/labeling_agent.h): the learner's chunks are executed, the expert's
 // chunks for the same states are recorded.
 #include <doctest/doctest.h>
 

@@ -1,4 +1,4 @@
-// The schedule timeline PNG (tools/evla/schedule_plot.h) and its canvas / bitmap font: sizes,
+// The schedule timeline PNG (eval/schedule_plot.h) and its canvas / bitmap font: sizes,
 // band colours per step, curve rows for known values, and the PNG on disk.
 #include <doctest/doctest.h>
 

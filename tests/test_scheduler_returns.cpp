@@ -1,6 +1,6 @@
 // PPO's returns and the trainer's rewards against hand-computed values: GAE over a 3-step
 // episode (discounting, lambda, bootstrapping, episode boundaries) and the stage-1 / stage-2
-// reward of a decision (tools/evla/scheduler_trainer.h, docs/SCHEDULER.md "Rewards").
+// reward of a decision (eval/scheduler_trainer.h, docs/SCHEDULER.md "Rewards").
 #include <doctest/doctest.h>
 
 #include <vector>

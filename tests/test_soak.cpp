@@ -1,4 +1,4 @@
-// evla soak's engine (tools/evla/soak.h) on a short run: zero heap allocations after warm-up, the
+// evla soak's engine (eval/soak.h) on a short run: zero heap allocations after warm-up, the
 // first episode reproduced by the same objects after the soak, and the report's bookkeeping.
 #include <doctest/doctest.h>
 

@@ -1,4 +1,4 @@
-// evla step --trace (tools/evla/trace.h): the file is valid Chrome trace JSON with a complete
+// evla step --trace (eval/trace.h): the file is valid Chrome trace JSON with a complete
 // event per step, per segment (at its measured start, in plan order, inside the step) and per
 // kernel (inside its step; the model's kernels inside a run segment), and an instant event per
 // scheduler decision carrying lB, lH and rho.

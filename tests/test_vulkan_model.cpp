@@ -198,7 +198,7 @@ EVLA_VK_TEST("vulkan: no heap allocation by the runtime in 25 steps after warm-u
     MESSAGE("SKIPPED vulkan zero allocations: malloc counting is unavailable under sanitizers");
     return;
   }
-  // The stepping thread's allocations outside driver calls (tools/evla/alloc_counter.h): lavapipe
+  // The stepping thread's allocations outside driver calls (eval/alloc_counter.h): lavapipe
   // itself allocates inside vkQueueSubmit and on its worker threads, reported, not counted.
   // 25 steps, not the CPU test's 100: a step on lavapipe under the validation layer is slow
   // (docs/VULKAN.md, "Tests").

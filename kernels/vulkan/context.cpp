@@ -556,7 +556,7 @@ std::unique_ptr<Pool> Context::create_pool(uint64_t bytes, MemoryKind kind,
 
 }  // namespace evla::vk
 
-// The allocation counter's driver-call markers (tools/evla/alloc_counter.h); weak, so that a
+// The allocation counter's driver-call markers (eval/alloc_counter.h); weak, so that a
 // program without the counter links and calls nothing.
 extern "C" void evla_driver_call_enter() __attribute__((weak));
 extern "C" void evla_driver_call_exit() __attribute__((weak));

@@ -1,6 +1,6 @@
 // evla bench: benchmarks that print ratios against a baseline run in the same process.
 //   bench step: full-step latency of a model at several thread counts (baseline: 1 thread);
-//   --levels adds every ladder level combination (tools/evla/bench_ladder.h).
+//   --levels adds every ladder level combination (bench/bench_ladder.h).
 // Other benchmark kinds register below as they land (bench sim, bench kernels).
 #include <cstdio>
 #include <fstream>

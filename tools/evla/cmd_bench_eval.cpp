@@ -1,5 +1,5 @@
 // evla bench eval: closed-loop wall clock per policy call of several schedulers on the same
-// episodes, interleaved (tools/evla/bench_schedules.h); ratios against the first scheduler.
+// episodes, interleaved (bench/bench_schedules.h); ratios against the first scheduler.
 #include <cstdio>
 #include <nlohmann/json.hpp>
 

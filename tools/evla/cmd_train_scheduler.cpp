@@ -1,5 +1,5 @@
 // evla train-scheduler: two-stage Maskable PPO training of the learned scheduler
-// (tools/evla/scheduler_trainer.h documents the rewards).
+// (eval/scheduler_trainer.h documents the rewards).
 #include <cstdio>
 
 #include "tools/evla/checked_options.h"
