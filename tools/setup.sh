@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
 # Installs the Debian packages the project needs (idempotent) and builds build/.
-# Usage: tools/setup.sh [--no-build] [--with-python] [--cross-arm64]
+# Usage: tools/setup.sh [--no-build] [--with-python] [--with-clients] [--cross-arm64]
+#   --with-clients: also the virtual environment .venv-clients with the pinned PyPI clients of
+#   evla serve (tools/python/requirements-clients.txt: openpi-client, pyzmq, ...), which
+#   tools/test-clients.sh uses.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-build=1 python=0
+build=1 python=0 clients=0
 for a in "$@"; do
   case "$a" in
     --no-build) build=0 ;;
     --with-python) python=1 ;;
+    --with-clients) clients=1 ;;
     *) echo "setup.sh: unknown option $a" >&2; exit 2 ;;
   esac
 done
@@ -18,6 +22,7 @@ pkgs=(cmake ninja-build g++ pkg-config ccache libeigen3-dev libopenblas-dev nloh
       clang libclang-rt-14-dev jq)  # clang: the libFuzzer targets (tools/fuzz); jq: tools/results
 # matplotlib: bench-report plots; websockets, msgpack: tools/python/serve_client.py (evla serve);
 # zmq, msgpack: tools/python/gr00t_client.py (evla serve --protocol gr00t)
+[ "$clients" = 1 ] && pkgs+=(python3-venv)
 [ "$python" = 1 ] && pkgs+=(python3-torch python3-numpy python3-matplotlib python3-websockets python3-msgpack python3-zmq python3-msgpack-numpy)
 
 missing=()
@@ -32,6 +37,19 @@ if [ "${#missing[@]}" -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -q --no-install-recommends "${missing[@]}"
 else
   echo "setup: all Debian packages present"
+fi
+
+if [ "$clients" = 1 ]; then
+  venv="$here/.venv-clients" req="$here/tools/python/requirements-clients.txt"
+  if ! cmp -s "$req" "$venv/requirements-clients.txt" 2>/dev/null; then
+    echo "setup: making $venv (pinned clients of evla serve from PyPI)"
+    rm -rf "$venv"
+    /usr/bin/python3 -m venv "$venv"
+    "$venv/bin/pip" install -q --disable-pip-version-check -r "$req"
+    cp "$req" "$venv/requirements-clients.txt"
+  else
+    echo "setup: $venv is up to date"
+  fi
 fi
 
 # ccache hashes absolute paths; a base dir makes fresh clones (CI) hit the cache of earlier builds.
