@@ -23,6 +23,8 @@ if(CCACHE_PROGRAM)
 endif()
 
 include(cmake/Dependencies.cmake)
+# Position-independent static libraries, so that python/ (import evla) can link them into a module.
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 
 add_compile_options(-Wall -Wextra -Wno-unused-parameter)
 if(EVLA_NATIVE AND NOT CMAKE_CROSSCOMPILING)
@@ -131,6 +133,26 @@ target_include_directories(evla_alloc_counter PUBLIC ${CMAKE_SOURCE_DIR})
 add_executable(evla ${EVLA_TOOL_CMDS})
 target_link_libraries(evla PRIVATE evla_tool evla_alloc_counter)
 
+# python/: `import evla` (pybind11, Debian pybind11-dev + python3-dev), built as
+# build/python/evla*.so when pybind11 is found (never for cross or sanitizer builds). The static libraries
+# are then compiled position-independent so the module can link them.
+if(NOT CMAKE_CROSSCOMPILING AND NOT EVLA_ASAN AND NOT EVLA_TSAN AND NOT EVLA_FUZZ)
+  # Debian's interpreter (with python3-numpy), not another python3 that PATH may put first.
+  if(NOT DEFINED Python3_EXECUTABLE AND EXISTS /usr/bin/python3)
+    set(Python3_EXECUTABLE /usr/bin/python3)
+  endif()
+  find_package(Python3 COMPONENTS Interpreter Development.Module QUIET)
+  find_package(pybind11 CONFIG QUIET)
+endif()
+if(pybind11_FOUND AND Python3_FOUND)
+  pybind11_add_module(evla_python MODULE python/evla_module.cpp)
+  set_target_properties(evla_python PROPERTIES OUTPUT_NAME evla LIBRARY_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/python)
+  target_link_libraries(evla_python PRIVATE evla_scheduler evla_sim evla_runtime)
+  message(STATUS "import evla: build/python (pybind11 ${pybind11_VERSION})")
+elseif(NOT CMAKE_CROSSCOMPILING AND NOT EVLA_ASAN AND NOT EVLA_TSAN AND NOT EVLA_FUZZ)
+  message(STATUS "import evla: not built (install pybind11-dev and python3-dev; tools/setup.sh does)")
+endif()
+
 enable_testing()
 file(GLOB EVLA_TEST_SRC CONFIGURE_DEPENDS tests/*.cpp)
 if(NOT TARGET evla_kernels_vulkan)
@@ -149,6 +171,13 @@ if(CMAKE_CROSSCOMPILING_EMULATOR)
   list(APPEND EVLA_TEST_ENV "OPENBLAS_NUM_THREADS=1")
 endif()
 set_tests_properties(evla_tests PROPERTIES ENVIRONMENT "${EVLA_TEST_ENV}")
+if(TARGET evla_python)
+  # import evla: the module's own checks, and a Python closed loop against evla eval.
+  add_test(NAME python_module COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tools/python/test_evla_module.py
+           --evla $<TARGET_FILE:evla> --model ${CMAKE_SOURCE_DIR}/models/tiny-gr00t-wrist)
+  set_tests_properties(python_module PROPERTIES ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python;${EVLA_TEST_ENV}"
+                       WORKING_DIRECTORY ${CMAKE_SOURCE_DIR})
+endif()
 
 # libFuzzer targets (tests/fuzz/fuzz_<name>.cpp -> fuzz_<name>); run them with tools/fuzz.
 if(EVLA_FUZZ)
