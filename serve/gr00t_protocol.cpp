@@ -9,9 +9,6 @@
 #include "serve/msgpack_numpy.h"
 #include "serve/secret.h"
 
-#ifndef EVLA_VERSION
-#define EVLA_VERSION "unknown"
-#endif
 
 namespace evla::serve {
 
@@ -61,24 +58,11 @@ json gr00t_modality_config(const Session& s, const MsgLimits& limits) {
     for (const KeyDim& k : v) o.push_back({{"key", k.key}, {"dim", k.dim}});
     return o;
   };
-  const json evla = {{"server", "evla serve"},
-                     {"version", EVLA_VERSION},
-                     {"protocol", "gr00t"},
-                     {"model", c.name},
-                     {"horizon", c.head.horizon},
-                     {"action_dim", c.head.action_dim},
-                     {"state_dim", c.head.state_dim},
-                     {"control_hz", m.control_hz},
-                     {"action_names", m.action_names},
-                     {"action_units", m.action_units},
-                     {"image", {{"height", c.image.height}, {"width", c.image.width}, {"cameras", c.image.cameras}}},
-                     {"video", g.video},
-                     {"state", key_dims(g.state)},
-                     {"action", key_dims(g.action)},
-                     {"language", g.language},
-                     {"scheduler", s.scheduler_name()},
-                     {"seed", s.options().seed},
-                     {"max_message_bytes", limits.max_bytes}};
+  json evla = s.describe("gr00t", limits.max_bytes);
+  evla["video"] = g.video;
+  evla["state"] = key_dims(g.state);
+  evla["action"] = key_dims(g.action);
+  evla["language"] = g.language;
   return json{{"video", modality({0}, g.video)},
               {"state", modality({0}, key_list(g.state))},
               {"action", modality(horizon, key_list(g.action), action_configs)},

@@ -91,6 +91,35 @@ bool is_ndarray(const MsgDocument& doc, uint32_t i) {
   return doc.node(i).type == MsgType::Map && doc.find(i, "__ndarray__", "array") != MsgDocument::kNone;
 }
 
+void decode_shape_and_data(const MsgDocument& doc, uint32_t shape, uint32_t data, int max_rank, std::string_view field,
+                           NdArray& a) {
+  const MsgNode& s = doc.node(shape);
+  if (s.type != MsgType::Array) fail(field, "array shape must be a list of integers, got " + describe(doc, shape));
+  if (s.count > static_cast<uint32_t>(max_rank))
+    fail(field, "array of rank " + std::to_string(s.count) + ", more than the limit of " + std::to_string(max_rank));
+  a.rank = static_cast<int>(s.count);
+  int64_t bytes = dtype_size(a.dtype);
+  uint32_t d = doc.first_child(shape);
+  for (int k = 0; k < a.rank; ++k, d = doc.next(d)) {
+    const MsgNode& e = doc.node(d);
+    if (e.type != MsgType::UInt || e.v.u > (uint64_t{1} << 40))
+      fail(field, "shape[" + std::to_string(k) + "] must be a non-negative integer (at most 2^40), got " + describe(doc, d));
+    a.shape[k] = static_cast<int64_t>(e.v.u);
+    if (!checked_mul(bytes, a.shape[k], bytes)) {
+      a.rank = k + 1;  // the dimensions read so far
+      fail(field, "shape " + a.shape_text() + "... overflows");
+    }
+  }
+  if (doc.node(data).type != MsgType::Bin) fail(field, "array data must be binary (bytes), got " + describe(doc, data));
+  const uint64_t have = doc.node(data).count;
+  if (static_cast<uint64_t>(bytes) != have) {
+    const std::string what = have < static_cast<uint64_t>(bytes) ? " (truncated)" : " (too many bytes)";
+    fail(field, "shape " + a.shape_text() + " of " + dtype_name(a.dtype) + " needs " + std::to_string(bytes) +
+                    " bytes, data has " + std::to_string(have) + what);
+  }
+  a.data = {reinterpret_cast<const uint8_t*>(doc.node(data).v.p), static_cast<size_t>(have)};
+}
+
 NdArray decode_ndarray(const MsgDocument& doc, uint32_t i, std::string_view field) {
   const MsgNode& m = doc.node(i);
   if (m.type != MsgType::Map)
@@ -112,42 +141,13 @@ NdArray decode_ndarray(const MsgDocument& doc, uint32_t i, std::string_view fiel
   const std::string_view name = doc.bytes(dtype);
 
   NdArray a;
-  bool known = false;
-  for (const DTypeInfo& d : kDTypes)
-    if (name == d.name) {
-      a.dtype = d.type;
-      known = true;
-    }
-  if (!known) {
+  if (!parse_dtype(name, a.dtype)) {
     if (!name.empty() && name[0] == '>')
       fail(field, "dtype '" + excerpt(name) + "' is big-endian; send little-endian ('<') data");
     fail(field, "dtype '" + excerpt(name) + "' is not supported (known: " + known_dtypes() + ")");
   }
 
-  const MsgNode& s = doc.node(shape);
-  if (s.type != MsgType::Array) fail(field, "array shape must be a list of integers, got " + describe(doc, shape));
-  if (s.count > kMaxArrayRank)
-    fail(field, "array of rank " + std::to_string(s.count) + ", more than the limit of " + std::to_string(kMaxArrayRank));
-  a.rank = static_cast<int>(s.count);
-  int64_t bytes = dtype_size(a.dtype);
-  uint32_t d = doc.first_child(shape);
-  for (int k = 0; k < a.rank; ++k, d = doc.next(d)) {
-    const MsgNode& e = doc.node(d);
-    if (e.type != MsgType::UInt || e.v.u > (uint64_t{1} << 40))
-      fail(field, "shape[" + std::to_string(k) + "] must be a non-negative integer (at most 2^40), got " + describe(doc, d));
-    a.shape[k] = static_cast<int64_t>(e.v.u);
-    if (!checked_mul(bytes, a.shape[k], bytes)) {
-      a.rank = k + 1;  // the dimensions read so far
-      fail(field, "shape " + a.shape_text() + "... overflows");
-    }
-  }
-  const uint64_t have = doc.node(data).count;
-  if (static_cast<uint64_t>(bytes) != have) {
-    const std::string what = have < static_cast<uint64_t>(bytes) ? " (truncated)" : " (too many bytes)";
-    fail(field, "shape " + a.shape_text() + " of " + dtype_name(a.dtype) + " needs " + std::to_string(bytes) +
-                    " bytes, data has " + std::to_string(have) + what);
-  }
-  a.data = {reinterpret_cast<const uint8_t*>(doc.node(data).v.p), static_cast<size_t>(have)};
+  decode_shape_and_data(doc, shape, data, kMaxArrayRank, field, a);
   return a;
 }
 

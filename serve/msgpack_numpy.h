@@ -47,6 +47,11 @@ bool is_ndarray(const MsgDocument& doc, uint32_t i);
 // __ndarray__ not true, data not binary, dtype unknown or big-endian, shape not a list of at most
 // 4 non-negative integers, data shorter ("truncated") or longer than the shape needs.
 NdArray decode_ndarray(const MsgDocument& doc, uint32_t i, std::string_view field);
+// The part every array form shares (msgpack-numpy, GR00T's msgpack_numpy): the shape list at node
+// `shape` (at most max_rank non-negative integers, no overflow) and the binary data at node `data`,
+// exactly the bytes the shape needs, into `a` (whose dtype is set). Errors name `field`.
+void decode_shape_and_data(const MsgDocument& doc, uint32_t shape, uint32_t data, int max_rank, std::string_view field,
+                           NdArray& a);
 // A numpy scalar ({"__npgeneric__": true, "data": v, ...}) is replaced by its data node; any
 // other node is returned as it is.
 uint32_t unwrap_scalar(const MsgDocument& doc, uint32_t i);

@@ -5,30 +5,13 @@
 
 #include "serve/msgpack_numpy.h"
 
-#ifndef EVLA_VERSION
-#define EVLA_VERSION "unknown"
-#endif
 
 namespace evla::serve {
 
 nlohmann::json openpi_metadata(const Session& s, const MsgLimits& limits) {
-  const ModelConfig& c = s.policy().model().config();
-  const Mapping& m = s.mapping();
-  return nlohmann::json{{"server", "evla serve"},
-                        {"version", EVLA_VERSION},
-                        {"protocol", "openpi"},
-                        {"model", c.name},
-                        {"horizon", c.head.horizon},
-                        {"action_dim", c.head.action_dim},
-                        {"state_dim", c.head.state_dim},
-                        {"control_hz", m.control_hz},
-                        {"action_names", m.action_names},
-                        {"action_units", m.action_units},
-                        {"image", {{"height", c.image.height}, {"width", c.image.width}, {"cameras", c.image.cameras}}},
-                        {"scheduler", s.scheduler_name()},
-                        {"seed", s.options().seed},
-                        {"mapping", mapping_to_json(m)},
-                        {"max_message_bytes", limits.max_bytes}};
+  nlohmann::json j = s.describe("openpi", limits.max_bytes);
+  j["mapping"] = mapping_to_json(s.mapping());
+  return j;
 }
 
 std::span<const char> OpenpiExchange::metadata(const Session& session, const MsgLimits& limits) {

@@ -6,7 +6,30 @@
 #include "core/error.h"
 #include "scheduler/factory.h"
 
+#ifndef EVLA_VERSION
+#define EVLA_VERSION "unknown"
+#endif
+
 namespace evla::serve {
+
+nlohmann::json Session::describe(std::string_view protocol, size_t max_message_bytes) const {
+  const ModelConfig& c = policy_->model().config();
+  const Mapping& m = mapping();
+  return nlohmann::json{{"server", "evla serve"},
+                        {"version", EVLA_VERSION},
+                        {"protocol", std::string(protocol)},
+                        {"model", c.name},
+                        {"horizon", c.head.horizon},
+                        {"action_dim", c.head.action_dim},
+                        {"state_dim", c.head.state_dim},
+                        {"control_hz", m.control_hz},
+                        {"action_names", m.action_names},
+                        {"action_units", m.action_units},
+                        {"image", {{"height", c.image.height}, {"width", c.image.width}, {"cameras", c.image.cameras}}},
+                        {"scheduler", scheduler_name()},
+                        {"seed", opt_.seed},
+                        {"max_message_bytes", max_message_bytes}};
+}
 
 const char* reset_reason_name(ResetReason r) {
   switch (r) {

@@ -9,6 +9,8 @@
 #include <string_view>
 #include <vector>
 
+#include <nlohmann/json.hpp>
+
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
 #include "serve/mapping.h"
@@ -61,6 +63,10 @@ class Session {
   const SessionOptions& options() const { return opt_; }
   // The scheduler's name ("none" without one).
   std::string scheduler_name() const;
+  // What every protocol's metadata says of this session: server, version, protocol, model,
+  // horizon, action and state dims, control rate, action names and units, image, scheduler,
+  // seed, message limit.
+  nlohmann::json describe(std::string_view protocol, size_t max_message_bytes) const;
 
  private:
   template <class Fn>
