@@ -98,7 +98,8 @@ def ladder(model):
 
 
 def test_openpi(evla, model, cfg):
-    srv = Server(evla, model, "openpi", ["--max-clients", "2", *ladder(model)])
+    # Three sessions: a, b and, after b is refused (its session comes back asynchronously), c.
+    srv = Server(evla, model, "openpi", ["--max-clients", "3", *ladder(model)])
     try:
         a = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=srv.port)
         md = a.get_server_metadata()
