@@ -1,4 +1,4 @@
-"""Real clients against `evla serve` (issue 33): openpi's published client (`openpi-client` from
+"""Real clients against `evla serve`: openpi's published client (`openpi-client` from
 PyPI, `WebsocketClientPolicy(host, port).infer(obs)`) and a GR00T-protocol client written from
 Isaac-GR00T's public PolicyClient definition (tools/python/gr00t_client.py), each against its own
 server on a free port. Run by tools/test-clients.sh with the virtual environment that
