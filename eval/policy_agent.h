@@ -10,26 +10,16 @@
 
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
-#include "sim/agent.h"
+#include "eval/eval_agent.h"
 #include "sim/tasks.h"
 
 namespace evla::eval {
-
-struct AgentStats {
-  std::array<int64_t, sched::kBackboneLevels> backbone_hist{};
-  std::array<int64_t, sched::kHeadLevels> head_hist{};
-  int64_t calls = 0, forced_full = 0;
-  double flops = 0, wall_s = 0, scheduler_flops = 0;
-  double deviation_sum = 0;  // relative L2 deviation from full compute, summed over calls
-  int64_t deviation_calls = 0;
-  void merge(const AgentStats& o);
-};
 
 // The simulator environment a model needs for a task: its image size, and the wrist camera when it
 // has two cameras (or when `wrist` asks for it). Throws evla::Error for a non-square image.
 sim::EnvConfig env_config_for(const ModelConfig& c, sim::TaskId task, const std::string& variant, bool wrist = false);
 
-class PolicyAgent : public sim::Agent {
+class PolicyAgent : public EvalAgent {
  public:
   // scheduler may be null (full compute, no hooks). shadow: a second policy of the same model run
   // at full compute for the deviation metric (may be null).
@@ -38,20 +28,18 @@ class PolicyAgent : public sim::Agent {
   void reset(uint64_t seed) override;
   sim::StepResult act(const sim::SimObservation& obs, float* chunk) override;
   int horizon() const override { return policy_.model().config().head.horizon; }
-  AgentStats& stats() { return stats_; }
-  // Called after every call with its record, once the call's wall time is measured (so the
-  // callback's own time, e.g. writing a trace line, is not counted as policy latency; it reads
-  // last_wall_s()). The PPO trainer assigns rewards here. Without a scheduler the record is
-  // (0, 0) with the call's FLOPs, the motion signals and progress, and rho = NaN: no CKA probe
-  // runs at plain full compute, so rho is "not measured" rather than a made-up value.
-  std::function<void(const sched::StepRecord&)> on_record;
+  AgentStats& stats() override { return stats_; }
+  // on_record runs once the call's wall time is measured (so the callback's own time, e.g.
+  // writing a trace line, is not counted as policy latency). The PPO trainer assigns rewards
+  // there. Without a scheduler the record is (0, 0) with the call's FLOPs, the motion signals and
+  // progress, and rho = NaN: no CKA probe runs at plain full compute, so rho is "not measured".
   const sched::StepRecord* last_record() const { return scheduled_ ? &scheduled_->record() : nullptr; }
   // Per-call records of the current episode (for plots), with or without a scheduler.
-  const std::vector<sched::StepRecord>& episode_records() const { return records_; }
+  const std::vector<sched::StepRecord>& episode_records() const override { return records_; }
   // Wall time of the last call's policy step (seconds), and when it started.
-  double last_wall_s() const { return last_wall_s_; }
+  double last_wall_s() const override { return last_wall_s_; }
   // The last call's relative L2 deviation from full compute (with a shadow policy), else -1.
-  double last_deviation() const { return last_deviation_; }
+  double last_deviation() const override { return last_deviation_; }
   std::chrono::steady_clock::time_point last_start() const { return last_start_; }
 
  private:

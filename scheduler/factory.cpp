@@ -68,7 +68,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     const float v = static_cast<float>(parsed);
     if (!std::isfinite(v))
       throw Error("scheduler '" + excerpt(spec) + "': '" + excerpt(kv) +
-                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full)");
+                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh)");
     if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
       p.rho[key[3] - '1'] = v;
@@ -86,6 +86,9 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     } else if (key == "age_full") {
       if (v <= 0.f) throw Error("scheduler '" + excerpt(spec) + "': age_full must be > 0 (steps since the full backbone / 4)");
       p.age_full = v;
+    } else if (key == "age_fresh") {
+      if (v <= 0.f) throw Error("scheduler '" + excerpt(spec) + "': age_fresh must be > 0 (steps since the full backbone / 4)");
+      p.age_fresh = v;
     } else if (key == "img_fresh") {
       p.img_fresh = v;
     } else if (key == "grip") {
@@ -98,7 +101,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.trans_smooth = v;
     } else {
       throw Error("scheduler '" + excerpt(spec) + "': unknown threshold key '" + excerpt(key) +
-                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full)");
+                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh)");
     }
   }
   for (int j = 1; j < 4; ++j)

@@ -83,6 +83,10 @@ struct ThresholdParams {
   // cached backbone of age >= age_full (Signals::age) gives a full step (lB = 0, lH = 0).
   int max_backbone = 4;
   float age_full = INFINITY;
+  // Early refresh (ours, off by default): at age >= age_fresh a step whose head would run fresh
+  // (the gripper, rotation, fast travel or image-change rule above) is a full step, so the cached
+  // backbone is renewed sooner in the goal-sensitive phases than age_full allows when calm.
+  float age_fresh = INFINITY;
 };
 class ThresholdPolicy : public SchedulingPolicy {
  public:

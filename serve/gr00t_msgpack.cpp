@@ -257,7 +257,8 @@ void pack_bin(Packer& pk, const void* p, size_t n) {
 }
 }  // namespace
 
-void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shape, ArrayForm form) {
+void pack_gr00t_array(Packer& pk, DType dtype, const void* data, std::span<const int64_t> shape, ArrayForm form) {
+  const size_t elem = static_cast<size_t>(dtype_size(dtype));
   int64_t n = 1;
   if (form == ArrayForm::MsgpackNumpy) {
     for (int64_t d : shape) n *= d;
@@ -265,14 +266,14 @@ void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shap
     pack_bin(pk, "nd", 2);
     pk.pack_true();
     pack_bin(pk, "type", 4);
-    pack_str(pk, "<f4");
+    pack_str(pk, dtype_name(dtype));
     pack_bin(pk, "kind", 4);
     pack_bin(pk, "", 0);
     pack_bin(pk, "shape", 5);
     pk.pack_array(static_cast<uint32_t>(shape.size()));
     for (int64_t d : shape) pk.pack_uint64(static_cast<uint64_t>(d));
     pack_bin(pk, "data", 4);
-    pack_bin(pk, data, static_cast<size_t>(n) * sizeof(float));
+    pack_bin(pk, data, static_cast<size_t>(n) * elem);
     return;
   }
   char dims[160];
@@ -284,13 +285,13 @@ void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shap
   if (shape.size() == 1) d += size_t(std::snprintf(dims + d, sizeof dims - d, ","));
   // 10 bytes of preamble, the dict, spaces, '\n': a multiple of 64 bytes, as numpy writes it.
   char header[256];
-  int len = std::snprintf(header, sizeof header, "{'descr': '<f4', 'fortran_order': False, 'shape': (%.*s), }",
-                          static_cast<int>(d), dims);
+  int len = std::snprintf(header, sizeof header, "{'descr': '%s', 'fortran_order': False, 'shape': (%.*s), }",
+                          dtype_name(dtype), static_cast<int>(d), dims);
   const int total = (10 + len + 1 + 63) / 64 * 64;
   while (10 + len + 1 < total) header[len++] = ' ';
   header[len++] = '\n';
   const uint8_t pre[10] = {0x93, 'N', 'U', 'M', 'P', 'Y', 1, 0, uint8_t(len & 0xff), uint8_t(len >> 8)};
-  const auto data_bytes = static_cast<uint32_t>(n * sizeof(float));
+  const auto data_bytes = static_cast<uint32_t>(static_cast<size_t>(n) * elem);
 
   pk.pack_map(2);
   pack_str(pk, "__ndarray_class__");
@@ -299,7 +300,7 @@ void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shap
   pk.pack_bin(static_cast<uint32_t>(10 + len) + data_bytes);
   pk.pack_bin_body(reinterpret_cast<const char*>(pre), 10);
   pk.pack_bin_body(header, static_cast<uint32_t>(len));
-  pk.pack_bin_body(reinterpret_cast<const char*>(data), data_bytes);
+  pk.pack_bin_body(static_cast<const char*>(data), data_bytes);
 }
 
 std::string pickle_payload(std::span<const uint8_t> b) {

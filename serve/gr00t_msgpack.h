@@ -38,10 +38,14 @@ enum class ArrayForm : uint8_t {
 // structured dtype or a scalar where an array belongs is refused).
 NdArray decode_gr00t_array(const MsgDocument& doc, uint32_t i, std::string_view field, ArrayForm* form = nullptr);
 
-// Writes a float32 array as a GR00T array. Npy: str keys, as_npy a .npy 1.0 file (its header
+// Writes an array (a float32 chunk; a client's uint8 video) as a GR00T array. Npy: str keys, as_npy a .npy 1.0 file (its header
 // padded to numpy's 64-byte alignment) holding the raw little-endian floats. MsgpackNumpy: bin
 // keys, as msgpack_numpy writes them.
-void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shape, ArrayForm form = ArrayForm::Npy);
+void pack_gr00t_array(Packer& pk, DType dtype, const void* data, std::span<const int64_t> shape,
+                      ArrayForm form = ArrayForm::Npy);
+inline void pack_gr00t_f32(Packer& pk, const float* data, std::span<const int64_t> shape, ArrayForm form = ArrayForm::Npy) {
+  pack_gr00t_array(pk, DType::F32, data, shape, form);
+}
 
 // A non-empty description ("a pickle payload (protocol 4)", "a torch.save (zip) payload") when
 // `bytes` is a pickle or torch.save stream rather than msgpack; "" otherwise. Unambiguous: a

@@ -139,6 +139,16 @@ Gr00tRequest route_gr00t_request(MsgDocument& doc, std::span<const uint8_t> byte
     r.endpoint = Gr00tEndpoint::Reset;
     if (data != MsgDocument::kNone && doc.node(data).type != MsgType::Map && doc.node(data).type != MsgType::Nil)
       throw Error("data: expected a map {\"options\": ...} or nil, got " + describe(doc, data));
+    const uint32_t o = data == MsgDocument::kNone || doc.node(data).type != MsgType::Map
+                           ? MsgDocument::kNone
+                           : doc.find(data, "options", "data");
+    if (o != MsgDocument::kNone && doc.node(o).type == MsgType::Map) {
+      // GR00T's reset options are the policy's own; these two start the episode as in-process runs do.
+      if (const uint32_t v = doc.find(o, "seed", "options"); v != MsgDocument::kNone)
+        read_episode_seed(doc, v, "options.seed", r.episode);
+      if (const uint32_t v = doc.find(o, "episode_steps", "options"); v != MsgDocument::kNone)
+        read_episode_steps(doc, v, "options.episode_steps", r.episode);
+    }
   } else if (name == "get_action") {
     r.endpoint = Gr00tEndpoint::GetAction;
     const char* form = " (get_action takes {\"observation\": {...}, \"options\": ...})";
@@ -170,7 +180,7 @@ void Gr00tExchange::handle(Session& session, std::span<const uint8_t> request, c
       break;
     case Gr00tEndpoint::GetModalityConfig: pack_json(pk, gr00t_modality_config(session, opt.limits)); break;
     case Gr00tEndpoint::Reset:
-      session.reset();
+      session.reset(r.episode);
       pk.pack_map(0);  // GR00T's policies answer reset with an empty info dict
       break;
     case Gr00tEndpoint::GetAction: get_action(session, r.observation, t0); break;

@@ -30,12 +30,14 @@ enum class Gr00tEndpoint { None, Ping, Reset, GetAction, GetModalityConfig };
 struct Gr00tRequest {
   Gr00tEndpoint endpoint = Gr00tEndpoint::None;
   uint32_t observation = MsgDocument::kNone;
+  EpisodeStart episode;  // reset: data.options.seed / data.options.episode_steps when given
 };
 
 // Parses `bytes` into `doc` and routes it, without a session: a pickle / torch.save payload,
 // malformed msgpack or one over the limits, a request that is not a map, a missing or wrong
 // api_token (`unauthorized` set), an endpoint that is not a string or not served, get_action
-// without data.observation, reset with data other than a map or nil: each an Error naming it.
+// without data.observation, reset with data other than a map or nil, or with options.seed /
+// options.episode_steps that are not non-negative integers: each an Error naming it.
 Gr00tRequest route_gr00t_request(MsgDocument& doc, std::span<const uint8_t> bytes, const Gr00tProtocolOptions& opt,
                                  bool& unauthorized);
 

@@ -157,8 +157,8 @@ Mapping parse_mapping(std::string_view text, const std::string& source, const Mo
   if (!j.is_object()) fail(source, "(top level)", "expected a JSON object, found " + json_type(j));
 
   Mapping m = default_mapping(c);
-  static const char* const kAllowed[] = {"cameras", "state", "prompt", "default_prompt", "reset", "actions",
-                                         "state_jump", "control_hz", "action_names", "action_units", "gr00t"};
+  static const char* const kAllowed[] = {"cameras", "state", "prompt", "default_prompt", "reset", "episode_seed",
+                                         "episode_steps", "actions", "state_jump", "control_hz", "action_names", "action_units", "gr00t"};
   for (auto it = j.begin(); it != j.end(); ++it) {
     bool ok = false;
     for (const char* a : kAllowed) ok = ok || it.key() == a;
@@ -180,6 +180,8 @@ Mapping parse_mapping(std::string_view text, const std::string& source, const Mo
   }
   if (j.contains("prompt")) m.prompt = get_key(j["prompt"], source, "prompt");
   if (j.contains("reset")) m.reset = get_key(j["reset"], source, "reset");
+  if (j.contains("episode_seed")) m.episode_seed = get_key(j["episode_seed"], source, "episode_seed");
+  if (j.contains("episode_steps")) m.episode_steps = get_key(j["episode_steps"], source, "episode_steps");
   if (j.contains("actions")) {
     m.actions = get_key(j["actions"], source, "actions");
     for (const char* r : {"server_timing", "policy_timing", "evla"})
@@ -232,6 +234,8 @@ Mapping parse_mapping(std::string_view text, const std::string& source, const Mo
   for (size_t i = 0; i < m.state.size(); ++i) unique(m.state[i], "state[" + std::to_string(i) + "]");
   unique(m.prompt, "prompt");
   unique(m.reset, "reset");
+  unique(m.episode_seed, "episode_seed");
+  unique(m.episode_steps, "episode_steps");
   return m;
 }
 
@@ -241,7 +245,8 @@ Mapping load_mapping(const std::string& path, const ModelConfig& c) {
 
 nlohmann::json mapping_to_json(const Mapping& m) {
   json j = {{"cameras", m.cameras}, {"state", m.state}, {"prompt", m.prompt}, {"default_prompt", m.default_prompt},
-            {"reset", m.reset},     {"actions", m.actions}, {"control_hz", m.control_hz},
+            {"reset", m.reset},     {"episode_seed", m.episode_seed}, {"episode_steps", m.episode_steps},
+            {"actions", m.actions}, {"control_hz", m.control_hz},
             {"action_names", m.action_names}, {"action_units", m.action_units}};
   auto key_dims = [](const std::vector<KeyDim>& v) {
     json a = json::array();
@@ -344,6 +349,36 @@ void ObservationMapper::map(const MsgDocument& doc) {
       fail_obs(m_.reset, "expected true or false (starts a new episode), got " + describe(doc, s));
     reset_ = doc.node(s).v.b;
   }
+  episode_ = {};
+  for (const std::string* key : {&m_.episode_seed, &m_.episode_steps}) {
+    const uint32_t n = find(*key);
+    if (n == MsgDocument::kNone) continue;
+    if (!reset_) fail_obs(*key, "given without " + excerpt(m_.reset, 80) + " true (it sets a new episode's parameter)");
+    if (key == &m_.episode_seed) read_episode_seed(doc, n, *key, episode_);
+    else read_episode_steps(doc, n, *key, episode_);
+  }
+}
+
+namespace {
+uint64_t read_episode_integer(const MsgDocument& doc, uint32_t i, std::string_view field, const char* what) {
+  const uint32_t s = unwrap_scalar(doc, i);
+  if (doc.node(s).type != MsgType::UInt)
+    fail_obs(field, std::string("expected a non-negative integer (") + what + "), got " + describe(doc, s));
+  return doc.node(s).v.u;
+}
+}  // namespace
+
+void read_episode_seed(const MsgDocument& doc, uint32_t i, std::string_view field, EpisodeStart& e) {
+  e.seed = read_episode_integer(doc, i, field, "the episode's noise seed");
+  e.has_seed = true;
+}
+
+void read_episode_steps(const MsgDocument& doc, uint32_t i, std::string_view field, EpisodeStart& e) {
+  const uint64_t v = read_episode_integer(doc, i, field, "the calls the episode is expected to take");
+  if (v < 1 || v > uint64_t(kMaxEpisodeSteps))
+    fail_obs(field, std::to_string(v) + " is outside 1.." + std::to_string(kMaxEpisodeSteps));
+  e.steps = static_cast<int>(v);
+  e.has_steps = true;
 }
 
 }  // namespace evla::serve

@@ -46,6 +46,10 @@ struct Mapping {
   std::string prompt = "prompt";     // the instruction (a string)
   std::string default_prompt;        // used when the prompt key is absent ("": the key is required)
   std::string reset = "reset";       // true: this call starts a new episode
+  // Optional with reset true: the new episode's noise seed and expected length (the progress
+  // signal's T), so a remote evaluation's episodes equal in-process ones (evla eval --remote).
+  std::string episode_seed = "episode_seed";
+  std::string episode_steps = "episode_steps";
   std::string actions = "actions";   // the response key of the action chunk
   StateJump state_jump;
   double control_hz = 10;                               // reported in the metadata
@@ -65,6 +69,14 @@ nlohmann::json mapping_to_json(const Mapping& m);
 // The longest prompt accepted, in bytes: what the policy keeps without allocating.
 size_t max_prompt_bytes();
 
+// A new episode's parameters from the client; unset ones take the server's --seed / --episode-steps.
+struct EpisodeStart {
+  bool has_seed = false, has_steps = false;
+  uint64_t seed = 0;
+  int steps = 0;
+};
+constexpr int64_t kMaxEpisodeSteps = 1000000;
+
 // One session's view of a decoded observation: image views into the message, the state copied
 // into a float buffer, the prompt, the reset flag. Buffers are sized once at construction.
 class ObservationMapper {
@@ -77,6 +89,8 @@ class ObservationMapper {
   void map(const MsgDocument& doc);
   Observation observation() const { return Observation{images_, state_, prompt_}; }
   bool reset_requested() const { return reset_; }
+  // The episode_seed / episode_steps values of the last map() (only ever set with reset true).
+  const EpisodeStart& episode_start() const { return episode_; }
   const Mapping& mapping() const { return m_; }
 
  private:
@@ -86,6 +100,12 @@ class ObservationMapper {
   std::vector<float> state_;
   std::string_view prompt_;
   bool reset_ = false;
+  EpisodeStart episode_;
 };
+
+// Reads an episode parameter at node `i` (a non-negative msgpack integer or numpy integer scalar;
+// steps in 1..kMaxEpisodeSteps) into `e`. Errors name `field`. Shared by both protocols.
+void read_episode_seed(const MsgDocument& doc, uint32_t i, std::string_view field, EpisodeStart& e);
+void read_episode_steps(const MsgDocument& doc, uint32_t i, std::string_view field, EpisodeStart& e);
 
 }  // namespace evla::serve

@@ -170,21 +170,48 @@ void pack_bin_key(Packer& pk, std::string_view s) {
 }
 }  // namespace
 
-void pack_f32_array(Packer& pk, const float* data, std::span<const int64_t> shape) {
+void pack_ndarray(Packer& pk, DType dtype, const void* data, std::span<const int64_t> shape) {
   int64_t n = 1;
   for (int64_t d : shape) n *= d;
   pk.pack_map(4);
   pack_bin_key(pk, "__ndarray__");
   pk.pack_true();
   pack_bin_key(pk, "data");
-  const auto bytes = static_cast<uint32_t>(n * sizeof(float));
+  const auto bytes = static_cast<uint32_t>(n * dtype_size(dtype));
   pk.pack_bin(bytes);
-  pk.pack_bin_body(reinterpret_cast<const char*>(data), bytes);
+  pk.pack_bin_body(static_cast<const char*>(data), bytes);
   pack_bin_key(pk, "dtype");
-  pack_str(pk, "<f4");
+  pack_str(pk, dtype_name(dtype));
   pack_bin_key(pk, "shape");
   pk.pack_array(static_cast<uint32_t>(shape.size()));
   for (int64_t d : shape) pk.pack_uint64(static_cast<uint64_t>(d));
+}
+
+nlohmann::json msgpack_to_json(const MsgDocument& doc, uint32_t i) {
+  const MsgNode& n = doc.node(i);
+  switch (n.type) {
+    case MsgType::Bool: return n.v.b;
+    case MsgType::UInt: return n.v.u;
+    case MsgType::Int: return n.v.i;
+    case MsgType::Float: return n.v.f;
+    case MsgType::Str: return std::string(doc.bytes(i));
+    case MsgType::Array: {
+      nlohmann::json a = nlohmann::json::array();
+      for (uint32_t k = 0, c = doc.first_child(i); k < n.count; ++k, c = doc.next(c)) a.push_back(msgpack_to_json(doc, c));
+      return a;
+    }
+    case MsgType::Map: {
+      nlohmann::json o = nlohmann::json::object();
+      for (uint32_t k = 0, c = doc.first_child(i); k < n.count; ++k) {
+        const uint32_t v = doc.next(c);
+        if (doc.node(c).type == MsgType::Str || doc.node(c).type == MsgType::Bin)
+          o[std::string(doc.bytes(c))] = msgpack_to_json(doc, v);
+        c = doc.next(v);
+      }
+      return o;
+    }
+    default: return nullptr;
+  }
 }
 
 void pack_json(Packer& pk, const nlohmann::json& v) {

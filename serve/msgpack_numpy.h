@@ -57,11 +57,17 @@ void decode_shape_and_data(const MsgDocument& doc, uint32_t shape, uint32_t data
 uint32_t unwrap_scalar(const MsgDocument& doc, uint32_t i);
 
 using Packer = msgpack::packer<msgpack::sbuffer>;
-// Writes a float32 array [shape] with bin keys, dtype "<f4" and the raw little-endian bytes.
-void pack_f32_array(Packer& pk, const float* data, std::span<const int64_t> shape);
+// Writes an array [shape] of `dtype` with bin keys and the raw little-endian bytes.
+void pack_ndarray(Packer& pk, DType dtype, const void* data, std::span<const int64_t> shape);
+inline void pack_f32_array(Packer& pk, const float* data, std::span<const int64_t> shape) {
+  pack_ndarray(pk, DType::F32, data, shape);
+}
 // Writes a JSON value (objects with string keys, arrays, strings, numbers, booleans, null) as
 // msgpack: the server's metadata. Trusted, shallow values only (recursion per level).
 void pack_json(Packer& pk, const nlohmann::json& v);
+// The inverse for a client reading a server's metadata: maps with str keys, arrays, strings,
+// numbers, booleans and nil; bin and ext values become null. Nesting is bounded by the parser.
+nlohmann::json msgpack_to_json(const MsgDocument& doc, uint32_t i);
 // A str value or key.
 void pack_str(Packer& pk, std::string_view s);
 

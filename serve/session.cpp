@@ -27,6 +27,13 @@ nlohmann::json Session::describe(std::string_view protocol, size_t max_message_b
                         {"action_units", m.action_units},
                         {"image", {{"height", c.image.height}, {"width", c.image.width}, {"cameras", c.image.cameras}}},
                         {"scheduler", scheduler_name()},
+                        {"ladder",
+                         {{"probe", opt_.ladder.probe == sched::ProbeMode::LastProbe ? "last-probe" : "probe-first"},
+                          {"level1", opt_.ladder.level1 == sched::Level1Form::PlainReuse ? "plain" : "residual"},
+                          {"head_reuse", opt_.ladder.head_within ? "within" : opt_.ladder.head_shift > 0 ? "aligned" : "fixed"},
+                          {"head_shift", opt_.ladder.head_shift},
+                          {"max_reuse", opt_.ladder.max_reuse_steps}}},
+                        {"episode_steps", opt_.episode_steps},
                         {"seed", opt_.seed},
                         {"max_message_bytes", max_message_bytes}};
 }
@@ -75,9 +82,11 @@ Session::~Session() = default;
 
 std::string Session::scheduler_name() const { return scheduler_ ? scheduler_->name() : std::string("none"); }
 
-void Session::reset() {
-  if (scheduled_) scheduled_->reset(opt_.seed, opt_.episode_steps);
-  else policy_->reset(opt_.seed);
+void Session::reset(const EpisodeStart& episode) {
+  episode_seed_ = episode.has_seed ? episode.seed : opt_.seed;
+  episode_steps_ = episode.has_steps ? episode.steps : opt_.episode_steps;
+  if (scheduled_) scheduled_->reset(episode_seed_, episode_steps_);
+  else policy_->reset(episode_seed_);
   episode_calls_ = 0;
   have_last_state_ = false;
 }
@@ -113,10 +122,11 @@ void Session::step_policy(const Observation& obs, std::string_view prompt_field)
 
 const StepInfo& Session::step(const MsgDocument& observation) {
   mapper_.map(observation);
-  return step(mapper_.observation(), mapper_.reset_requested());
+  return step(mapper_.observation(), mapper_.reset_requested(), {}, mapper_.episode_start());
 }
 
-const StepInfo& Session::step(const Observation& obs, bool reset_requested, std::string_view prompt_field) {
+const StepInfo& Session::step(const Observation& obs, bool reset_requested, std::string_view prompt_field,
+                              const EpisodeStart& episode) {
   ResetReason reason = ResetReason::None;
   if (reset_requested) {
     reason = ResetReason::Key;
@@ -124,7 +134,7 @@ const StepInfo& Session::step(const Observation& obs, bool reset_requested, std:
     for (int i : j.indices)
       if (std::fabs(double(obs.state[i]) - double(last_state_[i])) > j.max) reason = ResetReason::StateJump;
   }
-  if (reason != ResetReason::None) reset();
+  if (reason != ResetReason::None) reset(reason == ResetReason::Key ? episode : EpisodeStart{});
   on_step_thread([&] { step_policy(obs, prompt_field); });
   info_.reset = reason;
   info_.episode_step = episode_calls_++;

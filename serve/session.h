@@ -52,9 +52,12 @@ class Session {
   const StepInfo& step(const MsgDocument& observation);
   // The same for an observation another protocol has mapped (its views valid during the call).
   // `prompt_field` names the instruction in errors ("" : the mapping's prompt key).
-  const StepInfo& step(const Observation& obs, bool reset_requested, std::string_view prompt_field = {});
-  // A new episode (fresh caches, the episode noise from the seed).
-  void reset();
+  // `episode`: the new episode's seed and length when reset_requested (unset: the options').
+  const StepInfo& step(const Observation& obs, bool reset_requested, std::string_view prompt_field = {},
+                       const EpisodeStart& episode = {});
+  // A new episode (fresh caches, the episode noise from the seed): the options' seed and
+  // episode_steps, or the client's.
+  void reset(const EpisodeStart& episode = {});
 
   const ActionChunk& chunk() const { return chunk_; }
   const StepInfo& info() const { return info_; }
@@ -64,8 +67,8 @@ class Session {
   // The scheduler's name ("none" without one).
   std::string scheduler_name() const;
   // What every protocol's metadata says of this session: server, version, protocol, model,
-  // horizon, action and state dims, control rate, action names and units, image, scheduler,
-  // seed, message limit.
+  // horizon, action and state dims, control rate, action names and units, image, scheduler and
+  // its ladder options, seed, episode steps, message limit.
   nlohmann::json describe(std::string_view protocol, size_t max_message_bytes) const;
 
  private:
@@ -87,6 +90,8 @@ class Session {
   std::vector<float> last_state_;
   bool have_last_state_ = false;
   int episode_calls_ = 0;
+  uint64_t episode_seed_ = 0;  // the current episode's
+  int episode_steps_ = 0;
 };
 
 }  // namespace evla::serve

@@ -180,6 +180,30 @@ TEST_CASE("threshold: tr1..tr4 gate backbone reuse on travel speed, grip_b on gr
   CHECK_THROWS_AS(parse_threshold_params("tr1=2,tr2=1", "t"), Error);
 }
 
+TEST_CASE("threshold: age_fresh renews the backbone sooner when the head would run fresh") {
+  // stride-4's refresh when calm (age_full 0.75), stride-3's while the gripper moves (age_fresh 0.5).
+  ThresholdPolicy t(parse_threshold_params(
+      "rho1=0,rho2=0,rho3=0,rho4=0,b_max=2,age_full=0.75,age_fresh=0.5,grip=0.7,trans_fresh=100,rot=100,trans_smooth=0", "t"));
+  Signals xi;
+  xi.rho = 1.f;
+  const struct { float age, v_grip; int lb, lh; } rows[] = {
+      {0.25f, 0.f, 2, 1}, {0.5f, 0.f, 2, 1}, {0.75f, 0.f, 0, 0},  // calm: three reuse steps
+      {0.25f, 1.f, 2, 0}, {0.5f, 1.f, 0, 0}, {0.5f, 0.7f, 2, 1}};  // gripper above 0.7: refresh at 0.5
+  for (const auto& r : rows) {
+    xi.age = r.age;
+    xi.v_grip = r.v_grip;
+    CAPTURE(r.age);
+    CAPTURE(r.v_grip);
+    CHECK(t.teacher(xi).backbone == r.lb);
+    CHECK(t.teacher(xi).head == r.lh);
+  }
+  // Off by default: the gripper alone never forces a full step.
+  xi.age = 0.5f;
+  xi.v_grip = 1.f;
+  CHECK(ThresholdPolicy(parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0,b_max=2", "t")).teacher(xi).backbone == 2);
+  for (const char* bad : {"age_fresh=0", "age_fresh=-0.5"}) CHECK_THROWS_AS(parse_threshold_params(bad, "t"), Error);
+}
+
 TEST_CASE("threshold: b_max caps the backbone level, age_full gives a full step at that age") {
   ThresholdPolicy t(parse_threshold_params("rho1=0,rho2=0,rho3=0,rho4=0,b_max=3,age_full=0.5,trans_smooth=0", "t"));
   Signals xi;

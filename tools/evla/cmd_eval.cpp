@@ -2,6 +2,7 @@
 // tasks: success with a 95% Wilson interval, FLOPs per step and speedup, latency and Hz, level
 // histograms and the action deviation from full compute; --json / --markdown write the table.
 #include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <memory>
@@ -22,7 +23,9 @@
 #include "eval/trace.h"
 #include "eval/labeling_agent.h"
 #include "eval/policy_agent.h"
+#include "eval/remote_agent.h"
 #include "eval/schedule_plot.h"
+#include "serve/latency.h"
 
 namespace evla::tool {
 using namespace evla::eval;
@@ -34,6 +37,8 @@ struct EvalArgs {
   std::string latency = "none", profile = "robot-72ms";
   sched::LadderSpec ladder;
   std::string json, markdown, trace, calls, plot, record_expert, ensemble = "none";
+  std::string remote, api_key;
+  double remote_timeout = 30;
   BackendArgs backend;
   int episodes = 10, threads = 0, execute_actions = 8, plot_episodes = 1;
   int64_t seed = 0;
@@ -82,7 +87,7 @@ nlohmann::json to_json(const TaskResult& r) {
 }
 
 // --plot: the schedule timeline and the rollout's front-camera contact sheet of one episode.
-void write_episode_plots(const std::string& task, const sim::EpisodeResult& er, const PolicyAgent& agent,
+void write_episode_plots(const std::string& task, const sim::EpisodeResult& er, const EvalAgent& agent,
                          double full_flops, int image_size, int& written) {
   namespace fs = std::filesystem;
   const auto& recs = agent.episode_records();
@@ -99,6 +104,37 @@ void write_episode_plots(const std::string& task, const sim::EpisodeResult& er, 
     if (!s.image.empty()) frames.push_back(s.image.data());
   sim::write_contact_sheet(stem + "_rollout.png", frames, image_size, image_size, 8);  // as `evla sim`
   written++;
+}
+
+// The server must serve the local --model (its FLOPs and image size are read here).
+void check_remote_model(const nlohmann::json& meta, const ModelConfig& c, const std::string& url) {
+  auto mismatch = [&](const std::string& what, const std::string& server, const std::string& local) {
+    throw Error(url + ": the server's " + what + " is " + server + ", --model's is " + local +
+                " (--remote needs the model the server serves)");
+  };
+  const std::string name = meta.value("model", std::string("?"));
+  if (name != c.name) mismatch("model", "'" + name + "'", "'" + c.name + "'");
+  for (const auto& [key, local] : {std::pair{"horizon", c.head.horizon}, std::pair{"action_dim", c.head.action_dim},
+                                   std::pair{"state_dim", c.head.state_dim}}) {
+    const int v = meta.value(key, -1);
+    if (v != local) mismatch(key, std::to_string(v), std::to_string(local));
+  }
+  const nlohmann::json img = meta.value("image", nlohmann::json::object());
+  if (img.value("height", -1) != c.image.height || img.value("width", -1) != c.image.width ||
+      img.value("cameras", -1) != c.image.cameras)
+    mismatch("image", img.dump(), nlohmann::json{{"height", c.image.height}, {"width", c.image.width}, {"cameras", c.image.cameras}}.dump());
+}
+
+// p50 / p99 / max of the per-call times, and of what the wire adds to the server's infer_ms.
+nlohmann::json wire_summary(WireTimes t) {
+  std::vector<double> added(t.round_trip.size());
+  for (size_t i = 0; i < added.size(); ++i) added[i] = t.round_trip[i] - t.server[i];
+  auto summary = [](std::vector<double>& v) {
+    return nlohmann::json{{"p50", serve::percentile(v, 50)}, {"p99", serve::percentile(v, 99)},
+                          {"max", serve::percentile(v, 100)}};
+  };
+  return {{"round_trip", summary(t.round_trip)}, {"server", summary(t.server)}, {"policy", summary(t.policy)},
+          {"added", summary(added)}};
 }
 
 int run_eval() {
@@ -137,10 +173,40 @@ int run_eval() {
   args.backend.apply(popt);
   popt.vulkan_timestamps = trace != nullptr;  // the device's dispatches as kernel events
   auto policy = Policy::load(args.model, popt);
+  // --remote: the policy (and its scheduler) run in `evla serve`; the local model gives the
+  // simulator's image size and the full-step FLOPs, and must be the one the server serves.
+  std::unique_ptr<serve::RemotePolicy> remote;
+  if (!args.remote.empty()) {
+    for (const auto& [given, why] : {std::pair{args.scheduler != "full", "--scheduler"},
+                                     std::pair{args.deviation, "--deviation"}, std::pair{!args.trace.empty(), "--trace"},
+                                     std::pair{args.noise_scale >= 0, "--noise-scale"}})
+      if (given)
+        throw Error(std::string(why) + " with --remote: the policy runs in the server (give it to evla serve)");
+    if (!(args.ladder.probe == sched::LadderSpec{}.probe && args.ladder.level1 == sched::LadderSpec{}.level1 &&
+          args.ladder.head_reuse == sched::LadderSpec{}.head_reuse && args.ladder.max_reuse == 0))
+      throw Error("--probe, --level1, --head-reuse, --max-reuse with --remote: the scheduler runs in the server "
+                  "(give them to evla serve)");
+    if (args.api_key.empty())
+      if (const char* k = std::getenv("EVLA_SERVE_API_KEY")) args.api_key = k;
+    remote = serve::connect_remote(args.remote, serve::RemoteOptions{args.api_key, args.remote_timeout});
+    check_remote_model(remote->metadata(), policy->model().config(), args.remote);
+    // The report names what the server runs.
+    const nlohmann::json& meta = remote->metadata();
+    args.scheduler = meta.value("scheduler", std::string("?"));
+    const nlohmann::json lad = meta.value("ladder", nlohmann::json::object());
+    args.ladder.probe = lad.value("probe", args.ladder.probe);
+    args.ladder.level1 = lad.value("level1", args.ladder.level1);
+    args.ladder.head_reuse = lad.value("head_reuse", args.ladder.head_reuse);
+    args.ladder.max_reuse = lad.value("max_reuse", 0);
+    if (args.ladder.head_reuse == "aligned" && lad.value("head_shift", 0) != args.execute_actions)
+      throw Error(args.remote + ": the server's aligned head reuse shifts by " + std::to_string(lad.value("head_shift", 0)) +
+                  " actions per call, this evaluation executes " + std::to_string(args.execute_actions) +
+                  " (give evla serve --execute-actions " + std::to_string(args.execute_actions) + ")");
+  }
   std::unique_ptr<Policy> shadow;
   if (args.deviation && args.scheduler != "full") shadow = Policy::load(args.model, popt);
   std::unique_ptr<sched::SchedulingPolicy> scheduler;
-  if (args.scheduler != "full") scheduler = sched::make_scheduling_policy(args.scheduler);
+  if (args.scheduler != "full" && !remote) scheduler = sched::make_scheduling_policy(args.scheduler);
   const sched::LadderOptions lopt = args.ladder.options(args.execute_actions);
   const sim::EnsembleOptions ensemble = sim::parse_ensemble(args.ensemble);
   if (ensemble.enabled() && args.replan_on_grip) throw Error("--ensemble and --replan-on-grip exclude each other");
@@ -152,6 +218,7 @@ int run_eval() {
               static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str(), policy->noise_scale(),
               args.execute_actions, sim::ensemble_name(ensemble).c_str(), args.replan_on_grip ? " (replan on gripper change)" : "");
   std::vector<TaskResult> results;
+  WireTimes wire;
   for (sim::TaskId task : tasks) {
     const sim::EnvConfig ec = env_config_for(c, task, args.variant, args.wrist);
     sim::Env env(ec);
@@ -169,7 +236,12 @@ int run_eval() {
     ro.profile = sim::device_profile(args.profile, full);
     // Replanning at gripper changes can add calls of fewer actions.
     const int max_calls = env.step_limit() / std::max(1, args.replan_on_grip ? 1 : args.execute_actions) + 2;
-    PolicyAgent agent(*policy, scheduler.get(), lopt, max_calls, shadow.get());
+    std::unique_ptr<EvalAgent> agent_ptr;
+    if (remote)
+      agent_ptr = std::make_unique<RemoteAgent>(*remote, c.head.horizon, c.head.action_dim, c.image.cameras, max_calls);
+    else
+      agent_ptr = std::make_unique<PolicyAgent>(*policy, scheduler.get(), lopt, max_calls, shadow.get());
+    EvalAgent& agent = *agent_ptr;
     TaskResult r;
     r.task = sim::task_name(task);
     r.full_flops = full;
@@ -183,7 +255,9 @@ int run_eval() {
           calls->write(line);
           call_lines++;
         }
-        if (trace) add_policy_call(*trace, trace_calls++, agent, policy->model(), line, scheduler != nullptr);
+        if (trace)
+          add_policy_call(*trace, trace_calls++, static_cast<PolicyAgent&>(agent), policy->model(), line,
+                          scheduler != nullptr);
       };
     std::unique_ptr<LabelingAgent> labeler;
     sim::RecordInfo rinfo;
@@ -232,6 +306,12 @@ int run_eval() {
     sim::wilson_interval(r.successes, r.episodes, r.lo, r.hi);
     r.stats = agent.stats();
     results.push_back(r);
+    if (remote) {
+      const WireTimes& t = static_cast<RemoteAgent&>(agent).times();
+      wire.round_trip.insert(wire.round_trip.end(), t.round_trip.begin(), t.round_trip.end());
+      wire.server.insert(wire.server.end(), t.server.begin(), t.server.end());
+      wire.policy.insert(wire.policy.end(), t.policy.begin(), t.policy.end());
+    }
   }
   TaskResult all;
   all.task = "average";
@@ -286,6 +366,15 @@ int run_eval() {
                         {"level1", args.ladder.level1}, {"head_reuse", args.ladder.head_reuse}, {"max_reuse", args.ladder.max_reuse}, {"variant", args.variant}, {"latency", args.latency},
                         {"profile", args.profile}, {"episodes_per_task", args.episodes}, {"seed", args.seed},
                         {"execute_actions", args.execute_actions}, {"ensemble", sim::ensemble_name(ensemble)}, {"replan_on_grip", args.replan_on_grip}, {"noise_scale", policy->noise_scale()}, {"tasks", jr}};
+  if (remote) {
+    const nlohmann::json w = wire_summary(wire);
+    doc["remote"] = {{"url", args.remote}, {"server", remote->metadata()}, {"wire_ms", w}};
+    std::printf("evla eval: remote %s (scheduler %s): round trip p50 %.3f / p99 %.3f / max %.3f ms; server infer "
+                "p50 %.3f ms, policy step p50 %.3f ms; the wire adds p50 %.3f ms per call\n",
+                args.remote.c_str(), args.scheduler.c_str(), (double)w["round_trip"]["p50"], (double)w["round_trip"]["p99"],
+                (double)w["round_trip"]["max"], (double)w["server"]["p50"], (double)w["policy"]["p50"],
+                (double)w["added"]["p50"]);
+  }
   if (!args.json.empty()) {
     const std::string why = write_whole_file(args.json, doc.dump(2) + "\n");
     if (!why.empty()) throw Error(args.json + ": " + why);
@@ -345,6 +434,12 @@ Registrar reg{"eval",
                 c->add_option("--record-expert", args.record_expert,
                               "DAgger: record every episode into this folder (evla sim --record layout) with the "
                               "scripted expert's chunk as the label of each state the policy visits (training seeds only)");
+                c->add_option("--remote", args.remote,
+                              "drive the simulator through a running evla serve: ws://HOST:PORT (openpi) or tcp://HOST:PORT "
+                              "(gr00t); --model names the model it serves (docs/SERVE.md, \"Remote evaluation\")");
+                c->add_option("--api-key", args.api_key, "with --remote: the server's API key (also EVLA_SERVE_API_KEY)");
+                c->add_option("--remote-timeout", args.remote_timeout, "with --remote: seconds to wait for each answer")
+                    ->check(CLI::PositiveNumber);
                 c->add_flag("--label-every-tick", args.label_every_tick,
                             "with --record-expert: record and label the state at every tick, not only at the policy's calls");
                 return c;
