@@ -100,7 +100,7 @@ endif()
 # serve/: evla serve, the policy behind a network protocol (openpi's websocket, GR00T's ZeroMQ).
 file(GLOB EVLA_SERVE_SRC CONFIGURE_DEPENDS serve/*.cpp)
 add_library(evla_serve STATIC ${EVLA_SERVE_SRC})
-target_link_libraries(evla_serve PUBLIC evla_scheduler evla_runtime evla::msgpack nlohmann_json::nlohmann_json
+target_link_libraries(evla_serve PUBLIC evla_scheduler evla_sim evla_runtime evla::msgpack nlohmann_json::nlohmann_json
                       PRIVATE evla::beast evla::zmq)
 target_compile_definitions(evla_serve PRIVATE EVLA_VERSION="${PROJECT_VERSION}")
 

@@ -45,6 +45,9 @@ sim::StepResult RemoteAgent::act(const sim::SimObservation& obs, float* chunk) {
   times_.server.push_back(r.server_ms);
   times_.policy.push_back(r.policy_ms);
   const int lb = r.backbone_level, lh = r.head_level;
+  if (lb == -1)
+    throw Error(remote_.url() + ": the server continued its last chunk instead of a step (its --deadline-ms): "
+                "evla eval --remote evaluates the policy; run the server without a deadline");
   if (lb < 0 || lb >= sched::kBackboneLevels || lh < 0 || lh >= sched::kHeadLevels)
     throw Error(remote_.url() + ": levels (" + std::to_string(lb) + ", " + std::to_string(lh) + ") outside the ladders");
   stats_.backbone_hist[lb]++;

@@ -165,10 +165,15 @@ void ComputeLadder::decide() {
     window_left_ = 0;
     rec_.forced_full = true;
     ++non_finite_;
+  } else if (cheapest_next_) {
+    // The most reuse the mask allows for this step alone (lB = 2: a window of one step).
+    d.backbone = rec_.mask.backbone[2] ? 2 : rec_.mask.backbone[1] ? 1 : clamp_backbone(0, rec_.mask);
+    d.head = clamp_head(kHeadLevels - 1, rec_.mask);
   } else {
     d = policy_.decide(xi_, rec_.mask);
     rec_.scheduler_flops += policy_.flops();
   }
+  cheapest_next_ = false;
   if (!rec_.mask.backbone_valid(d.backbone) || !rec_.mask.head_valid(d.head))
     throw Error("scheduler " + policy_.name() + " chose a masked action (lB " + std::to_string(d.backbone) +
                 ", lH " + std::to_string(d.head) + ")");

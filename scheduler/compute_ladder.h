@@ -79,6 +79,13 @@ class ComputeLadder : public ExecutionHooks {
   // Calls made since begin_episode (0 before the first).
   int calls() const { return t_ + 1; }
 
+  // The next step takes the cheapest valid levels instead of the policy's decision (a caller's
+  // deadline: serve/deadline.h); a running reuse window and the safety rules still apply.
+  void force_cheapest_next() { cheapest_next_ = true; }
+  // Whether the next step may reuse the cached backbone (a full one is cached for this token
+  // count and the --max-reuse cap does not force a full step).
+  bool reuse_possible() const { return current_mask().backbone[2]; }
+
   bool before(const SegmentId& seg, SegmentIO& io) override;
   void after(const SegmentId& seg, SegmentIO& io, bool skipped) override;
 
@@ -117,6 +124,7 @@ class ComputeLadder : public ExecutionHooks {
   int t_ = -1, max_steps_ = 1;
   StepRecord rec_;
   bool decided_ = false;
+  bool cheapest_next_ = false;
   Signals xi_;
   float last_rho_ = 1.f;
   bool have_full_ = false;   // u, h1_tau, anchor valid for full_tokens_

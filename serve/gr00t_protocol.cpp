@@ -190,7 +190,9 @@ void Gr00tExchange::handle(Session& session, std::span<const uint8_t> request, c
 
 void Gr00tExchange::get_action(Session& session, uint32_t observation, double t0) {
   mapper_.map(doc_, observation);
-  const StepInfo& info = session.step(mapper_.observation(), false, mapper_.prompt_field());
+  const std::chrono::steady_clock::time_point arrival{
+      std::chrono::duration_cast<std::chrono::steady_clock::duration>(std::chrono::duration<double, std::milli>(t0))};
+  const StepInfo& info = session.step(mapper_.observation(), false, mapper_.prompt_field(), {}, arrival);
   server_ms_ = now_ms() - t0;
 
   const ActionChunk& chunk = session.chunk();
@@ -208,7 +210,9 @@ void Gr00tExchange::get_action(Session& session, uint32_t observation, double t0
     pack_gr00t_f32(pk, split_.data(), shape, mapper_.form());  // in the form the request used
     col += k.dim;
   }
-  pk.pack_map(9);
+  pk.pack_map(10);
+  pack_str(pk, "deadline");
+  pack_str(pk, deadline_outcome_name(info.deadline));
   pack_str(pk, "server_infer_ms");
   pk.pack_double(server_ms_);
   pack_str(pk, "policy_infer_ms");

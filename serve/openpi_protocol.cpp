@@ -25,7 +25,7 @@ std::span<const char> OpenpiExchange::respond(Session& session, std::span<const 
                                               const MsgLimits& limits, double prev_total_ms) {
   const auto t0 = std::chrono::steady_clock::now();
   doc_.parse(request, limits);
-  const StepInfo& info = session.step(doc_);
+  const StepInfo& info = session.step(doc_, t0);
   server_ms_ = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 
   const ActionChunk& chunk = session.chunk();
@@ -48,7 +48,9 @@ std::span<const char> OpenpiExchange::respond(Session& session, std::span<const 
   pack_str(pk, "infer_ms");
   pk.pack_double(info.step_ms);
   pack_str(pk, "evla");
-  pk.pack_map(6);
+  pk.pack_map(7);
+  pack_str(pk, "deadline");
+  pack_str(pk, deadline_outcome_name(info.deadline));
   pack_str(pk, "backbone_level");
   pk.pack_int(info.backbone_level);
   pack_str(pk, "head_level");

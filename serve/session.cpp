@@ -1,5 +1,6 @@
 #include "serve/session.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 
@@ -55,7 +56,16 @@ Session::Session(std::unique_ptr<Policy> policy, const Mapping& mapping, const S
     scheduled_ = std::make_unique<sched::ScheduledPolicy>(*policy_, *scheduler_, opt_.ladder);
   }
   const ModelConfig& c = policy_->model().config();
+  if (opt_.execute_actions < 1)
+    throw Error("execute actions: " + std::to_string(opt_.execute_actions) + " must be >= 1");
+  if (opt_.deadline_ms < 0 || !std::isfinite(opt_.deadline_ms))
+    throw Error("deadline: " + std::to_string(opt_.deadline_ms) + " ms must be >= 0 (0: none)");
+  raw_ = policy_->make_chunk();
   chunk_ = policy_->make_chunk();
+  if (opt_.ensemble.enabled())
+    ensemble_ = std::make_unique<sim::ActionEnsemble>(c.head.horizon, c.head.action_dim, opt_.ensemble);
+  deadline_ = DeadlinePlanner(opt_.deadline_ms);
+  deadline_.set_full_flops(policy_->model().full_step_flops());
   last_state_.assign(static_cast<size_t>(c.head.state_dim), 0.f);
 
   // Warm-up: steps on a mid-grey frame at the mean state touch every buffer and fill the
@@ -89,13 +99,16 @@ void Session::reset(const EpisodeStart& episode) {
   else policy_->reset(episode_seed_);
   episode_calls_ = 0;
   have_last_state_ = false;
+  have_chunk_ = false;
+  tick_ = 0;
+  if (ensemble_) ensemble_->reset();
 }
 
 void Session::step_policy(const Observation& obs, std::string_view prompt_field) {
   const auto t0 = std::chrono::steady_clock::now();
   try {
-    if (scheduled_) scheduled_->step(obs, chunk_);
-    else policy_->step(obs, chunk_);
+    if (scheduled_) scheduled_->step(obs, raw_);
+    else policy_->step(obs, raw_);
   } catch (const Error& e) {
     // The tokenizer names the field "instruction": say which observation key that is.
     const std::string msg = e.what();
@@ -118,15 +131,40 @@ void Session::step_policy(const Observation& obs, std::string_view prompt_field)
     info_.flops = f;
     info_.backbone_level = info_.head_level = 0;
   }
+  deadline_.observe(info_.step_ms, info_.flops, info_.backbone_level >= 2);
 }
 
-const StepInfo& Session::step(const MsgDocument& observation) {
+void Session::make_reply() {
+  if (!ensemble_) {
+    std::copy(raw_.data.begin(), raw_.data.end(), chunk_.data.begin());
+    return;
+  }
+  ensemble_->add(raw_.data.data(), tick_);
+  continue_reply();
+}
+
+void Session::continue_reply() {
+  const int H = chunk_.horizon, A = chunk_.action_dim;
+  if (ensemble_) {
+    // Ticks past the newest chunk repeat its last action, as a chunk's tail does.
+    for (int t = 0; t < H; ++t)
+      if (!ensemble_->action(tick_ + t, &chunk_.data[size_t(t) * A]))
+        std::copy_n(&chunk_.data[size_t(t - 1) * A], A, &chunk_.data[size_t(t) * A]);
+    return;
+  }
+  // The previous reply moved up by the executed rows; the tail repeats its last row.
+  const int k = std::min(opt_.execute_actions, H);
+  std::copy(chunk_.data.begin() + size_t(k) * A, chunk_.data.end(), chunk_.data.begin());
+  for (int t = H - k; t < H; ++t) std::copy_n(&chunk_.data[size_t(H - k - 1) * A], A, &chunk_.data[size_t(t) * A]);
+}
+
+const StepInfo& Session::step(const MsgDocument& observation, Clock::time_point arrival) {
   mapper_.map(observation);
-  return step(mapper_.observation(), mapper_.reset_requested(), {}, mapper_.episode_start());
+  return step(mapper_.observation(), mapper_.reset_requested(), {}, mapper_.episode_start(), arrival);
 }
 
 const StepInfo& Session::step(const Observation& obs, bool reset_requested, std::string_view prompt_field,
-                              const EpisodeStart& episode) {
+                              const EpisodeStart& episode, Clock::time_point arrival) {
   ResetReason reason = ResetReason::None;
   if (reset_requested) {
     reason = ResetReason::Key;
@@ -135,7 +173,33 @@ const StepInfo& Session::step(const Observation& obs, bool reset_requested, std:
       if (std::fabs(double(obs.state[i]) - double(last_state_[i])) > j.max) reason = ResetReason::StateJump;
   }
   if (reason != ResetReason::None) reset(reason == ResetReason::Key ? episode : EpisodeStart{});
-  on_step_thread([&] { step_policy(obs, prompt_field); });
+  on_step_thread([&] {
+    if (!deadline_.enabled()) {
+      step_policy(obs, prompt_field);
+      make_reply();
+      info_.deadline = DeadlineOutcome::Off;
+      return;
+    }
+    const auto ms_since = [&] { return std::chrono::duration<double, std::milli>(Clock::now() - arrival).count(); };
+    const DeadlinePlanner::Plan plan = deadline_.plan(
+        deadline_.deadline_ms() - ms_since(), have_chunk_, scheduled_ && scheduled_->ladder().reuse_possible());
+    if (plan == DeadlinePlanner::Plan::Continue) {
+      continue_reply();
+      info_.step_ms = 0;
+      info_.flops = 0;
+      info_.backbone_level = info_.head_level = -1;
+      info_.deadline = DeadlineOutcome::Continued;
+      return;
+    }
+    if (plan == DeadlinePlanner::Plan::Cheapest) scheduled_->ladder().force_cheapest_next();
+    step_policy(obs, prompt_field);
+    make_reply();
+    info_.deadline = plan == DeadlinePlanner::Plan::Cheapest ? DeadlineOutcome::Cheapest
+                     : ms_since() <= deadline_.deadline_ms() ? DeadlineOutcome::OnTime
+                                                             : DeadlineOutcome::Late;
+  });
+  have_chunk_ = true;
+  tick_ += opt_.execute_actions;
   info_.reset = reason;
   info_.episode_step = episode_calls_++;
   std::copy(obs.state.begin(), obs.state.end(), last_state_.begin());

@@ -3,6 +3,7 @@
 // creation, on the mapping's reset key set true, and when the state jumps beyond the mapping's
 // bound: the scheduler's caches never carry across episodes (docs/SERVE.md, "Episodes").
 #pragma once
+#include <chrono>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -13,9 +14,11 @@
 
 #include "runtime/policy.h"
 #include "scheduler/scheduled_policy.h"
+#include "serve/deadline.h"
 #include "serve/mapping.h"
 #include "serve/msgpack_doc.h"
 #include "serve/step_thread.h"
+#include "sim/action_ensemble.h"
 
 namespace evla::serve {
 
@@ -25,6 +28,9 @@ struct SessionOptions {
   uint64_t seed = 0;            // every episode's noise seed (so a reset equals a fresh session)
   int episode_steps = 120;      // calls an episode is expected to take: the progress signal's T
   int warmup_steps = 2;         // full steps on a synthetic observation at creation
+  int execute_actions = 8;      // chunk rows the client runs between two calls (ensemble, continuation)
+  sim::EnsembleOptions ensemble;  // temporal ensembling in the server (none: the policy's chunk)
+  double deadline_ms = 0;       // per call, from the message's arrival (0: none; serve/deadline.h)
 };
 
 enum class ResetReason { None, Key, StateJump };
@@ -37,6 +43,7 @@ struct StepInfo {
   int backbone_level = 0, head_level = 0;
   int episode_step = 0;   // this call's index in its episode (0: the first)
   ResetReason reset = ResetReason::None;  // why this call started a new episode
+  DeadlineOutcome deadline = DeadlineOutcome::Off;  // Continued: no step ran (levels -1, flops 0)
 };
 
 class Session {
@@ -49,16 +56,19 @@ class Session {
 
   // One request: maps the observation (Error naming the key), starts a new episode when the
   // reset key is true or the state jumped, runs the policy step on the step thread.
-  const StepInfo& step(const MsgDocument& observation);
+  // `arrival`: when the request's message arrived (the deadline counts from it).
+  using Clock = std::chrono::steady_clock;
+  const StepInfo& step(const MsgDocument& observation, Clock::time_point arrival = Clock::now());
   // The same for an observation another protocol has mapped (its views valid during the call).
   // `prompt_field` names the instruction in errors ("" : the mapping's prompt key).
   // `episode`: the new episode's seed and length when reset_requested (unset: the options').
   const StepInfo& step(const Observation& obs, bool reset_requested, std::string_view prompt_field = {},
-                       const EpisodeStart& episode = {});
+                       const EpisodeStart& episode = {}, Clock::time_point arrival = Clock::now());
   // A new episode (fresh caches, the episode noise from the seed): the options' seed and
   // episode_steps, or the client's.
   void reset(const EpisodeStart& episode = {});
 
+  // The chunk for the client: the policy's, ensembled when the options say so, or continued.
   const ActionChunk& chunk() const { return chunk_; }
   const StepInfo& info() const { return info_; }
   const Policy& policy() const { return *policy_; }
@@ -78,6 +88,10 @@ class Session {
     else fn();
   }
   void step_policy(const Observation& obs, std::string_view prompt_field = {});  // on the step thread
+  // The client's chunk from the policy's (raw_): the ensemble's actions for the next ticks, or a copy.
+  void make_reply();
+  // No step: the last chunk moved on by the executed actions (the ensemble's later ticks).
+  void continue_reply();
 
   std::unique_ptr<Policy> policy_;
   SessionOptions opt_;
@@ -85,7 +99,11 @@ class Session {
   std::unique_ptr<sched::SchedulingPolicy> scheduler_;
   std::unique_ptr<sched::ScheduledPolicy> scheduled_;
   ObservationMapper mapper_;
-  ActionChunk chunk_;
+  ActionChunk raw_, chunk_;  // the policy's output; what the client gets
+  std::unique_ptr<sim::ActionEnsemble> ensemble_;
+  DeadlinePlanner deadline_;
+  bool have_chunk_ = false;  // this episode has a chunk to continue
+  int64_t tick_ = 0;         // the episode's control tick of the next call's first row
   StepInfo info_;
   std::vector<float> last_state_;
   bool have_last_state_ = false;

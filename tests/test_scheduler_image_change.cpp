@@ -291,3 +291,38 @@ TEST_CASE("scheduler: the image change is measured against the frame of the last
   CHECK(s.record().xi.img_front == 0.f);
   CHECK(s.record().scheduler_flops >= 2.0 * 3 * moved.views[0].height * w);
 }
+
+TEST_CASE("ladder: force_cheapest_next takes the most reuse the mask allows for one step, then the policy decides again") {
+  GoldenFlow g;
+  auto full = make_scheduling_policy("full");
+  ScheduledPolicy sp(*g.policy, *full);
+  sp.reset(1, 100);
+  sp.ladder().force_cheapest_next();  // nothing cached yet: only (0, 0)
+  CHECK(!sp.ladder().reuse_possible());
+  sp.step(g.obs.view(), g.chunk);
+  CHECK(sp.record().decision.backbone == 0);
+  CHECK(sp.record().decision.head == 0);
+  CHECK(sp.ladder().reuse_possible());
+  const std::vector<float> fresh = g.chunk.data;
+  sp.ladder().force_cheapest_next();
+  sp.step(g.obs.view(), g.chunk);
+  CHECK(sp.record().decision.backbone == 2);  // z_bar reused for this step alone
+  CHECK(sp.record().decision.head == 2);      // every refinement step after the first reused
+  CHECK(sp.record().flops < 0.5 * g.policy->model().full_step_flops());
+  sp.step(g.obs.view(), g.chunk);
+  CHECK(sp.record().decision.backbone == 0);  // the policy's own choice again
+  CHECK(g.chunk.data == fresh);               // same observation, full compute: the same chunk
+  // Under --max-reuse 1 a reuse step forces the next one full: the mask wins.
+  LadderOptions lo;
+  lo.max_reuse_steps = 1;
+  ScheduledPolicy capped(*g.policy, *full, lo);
+  capped.reset(1, 100);
+  capped.step(g.obs.view(), g.chunk);
+  capped.ladder().force_cheapest_next();
+  capped.step(g.obs.view(), g.chunk);
+  CHECK(capped.record().decision.backbone == 2);
+  CHECK(!capped.ladder().reuse_possible());
+  capped.ladder().force_cheapest_next();
+  capped.step(g.obs.view(), g.chunk);
+  CHECK(capped.record().decision.backbone == 0);
+}

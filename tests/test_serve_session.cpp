@@ -8,7 +8,9 @@
 
 #include "runtime/policy.h"
 #include "serve/session.h"
+#include "serve/deadline.h"
 #include "serve/step_thread.h"
+#include "sim/action_ensemble.h"
 #include "tests/serve_helpers.h"
 #include "eval/alloc_counter.h"
 
@@ -173,4 +175,86 @@ TEST_CASE("serve step thread: jobs run in order on one thread, and a job's excep
   int after = 0;
   steps.run([&] { after = 3; });
   CHECK(after == 3);
+}
+
+TEST_CASE("serve deadline: the plan from the time left, the measured cost per FLOP and what the ladder can reuse") {
+  serve::DeadlinePlanner off;
+  CHECK(!off.enabled());
+  CHECK(off.plan(-1, true, true) == serve::DeadlinePlanner::Plan::Step);
+  serve::DeadlinePlanner d(10);
+  d.set_full_flops(1e6);
+  CHECK(d.plan(0, true, true) == serve::DeadlinePlanner::Plan::Step);  // not calibrated: step
+  d.observe(8, 1e6, false);                                            // 8e-6 ms per FLOP
+  CHECK(d.estimate_full_ms() == doctest::Approx(8));
+  using P = serve::DeadlinePlanner::Plan;
+  CHECK(d.plan(9, true, true) == P::Step);
+  CHECK(d.plan(7, true, true) == P::Continue);  // no reuse step measured yet
+  d.observe(2, 2.5e5, true);                    // a reuse step: 8e-6 ms per FLOP again
+  CHECK(d.estimate_cheapest_ms() == doctest::Approx(2));
+  CHECK(d.plan(7, true, true) == P::Cheapest);
+  CHECK(d.plan(7, true, false) == P::Continue);  // the ladder cannot reuse now
+  CHECK(d.plan(1, true, true) == P::Continue);
+  CHECK(d.plan(1, false, true) == P::Step);      // nothing to continue: an episode's first call
+  d.observe(80, 1e6, false);                     // one slow step moves the average a tenth of the way
+  CHECK(d.estimate_full_ms() == doctest::Approx(0.9 * 8 + 0.1 * 80));
+  CHECK(std::string(serve::deadline_outcome_name(serve::DeadlineOutcome::Continued)) == "continued");
+}
+
+TEST_CASE("serve session: a call past its deadline continues the last chunk; ensembling in the server equals ActionEnsemble") {
+  const eval::OwnedObservation a = test::golden_observation();
+  const eval::OwnedObservation b = moved(a, 0.02f);
+  const eval::OwnedObservation c = moved(b, 0.02f);
+  auto session = [&](double deadline_ms, const std::string& ensemble, int k) {
+    auto p = golden_policy();
+    const serve::Mapping m = serve::default_mapping(p->model().config());
+    serve::SessionOptions so;
+    so.seed = 3;
+    so.episode_steps = 24;
+    so.execute_actions = k;
+    so.deadline_ms = deadline_ms;
+    so.ensemble = sim::parse_ensemble(ensemble);
+    return std::make_unique<serve::Session>(std::move(p), m, so);
+  };
+  auto plain = session(0, "none", 2);
+  const std::vector<float> ca = step(*plain, test::openpi_observation(a));
+  CHECK(plain->info().deadline == serve::DeadlineOutcome::Off);
+  const std::vector<float> cb = step(*plain, test::openpi_observation(b));
+  const std::vector<float> cc = step(*plain, test::openpi_observation(c));
+  const int H = plain->chunk().horizon, A = plain->chunk().action_dim;
+
+  SUBCASE("deadline") {
+    auto s = session(1e-9, "none", 2);  // no step fits
+    CHECK(step(*s, test::openpi_observation(a)) == ca);  // an episode's first call always steps
+    CHECK(s->info().deadline == serve::DeadlineOutcome::Late);
+    const std::vector<float> cont = step(*s, test::openpi_observation(b));
+    CHECK(s->info().deadline == serve::DeadlineOutcome::Continued);
+    CHECK(s->info().backbone_level == -1);
+    CHECK(s->info().flops == 0);
+    CHECK(s->info().episode_step == 1);
+    std::vector<float> want(ca.begin() + 2 * A, ca.end());  // moved up by the 2 executed rows
+    for (int i = 0; i < 2; ++i) want.insert(want.end(), ca.end() - A, ca.end());
+    CHECK(cont == want);
+    // A reset starts an episode: a step again, equal to a fresh session's.
+    CHECK(step(*s, test::openpi_observation(b).boolean("reset", true)) == step(*session(0, "none", 2), test::openpi_observation(b)));
+    CHECK(s->info().deadline == serve::DeadlineOutcome::Late);
+    auto generous = session(1e9, "none", 2);
+    step(*generous, test::openpi_observation(a));
+    CHECK(step(*generous, test::openpi_observation(b)) == cb);
+    CHECK(generous->info().deadline == serve::DeadlineOutcome::OnTime);
+  }
+  SUBCASE("ensemble") {
+    const int k = 2;
+    auto s = session(0, "act:-0.5", k);
+    sim::ActionEnsemble ens(H, A, sim::parse_ensemble("act:-0.5"));
+    const std::vector<float>* raw[] = {&ca, &cb, &cc};
+    const eval::OwnedObservation* obs[] = {&a, &b, &c};
+    for (int call = 0; call < 3; ++call) {
+      ens.add(raw[call]->data(), int64_t(call) * k);
+      std::vector<float> want(size_t(H) * A);
+      for (int t = 0; t < H; ++t) REQUIRE(ens.action(int64_t(call) * k + t, &want[size_t(t) * A]));
+      const std::vector<float> got = step(*s, test::openpi_observation(*obs[call]));
+      CHECK(got == want);
+      if (call > 0) CHECK(got != *raw[call]);  // the older chunks weigh in
+    }
+  }
 }

@@ -13,6 +13,7 @@
 #include "serve/openpi_server.h"
 #include "serve/session_pool.h"
 #include "tools/evla/command.h"
+#include "sim/action_ensemble.h"
 #include "tools/evla/ladder_args.h"
 #include "eval/model_source.h"
 
@@ -28,7 +29,8 @@ struct ServeArgs {
   sched::LadderSpec ladder;
   int port = -1, max_clients = 4, threads = 0, execute_actions = 8, episode_steps = 120;
   int max_message_mib = 16, stats_interval = 60;
-  double idle_timeout = 0;
+  double idle_timeout = 0, deadline_ms = 0;
+  std::string ensemble = "none";
   uint64_t seed = 0;
 } args;
 
@@ -107,6 +109,10 @@ int run_serve() {
   po.session.scheduler = args.scheduler;
   po.session.seed = args.seed;
   po.session.episode_steps = args.episode_steps;
+  if (args.execute_actions < 1) throw Error("--execute-actions must be >= 1");
+  po.session.execute_actions = args.execute_actions;
+  po.session.ensemble = sim::parse_ensemble(args.ensemble);
+  po.session.deadline_ms = args.deadline_ms;
   if (!args.scheduler.empty() && args.scheduler != "none") {
     sched::make_scheduling_policy(args.scheduler);  // a bad spec fails before the models load
     po.session.ladder = args.ladder.options(args.execute_actions);
@@ -154,6 +160,14 @@ Registrar reg{"serve",
                 c->add_option("--host", args.host, "address to listen on (0.0.0.0: every interface)")->capture_default_str();
                 c->add_option("--port", args.port, "TCP port (0: any free port); default 8000 (openpi), 5555 (gr00t)")
                     ->check(CLI::Range(0, 65535));
+                c->add_option("--ensemble", args.ensemble,
+                              "temporal ensembling in the server: none | act[:m] | adaptive[:alpha] (docs/SIM.md); each "
+                              "reply is then the ensembled actions of the next ticks, the client running --execute-actions of them per call")
+                    ->capture_default_str();
+                c->add_option("--deadline-ms", args.deadline_ms,
+                              "per-call deadline from the request's arrival: a call that would miss it runs the cheapest "
+                              "safe level or continues the last chunk, flagged in the reply (0: none)")
+                    ->check(CLI::NonNegativeNumber);
                 c->add_option("--mapping", args.mapping, "mapping file: observation keys -> cameras, state, prompt, reset (docs/SERVE.md)");
                 c->add_option("--max-clients", args.max_clients, "concurrent clients, each with its own session (openpi; gr00t: one session)")
                     ->capture_default_str()->check(CLI::Range(1, 256));
