@@ -9,7 +9,7 @@
 namespace evla::sched {
 
 std::vector<std::string> scheduling_policy_names() {
-  return {"full", "random[:p]", "stride-K", "threshold[:k=v,...]", "learned:FILE", "force-llm-full[:INNER]", "force-ah-full[:INNER]"};
+  return {"full", "random[:p]", "stride-K[:l1=N,lh=H,rh=N]", "threshold[:k=v,...]", "learned:FILE", "force-llm-full[:INNER]", "force-ah-full[:INNER]"};
 }
 
 std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec) {
@@ -38,9 +38,30 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
   }
   if (head.rfind("stride-", 0) == 0) {
     int64_t k = 0;
-    if (!try_parse_int(std::string_view(head).substr(7), k) || k < 1 || k > (1 << 20) || colon != std::string::npos)
-      throw Error("scheduler '" + excerpt(spec) + "': stride-K needs K >= 1 (a decimal integer up to 2^20, nothing after it)");
-    return std::make_unique<StridePolicy>(static_cast<int>(k));
+    if (!try_parse_int(std::string_view(head).substr(7), k) || k < 1 || k > (1 << 20))
+      throw Error("scheduler '" + excerpt(spec) + "': stride-K needs K >= 1 (a decimal integer up to 2^20)");
+    int64_t l1 = 1, lh = 1, rh = 1;
+    size_t pos = 0;
+    while (colon != std::string::npos && pos <= arg.size()) {
+      size_t end = arg.find(',', pos);
+      if (end == std::string::npos) end = arg.size();
+      const std::string kv = arg.substr(pos, end - pos);
+      pos = end + 1;
+      const size_t eq = kv.find('=');
+      const std::string key = kv.substr(0, eq);
+      int64_t v = 0;
+      const bool num = eq != std::string::npos && try_parse_int(std::string_view(kv).substr(eq + 1), v);
+      if (key == "l1" && num && v >= 1 && v <= (1 << 20)) l1 = v;
+      else if (key == "lh" && num && v >= 0 && v < kHeadLevels) lh = v;
+      else if (key == "rh" && num && v >= 1 && v <= (1 << 20)) rh = v;
+      else
+        throw Error("scheduler '" + excerpt(spec) + "': '" + excerpt(kv) +
+                    "': stride-K takes l1=N (N >= 1: of every N refreshes the first full, the others level 1) and "
+                    "lh=0..2 (the head level of the reuse steps) and rh=N (of every N refreshes the first runs the head "
+                    "fresh, the others at level 1)");
+    }
+    return std::make_unique<StridePolicy>(static_cast<int>(k), static_cast<int>(l1), static_cast<int>(lh),
+                                          static_cast<int>(rh));
   }
   if (head == "force-llm-full" || head == "force-ah-full") {
     auto inner = make_scheduling_policy(arg.empty() ? "threshold" : arg);

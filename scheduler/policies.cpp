@@ -47,10 +47,21 @@ Decision RandomPolicy::decide(const Signals&, const ActionMask& m) {
   return {pick(m.backbone.data(), kBackboneLevels), pick(m.head.data(), kHeadLevels)};
 }
 
+std::string StridePolicy::name() const {
+  std::string n = "stride-" + std::to_string(k_);
+  if (l1_ > 1 || lh_ != 1 || rh_ > 1)
+    n += ":l1=" + std::to_string(l1_) + ",lh=" + std::to_string(lh_) + ",rh=" + std::to_string(rh_);
+  return n;
+}
+
 Decision StridePolicy::decide(const Signals&, const ActionMask& m) {
-  const bool full_step = (t_++ % k_) == 0;
-  if (full_step) return {clamp_backbone(0, m), clamp_head(0, m)};
-  return {clamp_backbone(std::min(k_, 4), m), clamp_head(1, m)};
+  const int t = t_++;
+  if (t % k_ == 0) {
+    const bool level1 = l1_ > 1 && (t / k_) % l1_ != 0;
+    const bool head_reuse = rh_ > 1 && (t / k_) % rh_ != 0;
+    return {clamp_backbone(level1 ? 1 : 0, m), clamp_head(head_reuse ? 1 : 0, m)};
+  }
+  return {clamp_backbone(std::min(k_, 4), m), clamp_head(lh_, m)};
 }
 
 Decision ThresholdPolicy::teacher(const Signals& xi) const {

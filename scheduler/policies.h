@@ -47,17 +47,22 @@ class RandomPolicy : public SchedulingPolicy {
   uint64_t state_ = 1;
 };
 
-// A full step every k control steps; in between the backbone reuses z_bar (level min(k, 4) opens
-// a window of k-1 steps) and the head reuses its middle steps (level 1).
+// A refresh every k control steps; in between the backbone reuses z_bar (level min(k, 4) opens
+// a window of k-1 steps) and the head reuses at `head_level` (default 1: its middle steps).
+// level1_period n > 1 (ours): of every n refreshes the first is full and the others level 1
+// (the middle LLM layers skipped); 1: every refresh full (the paper's static baseline).
+// head_period n > 1 (ours): of every n refreshes the first runs the head fresh (lH = 0) and the
+// others reuse its middle steps (lH = 1) on the fresh z_bar.
 class StridePolicy : public SchedulingPolicy {
  public:
-  explicit StridePolicy(int k) : k_(k) {}
+  explicit StridePolicy(int k, int level1_period = 1, int head_level = 1, int head_period = 1)
+      : k_(k), l1_(level1_period), lh_(head_level), rh_(head_period) {}
   void reset(uint64_t) override { t_ = 0; }
   Decision decide(const Signals&, const ActionMask& m) override;
-  std::string name() const override { return "stride-" + std::to_string(k_); }
+  std::string name() const override;
 
  private:
-  int k_, t_ = 0;
+  int k_, l1_, lh_, rh_, t_ = 0;
 };
 
 // The rule teacher. Backbone: the more similar the layer-0 states are to the anchor, the more

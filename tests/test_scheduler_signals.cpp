@@ -244,6 +244,23 @@ TEST_CASE("policies: full, stride-K, force-*-full and random levels on a table o
   CHECK(s6.decide(xi, all).backbone == 4);
   CHECK(s6.decide(xi, all).head == 1);
 
+  // stride-3:l1=2,lh=2,rh=3: refreshes alternate full / level 1; of every 3 refreshes the first
+  // runs the head fresh and the others at lH = 1; the reuse steps at lH = 2.
+  auto variant = make_scheduling_policy("stride-3:l1=2,lh=2,rh=3");
+  variant->reset(0);
+  CHECK(variant->name() == "stride-3:l1=2,lh=2,rh=3");
+  const int want_bv[] = {0, 3, 3, 1, 3, 3, 0, 3, 3, 1, 3, 3, 0};
+  const int want_hv[] = {0, 2, 2, 1, 2, 2, 1, 2, 2, 0, 2, 2, 1};
+  for (int t = 0; t < 13; ++t) {
+    INFO("stride-3:l1=2,lh=2,rh=3 call " << t);
+    const Decision d = variant->decide(xi, all);
+    CHECK(d.backbone == want_bv[t]);
+    CHECK(d.head == want_hv[t]);
+  }
+  CHECK(make_scheduling_policy("stride-3:l1=1,lh=1,rh=1")->name() == "stride-3");  // the defaults
+  for (const char* bad : {"stride-3:", "stride-3:l1=0", "stride-3:lh=3", "stride-3:rh=x", "stride-3:k=2"})
+    CHECK_THROWS_WITH_AS(make_scheduling_policy(bad), doctest::Contains("stride-K takes l1=N"), evla::Error);
+
   // force-llm-full: the inner policy's head level, backbone 0; force-ah-full: the reverse.
   ForceFullPolicy llm(std::make_unique<ThresholdPolicy>(), ForceFullPolicy::Backbone);
   ForceFullPolicy ah(std::make_unique<ThresholdPolicy>(), ForceFullPolicy::Head);
