@@ -210,25 +210,12 @@ void Gr00tExchange::get_action(Session& session, uint32_t observation, double t0
     pack_gr00t_f32(pk, split_.data(), shape, mapper_.form());  // in the form the request used
     col += k.dim;
   }
-  pk.pack_map(10);
-  pack_str(pk, "deadline");
-  pack_str(pk, deadline_outcome_name(info.deadline));
+  pk.pack_map(kStepInfoFields + 3);
+  pack_step_info(pk, info);
   pack_str(pk, "server_infer_ms");
   pk.pack_double(server_ms_);
   pack_str(pk, "policy_infer_ms");
   pk.pack_double(info.step_ms);
-  pack_str(pk, "backbone_level");
-  pk.pack_int(info.backbone_level);
-  pack_str(pk, "head_level");
-  pk.pack_int(info.head_level);
-  pack_str(pk, "flops");
-  pk.pack_double(info.flops);
-  pack_str(pk, "full_flops");
-  pk.pack_double(info.full_flops);
-  pack_str(pk, "episode_step");
-  pk.pack_int(info.episode_step);
-  pack_str(pk, "reset");
-  pack_str(pk, reset_reason_name(info.reset));
   pack_str(pk, "scheduler");
   pack_str(pk, session.scheduler_name());
 }

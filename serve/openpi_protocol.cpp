@@ -48,21 +48,8 @@ std::span<const char> OpenpiExchange::respond(Session& session, std::span<const 
   pack_str(pk, "infer_ms");
   pk.pack_double(info.step_ms);
   pack_str(pk, "evla");
-  pk.pack_map(7);
-  pack_str(pk, "deadline");
-  pack_str(pk, deadline_outcome_name(info.deadline));
-  pack_str(pk, "backbone_level");
-  pk.pack_int(info.backbone_level);
-  pack_str(pk, "head_level");
-  pk.pack_int(info.head_level);
-  pack_str(pk, "flops");
-  pk.pack_double(info.flops);
-  pack_str(pk, "full_flops");
-  pk.pack_double(info.full_flops);
-  pack_str(pk, "episode_step");
-  pk.pack_int(info.episode_step);
-  pack_str(pk, "reset");
-  pack_str(pk, reset_reason_name(info.reset));
+  pk.pack_map(kStepInfoFields);
+  pack_step_info(pk, info);
   return {out_.data(), out_.size()};
 }
 

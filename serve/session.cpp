@@ -6,6 +6,7 @@
 
 #include "core/error.h"
 #include "scheduler/factory.h"
+#include "serve/msgpack_numpy.h"
 
 #ifndef EVLA_VERSION
 #define EVLA_VERSION "unknown"
@@ -37,6 +38,23 @@ nlohmann::json Session::describe(std::string_view protocol, size_t max_message_b
                         {"episode_steps", opt_.episode_steps},
                         {"seed", opt_.seed},
                         {"max_message_bytes", max_message_bytes}};
+}
+
+void pack_step_info(msgpack::packer<msgpack::sbuffer>& pk, const StepInfo& info) {
+  pack_str(pk, "deadline");
+  pack_str(pk, deadline_outcome_name(info.deadline));
+  pack_str(pk, "backbone_level");
+  pk.pack_int(info.backbone_level);
+  pack_str(pk, "head_level");
+  pk.pack_int(info.head_level);
+  pack_str(pk, "flops");
+  pk.pack_double(info.flops);
+  pack_str(pk, "full_flops");
+  pk.pack_double(info.full_flops);
+  pack_str(pk, "episode_step");
+  pk.pack_int(info.episode_step);
+  pack_str(pk, "reset");
+  pack_str(pk, reset_reason_name(info.reset));
 }
 
 const char* reset_reason_name(ResetReason r) {

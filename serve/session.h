@@ -10,6 +10,7 @@
 #include <string_view>
 #include <vector>
 
+#include <msgpack.hpp>
 #include <nlohmann/json.hpp>
 
 #include "runtime/policy.h"
@@ -45,6 +46,11 @@ struct StepInfo {
   ResetReason reset = ResetReason::None;  // why this call started a new episode
   DeadlineOutcome deadline = DeadlineOutcome::Off;  // Continued: no step ran (levels -1, flops 0)
 };
+
+// What both protocols report of a step (openpi's `evla` map, GR00T's info): deadline,
+// backbone_level, head_level, flops, full_flops, episode_step, reset; kStepInfoFields pairs.
+constexpr uint32_t kStepInfoFields = 7;
+void pack_step_info(msgpack::packer<msgpack::sbuffer>& pk, const StepInfo& info);
 
 class Session {
  public:
