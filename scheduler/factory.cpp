@@ -8,6 +8,20 @@
 
 namespace evla::sched {
 
+namespace {
+// Calls fn with each comma-separated item of a spec's arguments ("" has none).
+template <class Fn>
+void for_each_item(const std::string& args, Fn&& fn) {
+  size_t pos = 0;
+  while (pos < args.size()) {
+    size_t end = args.find(',', pos);
+    if (end == std::string::npos) end = args.size();
+    fn(args.substr(pos, end - pos));
+    pos = end + 1;
+  }
+}
+}  // namespace
+
 std::vector<std::string> scheduling_policy_names() {
   return {"full", "random[:p]", "stride-K[:l1=N,lh=H,rh=N]", "threshold[:k=v,...]", "learned:FILE", "force-llm-full[:INNER]", "force-ah-full[:INNER]"};
 }
@@ -41,12 +55,7 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
     if (!try_parse_int(std::string_view(head).substr(7), k) || k < 1 || k > (1 << 20))
       throw Error("scheduler '" + excerpt(spec) + "': stride-K needs K >= 1 (a decimal integer up to 2^20)");
     int64_t l1 = 1, lh = 1, rh = 1;
-    size_t pos = 0;
-    while (colon != std::string::npos && pos <= arg.size()) {
-      size_t end = arg.find(',', pos);
-      if (end == std::string::npos) end = arg.size();
-      const std::string kv = arg.substr(pos, end - pos);
-      pos = end + 1;
+    for_each_item(arg, [&](const std::string& kv) {
       const size_t eq = kv.find('=');
       const std::string key = kv.substr(0, eq);
       int64_t v = 0;
@@ -59,7 +68,7 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
                     "': stride-K takes l1=N (N >= 1: of every N refreshes the first full, the others level 1) and "
                     "lh=0..2 (the head level of the reuse steps) and rh=N (of every N refreshes the first runs the head "
                     "fresh, the others at level 1)");
-    }
+    });
     return std::make_unique<StridePolicy>(static_cast<int>(k), static_cast<int>(l1), static_cast<int>(lh),
                                           static_cast<int>(rh));
   }
@@ -74,12 +83,7 @@ std::unique_ptr<SchedulingPolicy> make_scheduling_policy(const std::string& spec
 
 ThresholdParams parse_threshold_params(const std::string& args, const std::string& spec) {
   ThresholdParams p;
-  size_t pos = 0;
-  while (pos < args.size()) {
-    size_t end = args.find(',', pos);
-    if (end == std::string::npos) end = args.size();
-    const std::string kv = args.substr(pos, end - pos);
-    pos = end + 1;
+  for_each_item(args, [&](const std::string& kv) {
     const size_t eq = kv.find('=');
     const std::string key = kv.substr(0, eq);
     double parsed = NAN;
@@ -124,7 +128,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       throw Error("scheduler '" + excerpt(spec) + "': unknown threshold key '" + excerpt(key) +
                   "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh)");
     }
-  }
+  });
   for (int j = 1; j < 4; ++j)
     if (p.rho[j] < p.rho[j - 1])
       throw Error("scheduler '" + spec + "': rho1..rho4 must not decrease (a deeper level needs more similarity)");

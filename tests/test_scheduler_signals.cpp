@@ -258,7 +258,7 @@ TEST_CASE("policies: full, stride-K, force-*-full and random levels on a table o
     CHECK(d.head == want_hv[t]);
   }
   CHECK(make_scheduling_policy("stride-3:l1=1,lh=1,rh=1")->name() == "stride-3");  // the defaults
-  for (const char* bad : {"stride-3:", "stride-3:l1=0", "stride-3:lh=3", "stride-3:rh=x", "stride-3:k=2"})
+  for (const char* bad : {"stride-3:,", "stride-3:l1=0", "stride-3:lh=3", "stride-3:rh=x", "stride-3:k=2"})
     CHECK_THROWS_WITH_AS(make_scheduling_policy(bad), doctest::Contains("stride-K takes l1=N"), evla::Error);
 
   // force-llm-full: the inner policy's head level, backbone 0; force-ah-full: the reverse.

@@ -101,15 +101,9 @@ TEST_CASE("serve remote: episodes through openpi and GR00T servers give the in-p
   const Run shifted = run_episodes(other, c, {6});
   CHECK(shifted.chunks[0] != ref.chunks[0]);
 
-  SUBCASE("openpi") {
-    serve::SessionPool pool(po);
-    serve::OpenpiServerOptions so;
-    so.port = 0;
-    std::mutex m;
-    so.log = [&](const std::string&) { std::lock_guard<std::mutex> l(m); };
-    serve::OpenpiServer server(pool, so);
-    server.start();
-    auto remote = serve::connect_remote("ws://127.0.0.1:" + std::to_string(server.port()));
+  // Through the wire: the same episodes from a RemoteAgent, call for call.
+  auto check_remote = [&](const std::string& url) {
+    auto remote = serve::connect_remote(url);
     CHECK(remote->metadata()["model"] == c.name);
     CHECK(remote->metadata()["ladder"]["head_reuse"] == "aligned");
     eval::RemoteAgent agent(*remote, c.head.horizon, c.head.action_dim, c.image.cameras, max_calls);
@@ -121,24 +115,27 @@ TEST_CASE("serve remote: episodes through openpi and GR00T servers give the in-p
     CHECK(agent.stats().calls == static_cast<int64_t>(ref.chunks.size()));
     CHECK(agent.times().round_trip.size() == ref.chunks.size());
     CHECK(agent.times().round_trip[0] >= agent.times().server[0]);
+  };
+  std::mutex log_mutex;
+  auto quiet = [&](const std::string&) { std::lock_guard<std::mutex> l(log_mutex); };
+  SUBCASE("openpi") {
+    serve::SessionPool pool(po);
+    serve::OpenpiServerOptions so;
+    so.port = 0;
+    so.log = quiet;
+    serve::OpenpiServer server(pool, so);
+    server.start();
+    check_remote("ws://127.0.0.1:" + std::to_string(server.port()));
     server.stop();
   }
   SUBCASE("gr00t") {
     serve::SessionPool pool(po);
     serve::Gr00tServerOptions so;
     so.port = 0;
-    std::mutex m;
-    so.log = [&](const std::string&) { std::lock_guard<std::mutex> l(m); };
+    so.log = quiet;
     serve::Gr00tServer server(pool, so);
     server.start();
-    auto remote = serve::connect_remote("tcp://127.0.0.1:" + std::to_string(server.port()));
-    CHECK(remote->metadata()["model"] == c.name);
-    eval::RemoteAgent agent(*remote, c.head.horizon, c.head.action_dim, c.image.cameras, max_calls);
-    const Run got = run_episodes(agent, c, seeds);
-    CHECK(got.success == ref.success);
-    CHECK(got.backbone_levels == ref.backbone_levels);
-    REQUIRE(got.chunks.size() == ref.chunks.size());
-    for (size_t i = 0; i < ref.chunks.size(); ++i) CHECK_MESSAGE(got.chunks[i] == ref.chunks[i], "call " << i);
+    check_remote("tcp://127.0.0.1:" + std::to_string(server.port()));
     server.stop();
   }
 }
