@@ -1,5 +1,6 @@
 #include "eval/soak.h"
 
+#include <fcntl.h>
 #include <unistd.h>
 
 #include <chrono>
@@ -54,12 +55,17 @@ class SoakAgent : public sim::Agent {
 }  // namespace
 
 double resident_mib() {
-  std::FILE* f = std::fopen("/proc/self/statm", "r");
-  if (!f) return 0;
+  // open/read into a stack buffer, not fopen: the load test samples it while counting allocations.
+  const int fd = ::open("/proc/self/statm", O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return 0;
+  char buf[128];
+  const ssize_t got = ::read(fd, buf, sizeof(buf) - 1);
+  ::close(fd);
+  if (got <= 0) return 0;
+  buf[got] = 0;
   long pages = 0, resident = 0;
-  const int n = std::fscanf(f, "%ld %ld", &pages, &resident);
-  std::fclose(f);
-  return n == 2 ? double(resident) * double(sysconf(_SC_PAGESIZE)) / (1024.0 * 1024.0) : 0;
+  if (std::sscanf(buf, "%ld %ld", &pages, &resident) != 2) return 0;
+  return double(resident) * double(sysconf(_SC_PAGESIZE)) / (1024.0 * 1024.0);
 }
 
 std::string resolve_soak_scheduler(const std::string& spec, const std::string& model) {

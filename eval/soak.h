@@ -50,7 +50,7 @@ struct SoakReport {
 // Resolves "auto" as documented above.
 std::string resolve_soak_scheduler(const std::string& spec, const std::string& model);
 SoakReport run_soak(const SoakOptions& opt);
-// Resident set size of this process (MiB), from /proc/self/statm.
+// Resident set size of this process (MiB), from /proc/self/statm; allocates nothing.
 double resident_mib();
 
 }  // namespace evla::eval

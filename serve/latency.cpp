@@ -20,10 +20,12 @@ void LatencyLog::add(double ms) {
 }
 
 LatencySummary LatencyLog::take() {
-  std::vector<double> s;
+  std::lock_guard<std::mutex> taking(take_mutex_);
+  std::vector<double>& s = taken_;
+  s.clear();
   {
     std::lock_guard<std::mutex> lock(mutex_);
-    s.swap(samples_);
+    s.swap(samples_);  // samples_ gets the previous buffer back, empty, with its capacity
   }
   LatencySummary r;
   r.count = s.size();

@@ -15,6 +15,8 @@ struct LatencySummary {
 // Nearest-rank percentile of unsorted samples (sorts them).
 double percentile(std::vector<double>& samples, double p);
 
+// The two sample buffers trade places at each take() and keep their capacity, so a server whose
+// request rate has been reached once allocates nothing for its latency log.
 class LatencyLog {
  public:
   void add(double ms);
@@ -22,8 +24,9 @@ class LatencyLog {
   LatencySummary take();
 
  private:
-  std::mutex mutex_;
-  std::vector<double> samples_;
+  std::mutex mutex_;       // guards samples_ (add() from any connection thread)
+  std::mutex take_mutex_;  // one take() at a time: it owns taken_
+  std::vector<double> samples_, taken_;
 };
 
 }  // namespace evla::serve

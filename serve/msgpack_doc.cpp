@@ -15,10 +15,15 @@ namespace {
 // the input buffer. Returning true everywhere: errors are thrown.
 class Builder {
  public:
-  Builder(std::vector<MsgNode>& nodes, std::vector<uint32_t>& open, const MsgLimits& lim)
-      : nodes_(nodes), open_(open), lim_(lim) {
+  Builder(std::vector<MsgNode>& nodes, std::vector<uint32_t>& open) : nodes_(nodes), open_(open) {}
+  // Before each message.
+  void start(const MsgLimits& lim) {
     open_.clear();
+    lim_ = &lim;
+    error_ = nullptr;
+    error_at_ = 0;
   }
+  void init() {}  // msgpack's context calls it when it is reset
 
   bool visit_nil() {
     leaf(MsgType::Nil);
@@ -67,8 +72,8 @@ class Builder {
 
  private:
   MsgNode& push(MsgType t) {
-    if (nodes_.size() >= lim_.max_values)
-      throw Error("msgpack: more than " + std::to_string(lim_.max_values) + " values in one message (the limit)");
+    if (nodes_.size() >= lim_->max_values)
+      throw Error("msgpack: more than " + std::to_string(lim_->max_values) + " values in one message (the limit)");
     MsgNode& n = nodes_.emplace_back();
     n.type = t;
     n.end = static_cast<uint32_t>(nodes_.size());
@@ -82,8 +87,8 @@ class Builder {
     return true;
   }
   bool open(MsgType t, uint32_t n) {
-    if (static_cast<int>(open_.size()) >= lim_.max_depth)
-      throw Error("msgpack: nested deeper than " + std::to_string(lim_.max_depth) + " levels");
+    if (static_cast<int>(open_.size()) >= lim_->max_depth)
+      throw Error("msgpack: nested deeper than " + std::to_string(lim_->max_depth) + " levels");
     push(t).count = n;
     open_.push_back(static_cast<uint32_t>(nodes_.size() - 1));
     return true;
@@ -96,12 +101,29 @@ class Builder {
 
   std::vector<MsgNode>& nodes_;
   std::vector<uint32_t>& open_;  // the containers being filled, outermost first
-  const MsgLimits& lim_;
+  const MsgLimits* lim_ = nullptr;
   const char* error_ = nullptr;
   size_t error_at_ = 0;
 };
 
 }  // namespace
+
+struct MsgDocument::Parser {
+  Parser(std::vector<MsgNode>& nodes, std::vector<uint32_t>& open) : builder(nodes, open), helper(builder) {}
+  Builder builder;
+  msgpack::detail::parse_helper<Builder> helper;
+};
+
+MsgDocument::MsgDocument() = default;
+MsgDocument::~MsgDocument() = default;
+MsgDocument::MsgDocument(MsgDocument&& o) noexcept
+    : nodes_(std::move(o.nodes_)), open_(std::move(o.open_)) {}  // the parser refers to o's vectors
+MsgDocument& MsgDocument::operator=(MsgDocument&& o) noexcept {
+  nodes_ = std::move(o.nodes_);
+  open_ = std::move(o.open_);
+  parser_.reset();
+  return *this;
+}
 
 void MsgDocument::parse(std::span<const uint8_t> bytes, const MsgLimits& limits) {
   nodes_.clear();
@@ -109,9 +131,15 @@ void MsgDocument::parse(std::span<const uint8_t> bytes, const MsgLimits& limits)
   if (bytes.size() > limits.max_bytes)
     throw Error("msgpack: message of " + std::to_string(bytes.size()) + " bytes, more than the limit of " +
                 std::to_string(limits.max_bytes));
-  Builder b(nodes_, open_, limits);
+  if (!parser_) parser_ = std::make_unique<Parser>(nodes_, open_);
+  Builder& b = parser_->builder;
+  b.start(limits);
+  parser_->helper.init();
   size_t off = 0;
-  const bool ok = msgpack::parse(reinterpret_cast<const char*>(bytes.data()), bytes.size(), off, b);
+  // msgpack::parse without its per-call parser (and that parser's stack allocation).
+  const msgpack::parse_return ret = parser_->helper.execute(reinterpret_cast<const char*>(bytes.data()), bytes.size(), off);
+  if (ret == msgpack::PARSE_CONTINUE) b.insufficient_bytes(off, off);
+  const bool ok = ret == msgpack::PARSE_SUCCESS;
   if (!ok || b.error()) {
     nodes_.clear();
     const std::string what = b.error() ? b.error() : "malformed";

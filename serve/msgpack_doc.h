@@ -5,6 +5,7 @@
 #pragma once
 #include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <span>
 #include <string>
 #include <string_view>
@@ -41,8 +42,13 @@ class MsgDocument {
 
   // Parses exactly one msgpack value that spans all of `bytes`. Throws evla::Error starting
   // with "msgpack: " (empty, truncated, malformed, trailing bytes, over a limit). The node
-  // buffer keeps its capacity across calls.
+  // buffer and the parser (made at the first call) are kept: a parse allocates nothing once
+  // they have grown to the largest message's size.
   void parse(std::span<const uint8_t> bytes, const MsgLimits& limits = {});
+  MsgDocument();
+  ~MsgDocument();
+  MsgDocument(MsgDocument&&) noexcept;
+  MsgDocument& operator=(MsgDocument&&) noexcept;
 
   const MsgNode& node(uint32_t i) const { return nodes_[i]; }
   uint32_t size() const { return static_cast<uint32_t>(nodes_.size()); }
@@ -57,8 +63,10 @@ class MsgDocument {
   uint32_t find(uint32_t map, std::string_view key, std::string_view where) const;
 
  private:
+  struct Parser;
   std::vector<MsgNode> nodes_;
   std::vector<uint32_t> open_;  // parse scratch: the containers being filled
+  std::unique_ptr<Parser> parser_;
 };
 
 // "a map", "a string 'abc'", "the integer 3", ...: a node described for error messages (bounded).

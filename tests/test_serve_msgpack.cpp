@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 
 #include "core/error.h"
+#include "eval/alloc_counter.h"
 #include "serve/msgpack_doc.h"
 #include "serve/msgpack_numpy.h"
 #include "tests/serve_helpers.h"
@@ -196,4 +197,28 @@ TEST_CASE("serve msgpack-numpy: encoded float32 arrays use bin keys and decode b
   CHECK(d.node(d.find(0, "ok", "t")).v.b);
   CHECK(d.node(d.find(0, "keys", "t")).count == 2);
   CHECK(d.node(d.find(0, "none", "t")).type == MsgType::Nil);
+}
+
+TEST_CASE("serve msgpack: a document parses its next message without allocating, errors included") {
+  if (!diag::alloc_counting_available()) {
+    MESSAGE("allocation counting is not available in this build (sanitizer)");
+    return;
+  }
+  const std::string msg = test::openpi_observation(test::golden_observation()).bytes();
+  const std::string truncated = msg.substr(0, msg.size() / 2);
+  serve::MsgDocument d;
+  d.parse(test::as_bytes(msg));  // grows the node list and makes the parser
+  const uint32_t nodes = d.size();
+  const uint64_t before = diag::thread_alloc_count();
+  for (int i = 0; i < 10; ++i) d.parse(test::as_bytes(msg));
+  CHECK(diag::thread_alloc_count() == before);
+  CHECK(d.size() == nodes);
+  // An error allocates its message; the document parses the next good message as before.
+  CHECK_THROWS_WITH(d.parse(test::as_bytes(truncated)), doctest::Contains("truncated"));
+  d.parse(test::as_bytes(msg));
+  CHECK(d.size() == nodes);
+  // A moved document starts a parser of its own.
+  serve::MsgDocument moved = std::move(d);
+  moved.parse(test::as_bytes(msg));
+  CHECK(moved.size() == nodes);
 }
