@@ -3,12 +3,16 @@
 #pragma once
 #include <cstdint>
 #include <cstring>
+#include <functional>
+#include <memory>
+#include <mutex>
 #include <string>
 #include <vector>
 
 #include <msgpack.hpp>
 
 #include "serve/msgpack_doc.h"
+#include "serve/session_pool.h"
 #include "tests/test_helpers.h"
 #include "eval/model_source.h"
 
@@ -117,6 +121,38 @@ struct OwnedDoc {
     bytes = std::move(b);
     doc.parse(as_bytes(bytes), lim);
     return doc;
+  }
+};
+
+// The test servers' common part: the session pool on the golden flow model (one thread, 24-call
+// episodes) and the server's log lines. Declared before the server in a test struct, so the log
+// outlives the server's threads, which write to it until it stops.
+struct GoldenPoolAndLog {
+  std::mutex log_mutex;
+  std::vector<std::string> log;
+  std::unique_ptr<serve::SessionPool> pool;
+
+  GoldenPoolAndLog(int sessions, const std::string& scheduler, uint64_t seed) {
+    serve::PoolOptions po;
+    po.model_dir = data_path("golden_flow");
+    po.policy.threads = 1;
+    po.sessions = sessions;
+    po.session.scheduler = scheduler;
+    po.session.seed = seed;
+    po.session.episode_steps = 24;
+    pool = std::make_unique<serve::SessionPool>(po);
+  }
+  std::function<void(const std::string&)> log_sink() {
+    return [this](const std::string& line) {
+      std::lock_guard<std::mutex> lock(log_mutex);
+      log.push_back(line);
+    };
+  }
+  std::string log_text() {
+    std::lock_guard<std::mutex> lock(log_mutex);
+    std::string s;
+    for (const auto& l : log) s += l + "\n";
+    return s;
   }
 };
 

@@ -233,40 +233,21 @@ std::vector<float> in_process_chunk(const eval::OwnedObservation& o, uint64_t se
   return c.data;
 }
 
-struct TestGr00tServer {
-  std::mutex log_mutex;  // declared first: outlives the server's thread
-  std::vector<std::string> log;
-  std::unique_ptr<serve::SessionPool> pool;
+struct TestGr00tServer : test::GoldenPoolAndLog {
   std::unique_ptr<serve::Gr00tServer> server;
 
   explicit TestGr00tServer(const std::string& scheduler = "", const std::string& api_key = "",
-                           size_t max_bytes = size_t{16} << 20, uint64_t seed = 0) {
-    serve::PoolOptions po;
-    po.model_dir = test::data_path("golden_flow");
-    po.policy.threads = 1;
-    po.sessions = 1;
-    po.session.scheduler = scheduler;
-    po.session.seed = seed;
-    po.session.episode_steps = 24;
-    pool = std::make_unique<serve::SessionPool>(po);
+                           size_t max_bytes = size_t{16} << 20, uint64_t seed = 0)
+      : GoldenPoolAndLog(1, scheduler, seed) {
     serve::Gr00tServerOptions so;
     so.port = 0;
     so.api_key = api_key;
     so.limits.max_bytes = max_bytes;
-    so.log = [this](const std::string& line) {
-      std::lock_guard<std::mutex> lock(log_mutex);
-      log.push_back(line);
-    };
+    so.log = log_sink();
     server = std::make_unique<serve::Gr00tServer>(*pool, so);
     server->start();
   }
   int port() const { return server->port(); }
-  std::string log_text() {
-    std::lock_guard<std::mutex> lock(log_mutex);
-    std::string s;
-    for (const auto& l : log) s += l + "\n";
-    return s;
-  }
 };
 
 eval::OwnedObservation moved(eval::OwnedObservation o) {

@@ -23,43 +23,23 @@ using test::WsClient;
 
 namespace {
 
-struct TestServer {
-  // Declared first: destroyed after the server, whose threads log until it stops.
-  std::mutex log_mutex;
-  std::vector<std::string> log;
-  std::unique_ptr<serve::SessionPool> pool;  // outlives the server
+struct TestServer : test::GoldenPoolAndLog {
   std::unique_ptr<serve::OpenpiServer> server;
 
   explicit TestServer(int sessions, const std::string& scheduler = "", const std::string& api_key = "",
-                      size_t max_bytes = size_t{16} << 20, uint64_t seed = 0, double handshake_s = 10, double idle_s = 0) {
-    serve::PoolOptions po;
-    po.model_dir = test::data_path("golden_flow");
-    po.policy.threads = 1;
-    po.sessions = sessions;
-    po.session.scheduler = scheduler;
-    po.session.seed = seed;
-    po.session.episode_steps = 24;
-    pool = std::make_unique<serve::SessionPool>(po);
+                      size_t max_bytes = size_t{16} << 20, uint64_t seed = 0, double handshake_s = 10, double idle_s = 0)
+      : GoldenPoolAndLog(sessions, scheduler, seed) {
     serve::OpenpiServerOptions so;
     so.port = 0;
     so.api_key = api_key;
     so.limits.max_bytes = max_bytes;
     so.handshake_timeout_s = handshake_s;
     so.idle_timeout_s = idle_s;
-    so.log = [this](const std::string& line) {
-      std::lock_guard<std::mutex> lock(log_mutex);
-      log.push_back(line);
-    };
+    so.log = log_sink();
     server = std::make_unique<serve::OpenpiServer>(*pool, so);
     server->start();
   }
   int port() const { return server->port(); }
-  std::string log_text() {
-    std::lock_guard<std::mutex> lock(log_mutex);
-    std::string s;
-    for (const auto& l : log) s += l + "\n";
-    return s;
-  }
 };
 
 struct Response {
