@@ -96,10 +96,22 @@ TEST_CASE("serve remote: episodes through openpi and GR00T servers give the in-p
   for (int l : ref.backbone_levels) reused += l > 0;
   CHECK(reused > 0);  // the ladder runs
 
-  // The seed reaches the chunk, so a server that ignored the episode's seed would differ.
-  eval::PolicyAgent other(*policy, scheduler.get(), po.session.ladder, max_calls);
-  const Run shifted = run_episodes(other, c, {6});
-  CHECK(shifted.chunks[0] != ref.chunks[0]);
+  // The episode seed reaches the chunk (the same observation, another noise seed), so a server
+  // that ignored the seed it is sent would answer differently.
+  {
+    sim::Env env(eval::env_config_for(c, sim::TaskId::PickPlace, "visual_matching"));
+    env.reset(5);
+    sim::SimObservation obs = env.make_observation();
+    env.observe(obs);
+    eval::PolicyAgent probe(*policy, scheduler.get(), po.session.ladder, max_calls);
+    std::vector<float> a(size_t(c.head.horizon) * sim::kActionDim), b(a.size());
+    probe.reset(5);
+    probe.act(obs, a.data());
+    probe.reset(6);
+    probe.act(obs, b.data());
+    CHECK(a == ref.chunks[0]);
+    CHECK(b != a);
+  }
 
   // Through the wire: the same episodes from a RemoteAgent, call for call.
   auto check_remote = [&](const std::string& url) {
