@@ -16,7 +16,9 @@ void VlaModel::run_vision(Tensor& out) {
   as.head_dim = Dv / c.vision.heads;
   as.causal = false;
   Tensor q = vqkv_.col_slice(0, Dv), k = vqkv_.col_slice(Dv, Dv), v = vqkv_.col_slice(2 * Dv, Dv);
-  for (int cam = 0; cam < c.image.cameras; ++cam) {
+  // First-camera reuse: camera 0's rows come from the cache (they are what its ViT gave then).
+  if (prefix_now_ > 0) copy_prefix_rows(prefix_.vision, out, prefix_now_);
+  for (int cam = prefix_now_ > 0 ? 1 : 0; cam < c.image.cameras; ++cam) {
     cpu::patch_embed(pool_, images_[cam].data, c.image.height, c.image.width, c.vision.patch,
                      vw.patch_embed.w, vw.patch_embed.b, vw.pos_embed, vx_, patches_.data,
                      vw.patch_embed.panels);
@@ -32,6 +34,7 @@ void VlaModel::run_vision(Tensor& out) {
     cpu::layernorm(pool_, vx_, vw.ln_post_w, vw.ln_post_b, c.vision.eps, vtmp_);
     Tensor rows = out.row_slice(int64_t(cam) * Np, Np);
     apply_linear(vtmp_, vw.proj, rows);
+    if (cam == 0 && prefix_.enabled) copy_prefix_rows(rows, prefix_.vision, Np);
   }
   write_text_rows(out);
 }

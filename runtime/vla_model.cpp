@@ -203,6 +203,7 @@ void VlaModel::run(ExecutionHooks* hooks) {
   if (static_cast<int>(images_.size()) != cfg_.image.cameras)
     throw Error("model: " + std::to_string(images_.size()) + " images set, config image.cameras is " +
                 std::to_string(cfg_.image.cameras));
+  prefix_now_ = 0;
   for (size_t i = 0; i < plan_.size(); ++i) {
     const SegmentId& s = plan_[i];
     SegmentIO io = segment_io(s);
@@ -214,14 +215,22 @@ void VlaModel::run(ExecutionHooks* hooks) {
     st.flops = 0;
     st.seconds = 0;
     st.start = clock::now();
+    if (s.kind == SegmentKind::Vision) {
+      // A hook's reuse_prefix_next() (before vision) applies to this step's vision and LLM.
+      prefix_now_ = prefix_next_ && !st.skipped ? prefix_rows() : 0;
+      prefix_next_ = false;
+    }
     if (!st.skipped) {
       run_segment(s, io);
       if (s.kind == SegmentKind::LlmLayer && s.index == cfg_.llm.layers - 1) ++z_version_;
       st.seconds = std::chrono::duration<double>(clock::now() - st.start).count();
-      st.flops = segment_flops(s, s.kind != SegmentKind::HeadPrepare || prepare_ran_kv_);
+      st.flops = segment_flops(s, s.kind != SegmentKind::HeadPrepare || prepare_ran_kv_, prefix_now_);
+      if (prefix_.enabled && prefix_now_ == 0 && s.kind == SegmentKind::LlmLayer && s.index == cfg_.llm.layers - 1)
+        prefix_.valid = true;  // every layer's camera-0 rows were cached in this run
     }
     if (hooks) hooks->after(s, io, st.skipped);
   }
+  prefix_now_ = 0;
 }
 
 void VlaModel::write_state_since_vision() {
@@ -231,7 +240,7 @@ void VlaModel::write_state_since_vision() {
 }
 
 // ---- FLOPs (docs/MODEL.md, "FLOPs") ----
-double VlaModel::segment_flops(const SegmentId& s, bool with_kv) const {
+double VlaModel::segment_flops(const SegmentId& s, bool with_kv, int reused_rows) const {
   const ModelConfig& c = cfg_;
   const double Dv = c.vision.width, Dl = c.llm.width, Dh = c.head.width, P = c.vision.patch;
   const double T = tokens(), K = c.head.horizon, A = c.head.action_dim, Nh = 1 + K;
@@ -243,13 +252,15 @@ double VlaModel::segment_flops(const SegmentId& s, bool with_kv) const {
       f += c.vision.layers * (lin(Np, Dv, 3 * Dv) + 4 * Np * Np * Dv + lin(Np, Dv, Dv) +
                               lin(Np, Dv, c.vision.mlp) + lin(Np, c.vision.mlp, Dv));
       f += lin(Np, Dv, Dl);
-      return f * c.image.cameras;
+      return f * (c.image.cameras - (reused_rows > 0 ? 1 : 0));
     }
     case SegmentKind::LlmLayer: {
       const double hd = c.llm.head_dim, H = c.llm.heads, Hkv = c.llm.kv_heads;
-      const double pairs = T * (T + 1) / 2;
-      return lin(T, Dl, H * hd) + 2 * lin(T, Dl, Hkv * hd) + 4 * pairs * hd * H +
-             lin(T, H * hd, Dl) + 3 * lin(T, Dl, c.llm.mlp);
+      // Rows [R, T) computed (R > 0: first-camera reuse); row r attends r + 1 keys.
+      const double R = reused_rows, rows = T - R;
+      const double pairs = T * (T + 1) / 2 - R * (R + 1) / 2;
+      return lin(rows, Dl, H * hd) + 2 * lin(rows, Dl, Hkv * hd) + 4 * pairs * hd * H +
+             lin(rows, H * hd, Dl) + 3 * lin(rows, Dl, c.llm.mlp);
     }
     case SegmentKind::HeadPrepare: {
       double f = lin(1, c.head.state_input_dim(), Dh) + lin(1, Dh, Dh);

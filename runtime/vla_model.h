@@ -61,8 +61,9 @@ class VlaModel {
   std::span<const SegmentStats> last_stats() const { return stats_; }
   int tokens() const { return vis_tokens_ + n_text_; }
   // Analytic FLOPs of one segment for the current token count (docs/MODEL.md, "FLOPs").
-  // For head_prepare, `with_kv` says whether the cross-attention K/V were (re)computed.
-  double segment_flops(const SegmentId& s, bool with_kv = true) const;
+  // For head_prepare, `with_kv` says whether the cross-attention K/V were (re)computed;
+  // `reused_rows` > 0: vision and LLM under first-camera reuse (that many prefix rows reused).
+  double segment_flops(const SegmentId& s, bool with_kv = true, int reused_rows = 0) const;
   double full_step_flops() const;
   // FLOPs per module for a full step: vision (incl. projector), llm, head.
   struct ModuleFlops { double vision = 0, llm = 0, head_prepare = 0, head_steps = 0; };
@@ -74,6 +75,18 @@ class VlaModel {
   // Bytes of the weights file's pages given back after packing (the copies replace them).
   size_t released_weight_bytes() const { return packed_.released_bytes(); }
   size_t arena_used() const { return arena_.used(); }
+
+  // ---- First-camera reuse (level-1 form `camera`, docs/SCHEDULER.md) ----
+  // Camera 0's vision tokens are rows 0..prefix_rows()-1 of the causal LLM input, so their rows of
+  // every layer, and their K/V, depend on that camera's frame alone. enable_prefix_reuse() (at
+  // load: it allocates) keeps a copy of them, refreshed by every run that computes them;
+  // reuse_prefix_next() makes the next run take them from that copy: camera 0's ViT is skipped
+  // and each LLM layer computes only the rows after them. The outputs are those of a full run on
+  // the cached frame of camera 0. CPU segments only; needs two or more cameras.
+  void enable_prefix_reuse();
+  bool prefix_cached() const { return prefix_.valid; }
+  void reuse_prefix_next();
+  int prefix_rows() const { return cfg_.patches_per_camera(); }
 
   // A hook that writes z itself (instead of keeping z_bar) must call this so that head_prepare
   // recomputes the cross-attention K/V.
@@ -161,6 +174,17 @@ class VlaModel {
   // gets state - vision_state_ in the second half of its state input.
   std::vector<float> vision_state_;
   void write_state_since_vision();
+  // First-camera reuse: camera 0's rows of the vision output and of each layer's output and
+  // K/V (post-RoPE), from the last run that computed them.
+  struct PrefixCache {
+    std::vector<float> store;
+    Tensor vision;
+    std::vector<Tensor> out, k, v;  // per LLM layer
+    bool enabled = false, valid = false;
+  } prefix_;
+  static void copy_prefix_rows(const Tensor& from, const Tensor& to, int64_t rows);
+  bool prefix_next_ = false;  // reuse_prefix_next() was called for the coming run
+  int prefix_now_ = 0;        // rows reused in the running step (0: none)
   std::vector<float> alpha_bar_;           // ddim schedule, computed at load
   std::vector<int> ddim_timesteps_;
 };

@@ -55,6 +55,11 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
   u_ = arena_.alloc({Tm, Dl}, "ladder u");
   for (int m = 0; m < M_; ++m) delta_.push_back(arena_.alloc({c.head.horizon, c.head.action_dim}, "ladder delta"));
   last_row_ = arena_.alloc({1, c.head.action_dim}, "ladder delta row");
+  if (opt_.level1 == Level1Form::FirstCamera) {
+    if (opt_.probe != ProbeMode::LastProbe)
+      throw Error("--level1 camera needs --probe last-probe: camera 0's reuse is decided before vision runs");
+    model.enable_prefix_reuse();  // throws for one camera or a device backend
+  }
   if (opt_.head_shift < 0) throw Error("ladder: head_shift must be >= 0, not " + std::to_string(opt_.head_shift));
   if (opt_.head_within && opt_.head_shift > 0) throw Error("ladder: within-call and aligned head reuse exclude each other");
   if (dev_ && opt_.head_shift > 0) dev_->prepare_shift(opt_.head_shift);
@@ -71,7 +76,8 @@ void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {
   have_full_ = have_deltas_ = false;
   head_moves_ = 0;
   window_left_ = window_level_ = 0;
-  since_full_ = 0;
+  since_full_ = since_backbone_ = camera_refreshes_ = 0;
+  prefix_clean_ = false;
   non_finite_ = 0;
   last_rho_ = 1.f;
 }
@@ -125,7 +131,7 @@ void ComputeLadder::begin_step(std::span<const float> state, std::span<const Ima
   }
   rec_.scheduler_seconds += seconds_since(t0);
   xi_.progress = static_cast<float>(t_) / static_cast<float>(max_steps_);
-  xi_.age = static_cast<float>(since_full_) / 4.f;
+  xi_.age = static_cast<float>(since_backbone_) / 4.f;
   xi_.rho = last_rho_;
 }
 
@@ -144,6 +150,11 @@ ActionMask ComputeLadder::current_mask() const {
     m.backbone.fill(false);
     m.backbone[0] = true;
   }
+  // Level 1 `camera` reuses camera 0's rows of the last full step: only while they are cached
+  // from a finite step, and kFirstCameraRefreshes times before the next full step.
+  if (opt_.level1 == Level1Form::FirstCamera &&
+      (!prefix_clean_ || !model_.prefix_cached() || camera_refreshes_ >= kFirstCameraRefreshes))
+    m.backbone[1] = false;
   if (!have_deltas_ && !opt_.head_within) {
     m.head.fill(false);
     m.head[0] = true;
@@ -183,7 +194,10 @@ void ComputeLadder::decide() {
     window_level_ = d.backbone;
     window_left_ = reuse_window(d.backbone) - 1;  // the steps after this one
   }
+  const bool camera_level1 = d.backbone == 1 && opt_.level1 == Level1Form::FirstCamera;
   since_full_ = d.backbone == 0 ? 0 : since_full_ + 1;
+  since_backbone_ = d.backbone == 0 || camera_level1 ? 0 : since_backbone_ + 1;
+  camera_refreshes_ = d.backbone == 0 ? 0 : camera_refreshes_ + (camera_level1 ? 1 : 0);
   if (d.backbone == 0) image_.promote();  // this step's frames anchor the reuse that follows
   rec_.decision = d;
   rec_.xi = xi_;
@@ -197,10 +211,14 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
       // Probe-first runs vision and layer 0 before deciding, unless a window forces the backbone
       // or no cache exists (then only (0, 0) is valid anyway).
       if (window_left_ > 0 || opt_.probe == ProbeMode::LastProbe || !backbone_ready()) decide();
+      if (decided_ && rec_.decision.backbone == 1 && opt_.level1 == Level1Form::FirstCamera) model_.reuse_prefix_next();
       return decided_ && rec_.decision.backbone >= 2;
     case SegmentKind::LlmLayer: {
-      const int lb = decided_ ? rec_.decision.backbone : 0;
+      int lb = decided_ ? rec_.decision.backbone : 0;
       if (lb >= 2) return true;
+      // Level 1 `camera` runs every layer (the model reuses camera 0's rows itself); it leaves
+      // the layer-skip caches (u) as they are.
+      if (lb == 1 && opt_.level1 == Level1Form::FirstCamera) return false;
       if (seg.index == 0) return false;
       if (seg.index < L_ - 1) return lb == 1;
       // The last layer.
@@ -279,9 +297,14 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
         t0 = Clock::now();
         if (rec_.decision.backbone == 0 && finite) probe_.promote_last_to_anchor();
         rec_.scheduler_seconds += seconds_since(t0);
-      } else if (seg.index == L_ - 1 && rec_.decision.backbone == 0 && !keep_cache_) {
-        have_full_ = output_finite(seg, io);
-        full_tokens_ = static_cast<int>(io.output.rows());
+      } else if (seg.index == L_ - 1 && rec_.decision.backbone == 0) {
+        const bool finite = output_finite(seg, io);
+        // The model's first-camera cache was rewritten by this step, clean or not.
+        prefix_clean_ = finite && !keep_cache_;
+        if (!keep_cache_) {
+          have_full_ = finite;
+          full_tokens_ = static_cast<int>(io.output.rows());
+        }
       }
       break;
     case SegmentKind::HeadStep: {

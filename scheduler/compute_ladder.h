@@ -24,7 +24,14 @@ enum class ProbeMode {
 enum class Level1Form {
   ResidualDelta,  // input_of_last = h1_t + (u - h1_tau)   (default; docs/ARCHITECTURE.md)
   PlainReuse,     // input_of_last = u                      (ablation)
+  // Ours (`--level1 camera`): every layer runs, but camera 0's vision tokens and their rows of the
+  // causal LLM (a prefix) are reused from the last full step (VlaModel::enable_prefix_reuse), so
+  // level 1 sees a fresh frame of every other camera. Valid for one refresh after each full one
+  // (kFirstCameraRefreshes); a step at this level resets the age signal. CPU, last-probe only.
+  FirstCamera,
 };
+// `--level1 camera`: level-1 steps allowed between two full steps.
+constexpr int kFirstCameraRefreshes = 1;
 
 struct LadderOptions {
   ProbeMode probe = ProbeMode::ProbeFirst;
@@ -135,7 +142,10 @@ class ComputeLadder : public ExecutionHooks {
   bool have_deltas_ = false;
   int head_moves_ = 0;  // shift_deltas calls since the last full head (aligned head reuse)
   int window_left_ = 0, window_level_ = 0;
-  int since_full_ = 0;
+  int since_full_ = 0;     // steps since lB = 0 (the --max-reuse cap)
+  int since_backbone_ = 0; // steps since every backbone layer last ran (the age signal)
+  int camera_refreshes_ = 0;  // level-1 `camera` steps since lB = 0
+  bool prefix_clean_ = false; // the model's first-camera cache is from a finite full step
   int non_finite_ = 0;
   bool state_ok_ = true;
 };

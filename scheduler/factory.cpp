@@ -93,7 +93,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     const float v = static_cast<float>(parsed);
     if (!std::isfinite(v))
       throw Error("scheduler '" + excerpt(spec) + "': '" + excerpt(kv) +
-                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh)");
+                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh, refresh_l1)");
     if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
       p.rho[key[3] - '1'] = v;
@@ -114,6 +114,9 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     } else if (key == "age_fresh") {
       if (v <= 0.f) throw Error("scheduler '" + excerpt(spec) + "': age_fresh must be > 0 (steps since the full backbone / 4)");
       p.age_fresh = v;
+    } else if (key == "refresh_l1") {
+      if (v != 0.f && v != 1.f) throw Error("scheduler '" + excerpt(spec) + "': refresh_l1 must be 0 or 1");
+      p.refresh_l1 = v == 1.f;
     } else if (key == "img_fresh") {
       p.img_fresh = v;
     } else if (key == "grip") {
@@ -126,7 +129,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.trans_smooth = v;
     } else {
       throw Error("scheduler '" + excerpt(spec) + "': unknown threshold key '" + excerpt(key) +
-                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh)");
+                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh, refresh_l1)");
     }
   });
   for (int j = 1; j < 4; ++j)
@@ -150,7 +153,8 @@ ProbeMode parse_probe_mode(const std::string& s) {
 Level1Form parse_level1_form(const std::string& s) {
   if (s == "residual") return Level1Form::ResidualDelta;
   if (s == "plain") return Level1Form::PlainReuse;
-  throw Error("--level1 must be residual or plain, not '" + s + "'");
+  if (s == "camera") return Level1Form::FirstCamera;
+  throw Error("--level1 must be residual, plain or camera, not '" + s + "'");
 }
 
 int parse_head_reuse(const std::string& form, int executed_actions) {

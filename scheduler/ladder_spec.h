@@ -10,7 +10,7 @@ namespace evla::sched {
 
 struct LadderSpec {
   std::string probe = "probe-first";  // probe-first | last-probe
-  std::string level1 = "residual";    // residual | plain
+  std::string level1 = "residual";    // residual | plain | camera
   std::string head_reuse = "fixed";   // fixed | aligned | within
   int max_reuse = 0;                  // consecutive steps without a full backbone (0: no cap)
 

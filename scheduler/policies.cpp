@@ -67,7 +67,7 @@ Decision StridePolicy::decide(const Signals&, const ActionMask& m) {
 Decision ThresholdPolicy::teacher(const Signals& xi) const {
   Decision d;
   const float img = std::max(xi.img_front, xi.img_wrist);
-  if (xi.age >= p_.age_full) return {0, 0};
+  if (xi.age >= p_.age_full) return {p_.refresh_l1 ? 1 : 0, 0};
   const bool fresh = xi.v_grip > p_.grip_fresh || xi.v_rot > p_.rot_fresh || xi.v_trans > p_.trans_fresh ||
                      img > p_.img_fresh;
   if (fresh && xi.age >= p_.age_fresh) return {0, 0};

@@ -92,6 +92,10 @@ struct ThresholdParams {
   // (the gripper, rotation, fast travel or image-change rule above) is a full step, so the cached
   // backbone is renewed sooner in the goal-sensitive phases than age_full allows when calm.
   float age_fresh = INFINITY;
+  // Partial refresh (ours, off by default): the refresh that age_full asks for is lB = 1, which
+  // the ladder turns into a full step when level 1 is masked (with `--level1 camera`: every
+  // other refresh, docs/SCHEDULER.md).
+  bool refresh_l1 = false;
 };
 class ThresholdPolicy : public SchedulingPolicy {
  public:
