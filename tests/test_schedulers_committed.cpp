@@ -30,6 +30,7 @@ struct Committed {
   std::string file;  // under models/<model>/
   std::string spec;  // --scheduler
   bool aligned = false;
+  bool camera = false;  // trained with --level1 camera (then with --probe last-probe)
 };
 
 // The model's scheduler files, by name: every scheduler*.safetensors (learned) and threshold.txt.
@@ -39,10 +40,14 @@ std::vector<Committed> committed_schedulers(const fs::path& dir) {
     const std::string name = e.path().filename().string();
     if (name.rfind("scheduler", 0) == 0 && e.path().extension() == ".safetensors") {
       Committed c{name, "learned:" + e.path().string()};
-      // Trained under aligned head reuse: replayed with it (the info metadata says which).
+      // Trained under aligned head reuse or the level-1 form `camera`: replayed with it (the info
+      // metadata says which).
       const auto meta = SafeTensors::open(e.path().string()).metadata();
-      if (auto it = meta.find("info"); it != meta.end())
-        c.aligned = nlohmann::json::parse(it->second).value("head_reuse", "fixed") == "aligned";
+      if (auto it = meta.find("info"); it != meta.end()) {
+        const nlohmann::json info = nlohmann::json::parse(it->second);
+        c.aligned = info.value("head_reuse", "fixed") == "aligned";
+        c.camera = info.value("level1", "residual") == "camera";
+      }
       out.push_back(c);
     } else if (name == "threshold.txt") {
       std::ifstream f(e.path());
@@ -75,6 +80,10 @@ nlohmann::json replay(Policy& p, const Committed& c) {
   auto scheduler = sched::make_scheduling_policy(c.spec);
   sched::LadderOptions lopt;
   lopt.head_shift = c.aligned ? kExecute : 0;
+  if (c.camera) {
+    lopt.level1 = sched::Level1Form::FirstCamera;
+    lopt.probe = sched::ProbeMode::LastProbe;
+  }
   for (auto [task, seed] : {std::pair{sim::TaskId::PickPlace, 3}, std::pair{sim::TaskId::ConveyorPick, 5}}) {
     sim::EnvConfig ec;
     ec.task = task;

@@ -9,6 +9,7 @@
 
 #include "tests/vulkan_testing.h"
 #include "runtime/vulkan_graph.h"
+#include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 #include "tests/golden_check.h"
 #include "tests/head_reuse_check.h"
@@ -363,4 +364,13 @@ EVLA_VK_TEST("vulkan: head.state_since_vision feeds the head the change since th
       MESSAGE(std::string(golden) << " step " << t << ": device vs CPU " << e);
     }
   }
+}
+
+EVLA_VK_TEST("vulkan: the level-1 form camera is refused on the device with a clear error") {
+  auto p = Policy::load(test::data_path("golden_flow"), on_vulkan());
+  auto full = sched::make_scheduling_policy("full");
+  sched::LadderOptions o;
+  o.probe = sched::ProbeMode::LastProbe;
+  o.level1 = sched::Level1Form::FirstCamera;
+  CHECK_THROWS_WITH_AS(sched::ComputeLadder(p->model(), *full, o), doctest::Contains("--backend cpu"), Error);
 }

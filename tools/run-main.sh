@@ -7,7 +7,9 @@
 # committed learned scheduler, scheduler.safetensors, else the static stride-3), CADENCE (a policy
 # call every N control ticks, default 1), ENSEMBLE (temporal ensembling of the overlapping
 # chunks, default act:-0.5; docs/SIM.md), HEAD_REUSE (default aligned) and PROBE (default
-# last-probe: the settings the committed scheduler was trained under; docs/SCHEDULER.md), LATENCY
+# last-probe: the settings the committed scheduler was trained under; docs/SCHEDULER.md), LEVEL1
+# (the level-1 form; default: the one a learned scheduler file was trained under, from its info
+# metadata, else residual: tiny-gr00t-wrist's is camera, docs/SCHEDULER.md), LATENCY
 # (default flops: the robot-72ms device profile), BACKEND (cpu, auto or vulkan; default cpu: on a
 # machine with only lavapipe, Vulkan is much slower than the CPU; docs/VULKAN.md). Last, `evla bench
 # eval` times both on the same episodes, interleaved: the wall-clock ratio per call.
@@ -35,14 +37,22 @@ if [ -z "$sched" ]; then
   if [ -f "$model/scheduler.safetensors" ]; then sched="learned:$model/scheduler.safetensors"
   else sched="stride-3"; fi
 fi
+# The level-1 form a learned scheduler was trained under: its safetensors header's info metadata.
+trained_level1() {
+  local f="${1#learned:}" n
+  [ "$f" != "$1" ] && [ -f "$f" ] || { echo residual; return; }
+  n=$(od -An -t u8 -N 8 "$f" | tr -d ' ')
+  head -c $((8 + n)) "$f" | tail -c "$n" | jq -r '.__metadata__.info // "{}"' | jq -r '.level1 // "residual"'
+}
+level1="${LEVEL1:-$(trained_level1 "$sched")}"
 "$evla" info "$model"
 loop=(--call-every "$cadence" --ensemble "$ensemble" --latency "$latency" --backend "$backend")
 echo "== full compute"
 "$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler full "${loop[@]}"
-echo "== ElegantVLA scheduler: $sched (head reuse $head_reuse, $probe)"
+echo "== ElegantVLA scheduler: $sched (head reuse $head_reuse, $probe, level 1 $level1)"
 "$evla" eval --model "$model" --tasks all --episodes "$episodes" --scheduler "$sched" --head-reuse "$head_reuse" \
-  --probe "$probe" "${loop[@]}" --deviation
+  --probe "$probe" --level1 "$level1" "${loop[@]}" --deviation
 echo "== wall clock per call: full compute and the scheduler on the same episodes, interleaved"
 "$evla" bench eval --model "$model" --tasks all --episodes "$episodes" --scheduler full --scheduler "$sched" \
-  --head-reuse "$head_reuse" --probe "$probe" --call-every "$cadence" --ensemble "$ensemble" --latency "$latency" \
+  --head-reuse "$head_reuse" --probe "$probe" --level1 "$level1" --call-every "$cadence" --ensemble "$ensemble" --latency "$latency" \
   --backend "$backend"

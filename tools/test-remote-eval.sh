@@ -6,7 +6,7 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
 M=models/tiny-gr00t-wrist
-L="--head-reuse aligned --probe last-probe"
+L="--head-reuse aligned --probe last-probe --level1 camera"  # as the scheduler was trained
 E="--model $M --tasks pick_place,close_drawer --episodes 2 --seed 31 --call-every 1 --ensemble act:-0.5 --latency flops --threads 1"
 tmp=$(mktemp -d)
 pid=
