@@ -73,8 +73,9 @@ std::vector<std::string> scheduled_models() {
 
 constexpr int kExecute = 4;  // actions per call: 12 calls in 48 ticks
 
-// Two episodes (pick_place seed 3, conveyor_pick seed 5; 48 ticks each) under one scheduler.
-nlohmann::json replay(Policy& p, const Committed& c) {
+// Two episodes (pick_place seed 3, conveyor_pick seed 5; 48 ticks each, or only their first call
+// where `first_call_only`) under one scheduler.
+nlohmann::json replay(Policy& p, const Committed& c, bool first_call_only) {
   nlohmann::json out = nlohmann::json::array();
   const ModelConfig& cfg = p.model().config();
   auto scheduler = sched::make_scheduling_policy(c.spec);
@@ -91,7 +92,7 @@ nlohmann::json replay(Policy& p, const Committed& c) {
     ec.wrist_camera = cfg.image.cameras > 1;
     sim::Env env(ec);
     sim::RunnerOptions ro;
-    ro.max_ticks = 48;
+    ro.max_ticks = first_call_only ? kExecute : 48;
     ro.execute_actions = kExecute;
     ro.record_steps = true;
     eval::PolicyAgent agent(p, scheduler.get(), lopt, 60);
@@ -140,26 +141,29 @@ TEST_CASE("schedulers: every committed scheduler replays its recorded closed-loo
     opt.threads = 2;
     auto p = Policy::load(dir.string(), opt);
     const std::string record = test::data_path("schedulers/" + name + ".json");
+    std::ifstream rf(record);
+    REQUIRE_MESSAGE(bool(update || rf.good()), record << " is missing (regenerate: EVLA_UPDATE_GOLDEN=1 build/evla_tests "
+                                                   "-tc='schedulers: every committed scheduler*')");
+    nlohmann::json want = update ? nlohmann::json::object() : nlohmann::json::parse(rf);
+    REQUIRE_MESSAGE(bool(update || want.contains("isa")),
+                    record << ": no \"isa\" (the kernels' vector path it was recorded with)");
+    const std::string record_isa = update ? kernel_isa() : want["isa"].get<std::string>();
+    want.erase("isa");
+    // Exact replay only with the recording's summation order (same ISA path); otherwise a
+    // decision at a threshold's edge can flip and the episode take another path, so only each
+    // episode's first call (full compute, before any decision depends on a signal) is run and
+    // compared.
+    const bool exact = record_isa == kernel_isa();
+    INFO("recorded with " << record_isa << ", this build " << kernel_isa());
     nlohmann::json got = nlohmann::json::object();
-    for (const Committed& c : committed_schedulers(dir)) got[c.file] = replay(*p, c);
+    for (const Committed& c : committed_schedulers(dir)) got[c.file] = replay(*p, c, !exact);
     if (update) {
       nlohmann::json out = got;
       out["isa"] = kernel_isa();
       fs::create_directories(fs::path(record).parent_path());
       std::ofstream(record) << out.dump(1) << "\n";
+      want = got;
     }
-    std::ifstream rf(record);
-    REQUIRE_MESSAGE(rf.good(), record << " is missing (regenerate: EVLA_UPDATE_GOLDEN=1 build/evla_tests "
-                                         "-tc='schedulers: every committed scheduler*')");
-    nlohmann::json want = nlohmann::json::parse(rf);
-    REQUIRE_MESSAGE(want.contains("isa"), record << ": no \"isa\" (the kernels' vector path it was recorded with)");
-    const std::string record_isa = want["isa"];
-    want.erase("isa");
-    // Exact replay only with the recording's summation order (same ISA path); otherwise a
-    // decision at a threshold's edge can flip and the episode take another path, so only each
-    // episode's first call (full compute, before any decision depends on a signal) is compared.
-    const bool exact = record_isa == kernel_isa();
-    INFO("recorded with " << record_isa << ", this build " << kernel_isa());
     // The record names exactly the committed schedulers: a new, renamed or removed file needs a
     // new record.
     std::vector<std::string> got_names, want_names;
@@ -178,7 +182,7 @@ TEST_CASE("schedulers: every committed scheduler replays its recorded closed-loo
           REQUIRE(a.size() == b.size());
           CHECK(test::rel_error(a.data(), b.data(), a.size()) < 1e-4);
           CHECK(episodes[e]["levels"][0].dump() == w[e]["levels"][0].dump());
-          for (const auto& l : episodes[e]["levels"]) reused_calls += l[0].get<int>() > 0 || l[1].get<int>() > 0;
+          for (const auto& l : w[e]["levels"]) reused_calls += l[0].get<int>() > 0 || l[1].get<int>() > 0;
           ++replayed;
           continue;
         }
