@@ -14,19 +14,13 @@
 #include "runtime/random_model.h"
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
+#include "scripted_policy.h"
 #include "test_helpers.h"
 
 using namespace evla;
 using namespace evla::sched;
 
 namespace {
-
-struct Script : SchedulingPolicy {
-  std::vector<Decision> script;
-  size_t next = 0;
-  Decision decide(const Signals&, const ActionMask&) override { return script.at(next++); }
-  std::string name() const override { return "scripted"; }
-};
 
 PolicyOptions cpu2() {
   PolicyOptions o;
@@ -75,7 +69,7 @@ TEST_CASE("scheduler first camera: a level-1 step equals a full run on the cache
     mixed.pixels[0] = a.pixels[0];
     mixed = eval::OwnedObservation(mixed);  // re-point the views
 
-    Script s;
+    test::ScriptedPolicy s;
     s.script = {{0, 0}, {1, 0}};
     ScheduledPolicy sp(*p, s, camera_ladder());
     ActionChunk got = p->make_chunk();
@@ -149,7 +143,7 @@ TEST_CASE("scheduler first camera: one level-1 step between full ones; it resets
 TEST_CASE("scheduler first camera: a scripted second level-1 step in a row is masked") {
   auto p = Policy::load(test::data_path("golden_flow"), cpu2());
   eval::OwnedObservation obs = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  Script s;
+  test::ScriptedPolicy s;
   s.script = {{1, 0}};  // the first step: no cache yet
   {
     ScheduledPolicy sp(*p, s, camera_ladder());

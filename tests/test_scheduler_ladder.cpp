@@ -11,6 +11,7 @@
 #include "runtime/policy.h"
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
+#include "scripted_policy.h"
 #include "test_helpers.h"
 #include "tests/head_reuse_check.h"
 #include "eval/model_source.h"
@@ -21,13 +22,6 @@ using namespace evla::sched;
 namespace {
 
 // Plays back a fixed list of decisions; the ladder throws if one is masked.
-struct ScriptedPolicy : SchedulingPolicy {
-  std::vector<Decision> script;
-  size_t next = 0;
-  Decision decide(const Signals&, const ActionMask&) override { return script.at(next++); }
-  std::string name() const override { return "scripted"; }
-};
-
 struct Fixture {
   std::unique_ptr<Policy> policy;
   eval::OwnedObservation obs;
@@ -51,7 +45,7 @@ struct Fixture {
 
 TEST_CASE("scheduler: each level executes exactly its segments (probe-first)") {
   Fixture f;  // L = 4 layers, M = 4 steps: plan = vision, 4 layers, prepare, 4 steps
-  ScriptedPolicy sp;
+  test::ScriptedPolicy sp;
   sp.script = {{0, 0}, {1, 0}, {0, 1}, {0, 2}, {3, 0}, {3, 1}, {0, 0}};
   ScheduledPolicy s(*f.policy, sp);
   s.reset(1, 100);
@@ -78,7 +72,7 @@ TEST_CASE("scheduler: each level executes exactly its segments (probe-first)") {
 
 TEST_CASE("scheduler: last-probe skips the probe at reuse levels") {
   Fixture f;
-  ScriptedPolicy sp;
+  test::ScriptedPolicy sp;
   sp.script = {{0, 0}, {2, 0}, {4, 0}, {4, 0}, {4, 0}, {1, 0}};
   LadderOptions opt;
   opt.probe = ProbeMode::LastProbe;
@@ -98,7 +92,7 @@ TEST_CASE("scheduler: last-probe skips the probe at reuse levels") {
 
 TEST_CASE("scheduler: before any cache exists only (0, 0) is valid; masked choices are refused") {
   Fixture f;
-  ScriptedPolicy sp;
+  test::ScriptedPolicy sp;
   sp.script = {{1, 0}};
   ScheduledPolicy s(*f.policy, sp);
   s.reset(1, 100);
@@ -108,7 +102,7 @@ TEST_CASE("scheduler: before any cache exists only (0, 0) is valid; masked choic
 TEST_CASE("scheduler: level 1 with an unchanged observation reproduces the full output") {
   for (Level1Form form : {Level1Form::ResidualDelta, Level1Form::PlainReuse}) {
     Fixture f;
-    ScriptedPolicy sp;
+    test::ScriptedPolicy sp;
     sp.script = {{0, 0}, {1, 0}};
     LadderOptions opt;
     opt.level1 = form;
@@ -123,7 +117,7 @@ TEST_CASE("scheduler: level 1 with an unchanged observation reproduces the full 
 
 TEST_CASE("scheduler: level 1 follows a changed observation, z_bar reuse does not") {
   Fixture f;
-  ScriptedPolicy sp;
+  test::ScriptedPolicy sp;
   sp.script = {{0, 0}, {1, 0}, {0, 0}, {2, 0}};
   ScheduledPolicy s(*f.policy, sp);
   s.reset(3, 100);
@@ -142,7 +136,7 @@ TEST_CASE("scheduler: level 1 follows a changed observation, z_bar reuse does no
 TEST_CASE("scheduler: head reuse with deltas equal to the cached ones reproduces the full output") {
   for (const char* model : {"golden_flow", "golden_ddim"}) {
     Fixture f(model);
-    ScriptedPolicy sp;
+    test::ScriptedPolicy sp;
     sp.script = {{0, 0}, {0, 1}, {0, 2}};
     ScheduledPolicy s(*f.policy, sp);
     s.reset(5, 100);

@@ -15,6 +15,7 @@
 
 #include "runtime/policy.h"
 #include "scheduler/compute_ladder.h"
+#include "scripted_policy.h"
 #include "test_helpers.h"
 #include "eval/model_source.h"
 
@@ -30,13 +31,6 @@ Rows copy_rows(const Tensor& t) {
   for (int64_t r = 0; r < t.rows(); ++r) out[r].assign(t.row(r), t.row(r) + t.cols());
   return out;
 }
-
-struct Script : SchedulingPolicy {
-  std::vector<Decision> script;
-  size_t next = 0;
-  Decision decide(const Signals&, const ActionMask&) override { return script.at(next++); }
-  std::string name() const override { return "scripted"; }
-};
 
 // Forwards to the ladder and copies what the segments saw: layer 0's output, the last layer's
 // input as the segment read it (after the ladder rewrote it) and its output, head_prepare's z,
@@ -173,7 +167,7 @@ TEST_CASE("scheduler values: level 1 on a changed observation is the last layer 
     for (Level1Form form : {Level1Form::ResidualDelta, Level1Form::PlainReuse}) {
       INFO(model << (form == Level1Form::ResidualDelta ? " residual" : " plain"));
       Rig rig(model);
-      Script sp;
+      test::ScriptedPolicy sp;
       sp.script = {{0, 0}, {1, 0}, {1, 0}};
       LadderOptions opt;
       opt.level1 = form;
@@ -222,7 +216,7 @@ TEST_CASE("scheduler values: levels 2-4 reuse z_bar and its cross-attention K/V 
   for (const char* model : {"golden_flow", "golden_ddim"}) {
     INFO(model);
     Rig rig(model);
-    Script sp;
+    test::ScriptedPolicy sp;
     // 0 full; 1 lB 2 (one call); 2 lB 1 (refreshes z_bar); 3-4 lB 3 (two calls);
     // 5-7 lB 4 (three calls); 8 full. (Inside a window the policy is asked too.)
     sp.script = {{0, 0}, {2, 0}, {1, 0}, {3, 0}, {3, 0}, {4, 0}, {4, 0}, {4, 0}, {0, 0}};
@@ -281,7 +275,7 @@ TEST_CASE("scheduler values: a reused head step adds the delta of the last fresh
     Rig rig(model);
     const int M = rig.policy->model().config().head.steps;
     REQUIRE(M >= 3);
-    Script sp;
+    test::ScriptedPolicy sp;
     sp.script = {{0, 0}, {0, 1}, {0, 2}, {1, 1}, {0, 2}, {0, 0}, {2, 2}};
     ComputeLadder ladder(rig.policy->model(), sp, LadderOptions{});
     Spy spy(ladder, rig.policy->model().config());

@@ -7,6 +7,7 @@
 #include <map>
 #include <nlohmann/json.hpp>
 
+#include "tests/scripted_policy.h"
 #include "tests/vulkan_testing.h"
 #include "runtime/vulkan_graph.h"
 #include "scheduler/factory.h"
@@ -42,15 +43,6 @@ std::vector<float> golden_chunk(const char* name, const PolicyOptions& opt) {
   p->step(obs.view(), chunk);
   return chunk.data;
 }
-
-struct ScriptedPolicy : sched::SchedulingPolicy {
-  std::vector<sched::Decision> script;
-  size_t next = 0;
-  sched::Decision decide(const sched::Signals&, const sched::ActionMask&) override {
-    return script.at(next++);
-  }
-  std::string name() const override { return "scripted"; }
-};
 
 }  // namespace
 
@@ -119,7 +111,7 @@ __attribute__((noinline)) void check_ladder_parity(const char* model, sched::Lev
   cpu.threads = 2;
   std::unique_ptr<Policy> pols[2] = {Policy::load(test::data_path(model), cpu),
                                      Policy::load(test::data_path(model), on_vulkan())};
-  ScriptedPolicy scripts[2];
+  test::ScriptedPolicy scripts[2];
   std::vector<std::unique_ptr<sched::ScheduledPolicy>> runs;
   for (int b = 0; b < 2; ++b) {
     scripts[b].script = {{0, 0}, {1, 0}, {0, 1}, {0, 2}, {3, 0}, {3, 1}, {0, 0}, {4, 2}};
