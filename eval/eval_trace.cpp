@@ -37,7 +37,9 @@ CallTraceFile::CallTraceFile(const std::string& path) : path_(path), f_(path, st
   if (!f_) throw Error(path + ": cannot open the trace file for writing");
 }
 
-void CallTraceFile::write(const nlohmann::ordered_json& line) { f_ << line.dump() << '\n'; }
+void CallTraceFile::write(const nlohmann::ordered_json& line) { write_line(line.dump()); }
+
+void CallTraceFile::write_line(const std::string& dumped) { f_ << dumped << '\n'; }
 
 void CallTraceFile::close() {
   f_.flush();

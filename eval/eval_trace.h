@@ -25,6 +25,8 @@ class CallTraceFile {
   // Truncates path; throws Error if it cannot be opened.
   explicit CallTraceFile(const std::string& path);
   void write(const nlohmann::ordered_json& line);
+  // One line already dumped (gathered from another rank).
+  void write_line(const std::string& dumped);
   // Flushes; throws Error if any write failed.
   void close();
 

@@ -19,7 +19,8 @@ done
 pkgs=(cmake ninja-build g++ pkg-config ccache libeigen3-dev libopenblas-dev nlohmann-json3-dev
       libcli11-dev doctest-dev libstb-dev libode-dev libbenchmark-dev libmsgpack-cxx-dev libboost-dev
       cppzmq-dev libzmq3-dev pybind11-dev python3-dev python3-numpy libvulkan-dev glslang-tools mesa-vulkan-drivers vulkan-validationlayers vulkan-tools
-      clang libclang-rt-14-dev jq)  # clang: the libFuzzer targets (tools/fuzz); jq: tools/results, tools/run-main.sh
+      clang libclang-rt-14-dev jq libopenmpi-dev openmpi-bin)  # clang: the libFuzzer targets (tools/fuzz); jq: tools/results, tools/run-main.sh
+# libopenmpi-dev, openmpi-bin: evla eval under mpirun (docs/SCALING.md)
 # matplotlib: bench-report plots; websockets, msgpack: tools/python/serve_client.py (evla serve);
 # zmq, msgpack: tools/python/gr00t_client.py (evla serve --protocol gr00t)
 [ "$clients" = 1 ] && pkgs+=(python3-venv)

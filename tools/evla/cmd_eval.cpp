@@ -1,6 +1,7 @@
 // evla eval: closed-loop evaluation of a model (optionally with a scheduler) on the simulator's
 // tasks: success with a 95% Wilson interval, FLOPs per step and speedup, latency and Hz, level
 // histograms and the action deviation from full compute; --json / --markdown write the table.
+#include <algorithm>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -23,6 +24,7 @@
 #include "eval/trace.h"
 #include "eval/labeling_agent.h"
 #include "eval/policy_agent.h"
+#include "eval/ranks.h"
 #include "eval/remote_agent.h"
 #include "eval/schedule_plot.h"
 #include "serve/latency.h"
@@ -86,6 +88,73 @@ nlohmann::json to_json(const TaskResult& r) {
           {"per_episode", r.per_episode}};
 }
 
+// AgentStats through JSON (doubles round-trip exactly): one episode's figures gathered from a rank.
+nlohmann::json stats_json(const AgentStats& s) {
+  return {{"backbone_hist", s.backbone_hist}, {"head_hist", s.head_hist}, {"calls", s.calls},
+          {"forced_full", s.forced_full}, {"flops", s.flops}, {"wall_s", s.wall_s},
+          {"scheduler_flops", s.scheduler_flops}, {"deviation_sum", s.deviation_sum},
+          {"deviation_calls", s.deviation_calls}};
+}
+AgentStats stats_from_json(const nlohmann::json& j) {
+  AgentStats s;
+  s.backbone_hist = j.at("backbone_hist").get<decltype(s.backbone_hist)>();
+  s.head_hist = j.at("head_hist").get<decltype(s.head_hist)>();
+  s.calls = j.at("calls");
+  s.forced_full = j.at("forced_full");
+  s.flops = j.at("flops");
+  s.wall_s = j.at("wall_s");
+  s.scheduler_flops = j.at("scheduler_flops");
+  s.deviation_sum = j.at("deviation_sum");
+  s.deviation_calls = j.at("deviation_calls");
+  return s;
+}
+
+// One episode's outcome: what the task's row sums. Folded in episode order, on one rank or on rank
+// 0 after a gather, so that every rank count gives the same sums.
+struct EpisodeOutcome {
+  int index = 0;
+  bool success = false, plotted = false;
+  double sim_seconds = 0;
+  AgentStats stats;
+  nlohmann::json per_episode;
+  double success_flops = 0, success_full_flops = 0;
+  int64_t success_calls = 0;
+  std::vector<std::string> call_lines;  // --calls lines of this episode, dumped
+};
+
+nlohmann::json outcome_json(const EpisodeOutcome& o) {
+  return {{"index", o.index}, {"success", o.success}, {"plotted", o.plotted}, {"sim_seconds", o.sim_seconds},
+          {"stats", stats_json(o.stats)}, {"per_episode", o.per_episode}, {"success_flops", o.success_flops},
+          {"success_full_flops", o.success_full_flops}, {"success_calls", o.success_calls},
+          {"call_lines", o.call_lines}};
+}
+EpisodeOutcome outcome_from_json(const nlohmann::json& j) {
+  EpisodeOutcome o;
+  o.index = j.at("index");
+  o.success = j.at("success");
+  o.plotted = j.at("plotted");
+  o.sim_seconds = j.at("sim_seconds");
+  o.stats = stats_from_json(j.at("stats"));
+  o.per_episode = j.at("per_episode");
+  o.success_flops = j.at("success_flops");
+  o.success_full_flops = j.at("success_full_flops");
+  o.success_calls = j.at("success_calls");
+  o.call_lines = j.at("call_lines").get<std::vector<std::string>>();
+  return o;
+}
+
+// Every rank's outcomes of one task on rank 0, in episode order (this rank's alone without MPI).
+std::vector<EpisodeOutcome> gather_outcomes(const Ranks& ranks, std::vector<EpisodeOutcome> mine) {
+  if (!ranks.distributed()) return mine;
+  nlohmann::json j = nlohmann::json::array();
+  for (const auto& o : mine) j.push_back(outcome_json(o));
+  std::vector<EpisodeOutcome> all;
+  for (const std::string& part : ranks.gather(j.dump()))
+    for (const auto& o : nlohmann::json::parse(part)) all.push_back(outcome_from_json(o));
+  std::sort(all.begin(), all.end(), [](const EpisodeOutcome& a, const EpisodeOutcome& b) { return a.index < b.index; });
+  return all;
+}
+
 // --plot: the schedule timeline and the rollout's front-camera contact sheet of one episode.
 void write_episode_plots(const std::string& task, const sim::EpisodeResult& er, const EvalAgent& agent,
                          double full_flops, int image_size, int& written) {
@@ -137,12 +206,23 @@ nlohmann::json wire_summary(WireTimes t) {
           {"added", summary(added)}};
 }
 
-int run_eval() {
+// Where this rank is, for the message that ends an MPI job when one rank fails.
+std::string rank_position;
+
+int run_eval_here(const Ranks& ranks) {
   if (args.episodes < 1) throw Error("--episodes must be >= 1");
+  if (ranks.distributed()) {
+    for (const auto& [given, why] : {std::pair{!args.trace.empty(), "--trace"}, std::pair{!args.remote.empty(), "--remote"}})
+      if (given)
+        throw Error(std::string(why) + " under mpirun: one process only (run it without mpirun; docs/SCALING.md)");
+  }
+  const bool root = ranks.root();
   if (args.plot_episodes < 0) throw Error("--plot-episodes must be >= 0");
   // Output files are checked before the evaluation runs (they are written at its end).
-  check_output_path("--json", args.json);
-  check_output_path("--markdown", args.markdown);
+  if (root) {
+    check_output_path("--json", args.json);
+    check_output_path("--markdown", args.markdown);
+  }
   if (!args.plot.empty()) sim::ensure_writable_dir(args.plot);
   if (args.label_every_tick && args.record_expert.empty())
     throw Error("--label-every-tick labels recordings: it needs --record-expert DIR");
@@ -155,7 +235,7 @@ int run_eval() {
     sim::ensure_writable_dir(args.record_expert);
   }
   std::unique_ptr<CallTraceFile> calls;
-  if (!args.calls.empty()) calls = std::make_unique<CallTraceFile>(args.calls);
+  if (!args.calls.empty() && root) calls = std::make_unique<CallTraceFile>(args.calls);
   int64_t call_lines = 0;
   std::unique_ptr<TraceWriter> trace;
   if (!args.trace.empty()) {
@@ -213,10 +293,14 @@ int run_eval() {
   if (args.execute_actions < 1) throw Error("--execute-actions must be >= 1");
 
   const ModelConfig& c = policy->model().config();
-  std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g, %d actions per call, ensemble %s%s\n",
+  if (root)
+    std::printf("evla eval: model %s, scheduler %s (%s, level 1 %s, head reuse %s), %d episodes/task from seed %lld, variant %s, latency %s, noise scale %g, %d actions per call, ensemble %s%s\n",
               c.name.c_str(), args.scheduler.c_str(), args.ladder.probe.c_str(), args.ladder.level1.c_str(), args.ladder.head_reuse.c_str(), args.episodes,
               static_cast<long long>(args.seed), args.variant.c_str(), args.latency.c_str(), policy->noise_scale(),
               args.execute_actions, sim::ensemble_name(ensemble).c_str(), args.replan_on_grip ? " (replan on gripper change)" : "");
+  if (ranks.distributed() && root)
+    std::printf("evla eval: %d ranks, episodes split by index (rank r runs episodes e with e %% %d == r)\n", ranks.size(),
+                ranks.size());
   std::vector<TaskResult> results;
   WireTimes wire;
   for (sim::TaskId task : tasks) {
@@ -246,15 +330,13 @@ int run_eval() {
     r.task = sim::task_name(task);
     r.full_flops = full;
     uint64_t episode_seed = 0;
-    if (calls || trace)
+    std::vector<std::string> episode_lines;  // --calls lines of the running episode
+    if (!args.calls.empty() || trace)
       agent.on_record = [&](const sched::StepRecord& rec) {
         const nlohmann::ordered_json line = call_trace_json(
             r.task, episode_seed, static_cast<int>(agent.episode_records().size()) - 1, rec, agent.last_wall_s(),
             agent.last_deviation());
-        if (calls) {
-          calls->write(line);
-          call_lines++;
-        }
+        if (!args.calls.empty()) episode_lines.push_back(line.dump());
         if (trace)
           add_policy_call(*trace, trace_calls++, static_cast<PolicyAgent&>(agent), policy->model(), line,
                           scheduler != nullptr);
@@ -272,10 +354,20 @@ int run_eval() {
       rinfo.labels = "expert";
       rinfo.label_every_tick = args.label_every_tick;
     }
-    for (int e = 0; e < args.episodes; ++e) {
+    std::vector<EpisodeOutcome> mine;
+    int successes_here = 0;
+    // Fault injection for the tests of a failing rank (docs/SCALING.md): the episode of this seed throws.
+    const char* fault = std::getenv("EVLA_EVAL_FAULT_EPISODE");
+    const long long fault_seed = fault && *fault ? std::atoll(fault) : -1;
+    for (int e = ranks.rank(); e < args.episodes; e += ranks.size()) {
       episode_seed = static_cast<uint64_t>(args.seed + e);
+      rank_position = "task " + r.task + ", episode seed " + std::to_string(episode_seed) + ": ";
       const bool plot = !args.plot.empty() && e < args.plot_episodes;
       ro.record_steps = ro.record_images = plot || labeler;  // frames: plotted or recorded episodes
+      agent.stats() = AgentStats{};  // this episode's figures alone
+      episode_lines.clear();
+      if (fault_seed >= 0 && episode_seed == static_cast<uint64_t>(fault_seed))
+        throw Error("EVLA_EVAL_FAULT_EPISODE: the injected failure of episode seed " + std::to_string(fault_seed));
       const double episode_ts = trace ? trace->now_us() : 0.0;
       sim::EpisodeResult er = labeler ? sim::run_episode(env, *labeler, episode_seed, ro)
                                       : sim::run_episode(env, agent, episode_seed, ro);
@@ -284,27 +376,52 @@ int run_eval() {
                         trace->now_us() - episode_ts, TraceWriter::kEpisodeTid,
                         {{"task", r.task}, {"episode", episode_seed}, {"success", er.success},
                          {"calls", agent.episode_records().size()}});
-      if (plot) write_episode_plots(r.task, er, agent, full, ec.image_size, plots);
+      int plotted = 0;
+      if (plot) write_episode_plots(r.task, er, agent, full, ec.image_size, plotted);
       if (labeler)
         sim::write_episode((std::filesystem::path(args.record_expert) / r.task / ("ep_" + std::to_string(episode_seed))).string(), er,
                            rinfo, true);
-      r.episodes++;
-      r.successes += er.success;
-      r.sim_seconds += er.sim_time_s;
+      EpisodeOutcome o;
+      o.index = e;
+      o.success = er.success;
+      o.plotted = plotted > 0;
+      o.sim_seconds = er.sim_time_s;
+      o.stats = agent.stats();
       double episode_flops = 0;
       for (const auto& rec : agent.episode_records()) episode_flops += rec.flops;
-      r.per_episode.push_back({{"seed", episode_seed}, {"success", er.success},
-                               {"calls", agent.episode_records().size()}, {"flops", episode_flops}});
+      const auto n_calls = static_cast<int64_t>(agent.episode_records().size());
+      o.per_episode = {{"seed", episode_seed}, {"success", er.success}, {"calls", n_calls}, {"flops", episode_flops}};
       if (er.success) {
-        for (const auto& rec : agent.episode_records()) r.success_flops += rec.flops;
-        r.success_calls += static_cast<int64_t>(agent.episode_records().size());
-        r.success_full_flops += full * double(agent.episode_records().size());
+        o.success_flops = episode_flops;
+        o.success_calls = n_calls;
+        o.success_full_flops = full * double(n_calls);
       }
-      std::fprintf(stderr, "\r  %-14s episode %d/%d, %d successes", r.task.c_str(), e + 1, args.episodes, r.successes);
+      o.call_lines = std::move(episode_lines);
+      mine.push_back(std::move(o));
+      successes_here += er.success;
+      if (root)
+        std::fprintf(stderr, "\r  %-14s episode %d/%d, %d successes%s", r.task.c_str(), e + 1, args.episodes,
+                     successes_here, ranks.distributed() ? " (rank 0's share)" : "");
     }
-    std::fprintf(stderr, "\n");
+    if (root) std::fprintf(stderr, "\n");
+    // The task's row: every episode's outcome folded in episode order (gathered on rank 0).
+    for (EpisodeOutcome& o : gather_outcomes(ranks, std::move(mine))) {
+      r.episodes++;
+      r.successes += o.success;
+      r.sim_seconds += o.sim_seconds;
+      r.stats.merge(o.stats);
+      r.per_episode.push_back(o.per_episode);
+      r.success_flops += o.success_flops;
+      r.success_calls += o.success_calls;
+      r.success_full_flops += o.success_full_flops;
+      plots += o.plotted;
+      if (calls)
+        for (const std::string& line : o.call_lines) {
+          calls->write_line(line);
+          call_lines++;
+        }
+    }
     sim::wilson_interval(r.successes, r.episodes, r.lo, r.hi);
-    r.stats = agent.stats();
     results.push_back(r);
     if (remote) {
       const WireTimes& t = static_cast<RemoteAgent&>(agent).times();
@@ -313,6 +430,8 @@ int run_eval() {
       wire.policy.insert(wire.policy.end(), t.policy.begin(), t.policy.end());
     }
   }
+  rank_position.clear();
+  if (!root) return 0;  // rank 0 reports
   TaskResult all;
   all.task = "average";
   double speed_num = 0;
@@ -398,6 +517,17 @@ int run_eval() {
     if (!why.empty()) throw Error(args.markdown + ": " + why);
   }
   return 0;
+}
+
+int run_eval() {
+  const Ranks& ranks = Ranks::world();
+  if (!ranks.distributed()) return run_eval_here(ranks);
+  // One failing rank ends the job (the others would wait in the gather) with where it was.
+  try {
+    return run_eval_here(ranks);
+  } catch (const std::exception& e) {
+    ranks.abort("evla eval: " + rank_position + e.what());
+  }
 }
 
 Registrar reg{"eval",

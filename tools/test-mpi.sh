@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# The MPI tests (ctest runs them when the build has MPI): evla eval under `mpirun -np 2` writes the
+# same JSON, markdown, --calls lines and plots as one process (timing fields aside), `-np 1` as a
+# plain run; a rank that fails ends the job with a message naming its rank and episode, not a hang;
+# --trace is refused under mpirun. Usage: tools/test-mpi.sh EVLA [MPIEXEC]
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+evla="${1:?usage: tools/test-mpi.sh EVLA [MPIEXEC]}"
+mpiexec="${2:-mpirun}"
+command -v jq >/dev/null || { echo "test-mpi: jq not found (apt-get install jq)" >&2; exit 1; }
+launch=("$mpiexec" --oversubscribe)
+[ "$(id -u)" -eq 0 ] && launch+=(--allow-run-as-root)
+export OPENBLAS_NUM_THREADS=1
+tmp="$(mktemp -d)"
+trap 'rm -rf "$tmp"' EXIT
+model="$here/models/tiny-gr00t-wrist"
+args=(eval --model "$model" --tasks pick_place,conveyor_pick --episodes 3 --seed 21 --threads 1 --latency flops
+      --scheduler "learned:$model/scheduler.safetensors" --level1 camera --probe last-probe --head-reuse aligned
+      --call-every 1 --ensemble act:-0.5 --deviation --plot-episodes 2)
+run() {  # run NAME LAUNCHER...: one evaluation writing every output into $tmp/NAME
+  local name="$1"; shift
+  mkdir -p "$tmp/$name.plots"
+  timeout 300 "$@" "$evla" "${args[@]}" --json "$tmp/$name.json" --markdown "$tmp/$name.md" \
+    --calls "$tmp/$name.calls" --plot "$tmp/$name.plots" > "$tmp/$name.out" 2>&1 ||
+    { cat "$tmp/$name.out" >&2; echo "test-mpi: FAIL: the $name run failed" >&2; exit 1; }
+}
+fail() { echo "test-mpi: FAIL: $*" >&2; exit 1; }
+# Fields that depend on timing: per-call wall time, latency and Hz.
+json_view() { jq -S 'del(.tasks[].latency_ms, .tasks[].hz)' "$1"; }
+calls_view() { jq -c 'del(.wall_ms)' "$1"; }
+md_view() { sed -E 's/\| [0-9.]+ \| [0-9.]+ \| ([^|]*) \|$/| \1 |/' "$1"; }
+plots_view() { (cd "$1" && md5sum $(ls | sort)); }
+run one
+run np1 "${launch[@]}" -np 1
+run np2 "${launch[@]}" -np 2
+[ "$(jq '.tasks | length' "$tmp/one.json")" = 3 ] || fail "one.json has no 2 task rows + average"
+[ "$(wc -l < "$tmp/one.calls")" -gt 100 ] || fail "one.calls has too few call lines"
+[ "$(ls "$tmp/one.plots" | wc -l)" = 8 ] || fail "expected 8 plot files (2 tasks x 2 episodes x 2), got $(ls "$tmp/one.plots" | wc -l)"
+for n in np1 np2; do
+  diff <(json_view "$tmp/one.json") <(json_view "$tmp/$n.json") || fail "$n: JSON differs from one process"
+  diff <(calls_view "$tmp/one.calls") <(calls_view "$tmp/$n.calls") >/dev/null || fail "$n: --calls lines differ"
+  diff <(md_view "$tmp/one.md") <(md_view "$tmp/$n.md") || fail "$n: markdown differs"
+  diff <(plots_view "$tmp/one.plots") <(plots_view "$tmp/$n.plots") || fail "$n: plots differ"
+done
+grep -q "2 ranks, episodes split by index" "$tmp/np2.out" || fail "np2 does not say it ran on 2 ranks"
+grep -q "ranks" "$tmp/one.out" && fail "a plain run mentions ranks"
+# A failing rank: episode index 1 (seed 22) runs on rank 1.
+set +e
+EVLA_EVAL_FAULT_EPISODE=22 timeout 120 "${launch[@]}" -np 2 "$evla" "${args[@]}" > "$tmp/fault.out" 2>&1
+rc=$?
+set -e
+[ "$rc" = 124 ] && fail "a failing rank left the job hanging"
+[ "$rc" != 0 ] || fail "a failing rank ended with exit status 0"
+grep -q "rank 1 of 2: evla eval: task pick_place, episode seed 22: EVLA_EVAL_FAULT_EPISODE" "$tmp/fault.out" ||
+  { cat "$tmp/fault.out" >&2; fail "the failure does not name rank 1 and episode seed 22"; }
+set +e
+timeout 120 "${launch[@]}" -np 2 "$evla" "${args[@]}" --trace "$tmp/t.json" > "$tmp/trace.out" 2>&1
+rc=$?
+set -e
+[ "$rc" != 0 ] && grep -q -- "--trace under mpirun" "$tmp/trace.out" || fail "--trace under mpirun was not refused"
+echo "test-mpi: eval under mpirun -np 1 and -np 2 equals one process (JSON, markdown, calls, plots); a failing rank is named"
