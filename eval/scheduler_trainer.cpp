@@ -2,6 +2,8 @@
 
 #include <chrono>
 #include <cmath>
+#include <cstring>
+#include <type_traits>
 #include <cstdio>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -14,6 +16,7 @@
 #include "sim/runner.h"
 #include "sim/tasks.h"
 #include "eval/policy_agent.h"
+#include "eval/ranks.h"
 
 namespace evla::eval {
 namespace {
@@ -37,6 +40,56 @@ void save_checkpoint(const std::string& path, const sched::ActorCritic& net, con
   net.save(path, info.dump());
 }
 
+// One rollout episode's share of an iteration: its decisions and the row's sums.
+struct EpisodeRollout {
+  std::vector<sched::Transition> transitions;
+  bool success = false;
+  double flops = 0, full = 0;
+};
+static_assert(std::is_trivially_copyable_v<sched::Transition>, "transitions are gathered as bytes");
+
+std::string pack(const EpisodeRollout& e) {
+  std::string b(sizeof(uint64_t) + 2 * sizeof(double) + 1, '\0');
+  const uint64_t n = e.transitions.size();
+  char* p = b.data();
+  std::memcpy(p, &n, sizeof n);
+  std::memcpy(p + 8, &e.flops, 8);
+  std::memcpy(p + 16, &e.full, 8);
+  p[24] = e.success ? 1 : 0;
+  b.append(reinterpret_cast<const char*>(e.transitions.data()), n * sizeof(sched::Transition));
+  return b;
+}
+EpisodeRollout unpack(const std::string& b) {
+  EpisodeRollout e;
+  uint64_t n = 0;
+  if (b.size() < 25) throw Error("train-scheduler: a gathered rollout is truncated");
+  std::memcpy(&n, b.data(), 8);
+  std::memcpy(&e.flops, b.data() + 8, 8);
+  std::memcpy(&e.full, b.data() + 16, 8);
+  e.success = b[24] != 0;
+  if (b.size() != 25 + n * sizeof(sched::Transition)) throw Error("train-scheduler: a gathered rollout has the wrong size");
+  e.transitions.resize(n);
+  std::memcpy(e.transitions.data(), b.data() + 25, n * sizeof(sched::Transition));
+  return e;
+}
+
+// The networks' weights from rank 0 to every rank (after rank 0's update).
+void broadcast_weights(const Ranks& ranks, sched::ActorCritic& net) {
+  if (!ranks.distributed()) return;
+  for (sched::Mlp* m : {&net.pi, &net.vf}) {
+    std::vector<float>& w = m->params();
+    std::string bytes(reinterpret_cast<const char*>(w.data()), w.size() * sizeof(float));
+    bytes = ranks.broadcast(bytes);
+    if (bytes.size() != w.size() * sizeof(float)) throw Error("train-scheduler: broadcast weights of the wrong size");
+    std::memcpy(w.data(), bytes.data(), bytes.size());
+  }
+}
+
+// The sampling stream of rollout episode `episode`: fixed by the seed and the episode's index.
+uint64_t sampler_seed(int64_t seed, int64_t episode) {
+  return static_cast<uint64_t>(seed) * 1000003ull + static_cast<uint64_t>(episode);
+}
+
 }  // namespace
 
 float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const sched::Decision& teacher,
@@ -55,7 +108,12 @@ void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool succ
   buffer.back().done = true;
 }
 
-TrainerReport train_scheduler(const TrainerOptions& o) {
+namespace {
+
+// Where this rank is, for the message that ends an MPI job when one rank fails.
+std::string rank_position;
+
+TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
   if (o.stage != 1 && o.stage != 2) throw Error("--stage must be 1 or 2");
   if (o.model.empty()) throw Error("--model is required");
   PolicyOptions popt;
@@ -104,7 +162,7 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
     slots.push_back(std::move(s));
   }
   std::ofstream log;
-  if (!o.log.empty()) {
+  if (!o.log.empty() && ranks.root()) {
     log.open(o.log, std::ios::app);
     if (!log) throw Error(o.log + ": cannot open the training log for appending");
   }
@@ -118,28 +176,67 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
   int64_t episode_counter = int64_t(start_iteration) * 1000;
   const auto t_start = clock_type::now();
   for (int it = start_iteration; it < o.iterations; ++it) {
-    ppo.buffer().clear();
     int episodes = 0, successes = 0;
     double flops = 0, full = 0, ret = 0;
-    while (static_cast<int>(ppo.buffer().size()) < o.ppo.n_steps) {
-      TaskSlot& slot = slots[episode_counter % slots.size()];
+    // Rounds of one episode per rank (rank r runs episode counter + r); rank 0 takes the
+    // episodes in index order until n_steps decisions, so the batch is the same whatever the
+    // rank count (episodes past it are run again next iteration, as one process would).
+    std::vector<sched::Transition> batch;
+    bool filled = false;
+    while (!filled) {
+      const int64_t episode = episode_counter + ranks.rank();
+      TaskSlot& slot = slots[episode % slots.size()];
       ro.profile = sim::device_profile(o.profile, slot.full_flops);
       PolicyAgent agent(*policy, &sampler, lopt, slot.max_calls);
-      const size_t first = ppo.buffer().size();
+      ppo.buffer().clear();
+      EpisodeRollout mine;
       // Reward of each decision from the step's record (FLOPs, levels, teacher).
       agent.on_record = [&](const sched::StepRecord& r) {
-        if (r.forced_full || ppo.buffer().size() == first) return;  // no decision was sampled
+        if (r.forced_full || ppo.buffer().empty()) return;  // no decision was sampled
         ppo.buffer().back().reward = decision_reward(o, r, teacher.teacher(r.xi), slot.full_flops);
-        flops += r.flops;
-        full += slot.full_flops;
+        mine.flops += r.flops;
+        mine.full += slot.full_flops;
       };
-      const uint64_t seed = static_cast<uint64_t>(o.seed + episode_counter++);
+      sampler.reseed(sampler_seed(o.seed, episode));
+      const uint64_t seed = static_cast<uint64_t>(o.seed + episode);
+      rank_position = "iteration " + std::to_string(it + 1) + ", episode seed " + std::to_string(seed) + ": ";
       sim::EpisodeResult er = sim::run_episode(*slot.env, agent, seed, ro);
-      end_episode(ppo.buffer(), first, er.success, o.r_succ);
-      for (size_t i = first; i < ppo.buffer().size(); ++i) ret += ppo.buffer()[i].reward;
-      ++episodes;
-      successes += er.success;
+      end_episode(ppo.buffer(), 0, er.success, o.r_succ);
+      mine.success = er.success;
+      mine.transitions = ppo.buffer();
+      int64_t taken = 0;
+      if (ranks.root()) {
+        for (const std::string& part : ranks.gather(pack(mine))) {
+          if (filled) break;
+          const EpisodeRollout e = ranks.distributed() ? unpack(part) : std::move(mine);
+          for (const auto& t : e.transitions) ret += t.reward;
+          batch.insert(batch.end(), e.transitions.begin(), e.transitions.end());
+          flops += e.flops;
+          full += e.full;
+          ++episodes;
+          successes += e.success;
+          ++taken;
+          filled = static_cast<int>(batch.size()) >= o.ppo.n_steps;
+        }
+      } else {
+        ranks.gather(pack(mine));
+      }
+      // How many episodes rank 0 took, and whether the batch is full (negative).
+      int64_t decision = filled ? -taken - 1 : taken;
+      if (ranks.distributed()) {
+        std::string b(reinterpret_cast<const char*>(&decision), sizeof decision);
+        b = ranks.broadcast(b);
+        std::memcpy(&decision, b.data(), sizeof decision);
+      }
+      filled = decision < 0;
+      episode_counter += filled ? -decision - 1 : decision;
     }
+    rank_position.clear();
+    if (!ranks.root()) {
+      broadcast_weights(ranks, net);  // rank 0's update
+      continue;
+    }
+    ppo.buffer() = std::move(batch);
     ppo.compute_returns(0.f);
     sched::UpdateStats us = ppo.update(update_rng);
     const double elapsed = std::chrono::duration<double>(clock_type::now() - t_start).count();
@@ -187,8 +284,22 @@ TrainerReport train_scheduler(const TrainerOptions& o) {
       if (!log) throw Error(o.log + ": write failed (disk full?)");
     }
     save_checkpoint(o.out, net, ppo, it + 1, o);
+    broadcast_weights(ranks, net);
   }
   return rep;
+}
+
+}  // namespace
+
+TrainerReport train_scheduler(const TrainerOptions& o) {
+  const Ranks& ranks = Ranks::world();
+  if (!ranks.distributed()) return train_here(o, ranks);
+  // One failing rank ends the job (the others would wait in the gather) with where it was.
+  try {
+    return train_here(o, ranks);
+  } catch (const std::exception& e) {
+    ranks.abort("train-scheduler: " + rank_position + e.what());
+  }
 }
 
 }  // namespace evla::eval

@@ -32,6 +32,9 @@ class PpoSamplingPolicy : public SchedulingPolicy {
   std::string name() const override { return "learned (sampling)"; }
   double flops() const override { return net_.pi.flops(); }
   int64_t decisions() const { return decisions_; }
+  // A fresh sampling stream (the trainer seeds one per episode, so a rollout does not depend on
+  // which process ran the episodes before it).
+  void reseed(uint64_t seed) { rng_ = Rng64(seed); }
 
  private:
   ActorCritic& net_;

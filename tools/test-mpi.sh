@@ -2,7 +2,8 @@
 # The MPI tests (ctest runs them when the build has MPI): evla eval under `mpirun -np 2` writes the
 # same JSON, markdown, --calls lines and plots as one process (timing fields aside), `-np 1` as a
 # plain run; a rank that fails ends the job with a message naming its rank and episode, not a hang;
-# --trace is refused under mpirun. Usage: tools/test-mpi.sh EVLA [MPIEXEC]
+# --trace is refused under mpirun; evla train-scheduler on 2 ranks writes the same weights and log
+# as one process, also when resumed from a checkpoint. Usage: tools/test-mpi.sh EVLA [MPIEXEC]
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 evla="${1:?usage: tools/test-mpi.sh EVLA [MPIEXEC]}"
@@ -58,4 +59,26 @@ timeout 120 "${launch[@]}" -np 2 "$evla" "${args[@]}" --trace "$tmp/t.json" > "$
 rc=$?
 set -e
 [ "$rc" != 0 ] && grep -q -- "--trace under mpirun" "$tmp/trace.out" || fail "--trace under mpirun was not refused"
-echo "test-mpi: eval under mpirun -np 1 and -np 2 equals one process (JSON, markdown, calls, plots); a failing rank is named"
+# train-scheduler: rollouts split across 2 ranks, rank 0's update broadcast; then resumed.
+targs=(train-scheduler --model "$model" --stage 1 --n-steps 96 --tasks pick_place,conveyor_pick --eval-every 1
+       --eval-episodes 1 --threads 1 --call-every 4 --seed 1234567)
+train() {  # train NAME ITERATIONS [--resume FILE] LAUNCHER...
+  local name="$1" its="$2"; shift 2
+  local extra=()
+  if [ "${1:-}" = --resume ]; then extra=(--resume "$2"); shift 2; fi
+  timeout 300 "$@" "$evla" "${targs[@]}" --iterations "$its" "${extra[@]}" --out "$tmp/$name.safetensors" \
+    --log "$tmp/$name.jsonl" > "$tmp/$name.out" 2>&1 ||
+    { cat "$tmp/$name.out" >&2; fail "the $name training failed"; }
+}
+train t_one 2
+train t_np2 2 "${launch[@]}" -np 2
+cmp "$tmp/t_one.safetensors" "$tmp/t_np2.safetensors" || fail "train-scheduler: 2 ranks wrote other weights than one process"
+diff <(jq -c 'del(.seconds)' "$tmp/t_one.jsonl") <(jq -c 'del(.seconds)' "$tmp/t_np2.jsonl") ||
+  fail "train-scheduler: the 2-rank log differs"
+[ "$(grep -c "^\[stage 1\] iteration" "$tmp/t_np2.out")" = 2 ] || fail "train-scheduler: rank 0 alone should print the 2 iterations"
+cp "$tmp/t_one.safetensors" "$tmp/ckpt.safetensors"
+train r_one 3 --resume "$tmp/ckpt.safetensors"
+train r_np2 3 --resume "$tmp/ckpt.safetensors" "${launch[@]}" -np 2
+cmp "$tmp/r_one.safetensors" "$tmp/r_np2.safetensors" || fail "train-scheduler --resume: 2 ranks differ from one process"
+cmp -s "$tmp/r_one.safetensors" "$tmp/t_one.safetensors" && fail "train-scheduler --resume: the third iteration changed nothing"
+echo "test-mpi: eval and train-scheduler under mpirun -np 1 / -np 2 equal one process (JSON, markdown, calls, plots; weights, log, resume); a failing rank is named"

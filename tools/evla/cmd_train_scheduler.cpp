@@ -5,6 +5,7 @@
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 #include "tools/evla/ladder_args.h"
+#include "eval/ranks.h"
 #include "eval/scheduler_trainer.h"
 
 namespace evla::tool {
@@ -17,6 +18,7 @@ TrainerOptions args;
 int run() {
   check_output_path("--out", args.out);  // written after the first iteration, minutes in
   TrainerReport r = train_scheduler(args);
+  if (!Ranks::world().root()) return 0;  // rank 0 reports
   std::printf("train-scheduler: %d iterations, last rollout success %.0f%%, FLOPs speedup %.2fx; weights in %s\n",
               r.iterations, 100 * r.last_success, r.last_speedup, args.out.c_str());
   return 0;
