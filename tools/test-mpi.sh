@@ -59,6 +59,12 @@ timeout 120 "${launch[@]}" -np 2 "$evla" "${args[@]}" --trace "$tmp/t.json" > "$
 rc=$?
 set -e
 [ "$rc" != 0 ] && grep -q -- "--trace under mpirun" "$tmp/trace.out" || fail "--trace under mpirun was not refused"
+# Any other command refuses to run as several ranks.
+set +e
+timeout 120 "${launch[@]}" -np 2 "$evla" info "$model" > "$tmp/info.out" 2>&1
+rc=$?
+set -e
+[ "$rc" != 0 ] && grep -q "does not split its work across ranks" "$tmp/info.out" || fail "evla info under mpirun -np 2 was not refused"
 # train-scheduler: rollouts split across 2 ranks, rank 0's update broadcast; then resumed.
 targs=(train-scheduler --model "$model" --stage 1 --n-steps 96 --tasks pick_place,conveyor_pick --eval-every 1
        --eval-episodes 1 --threads 1 --call-every 4 --seed 1234567)

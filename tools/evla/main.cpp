@@ -8,6 +8,7 @@
 #include <string>
 
 #include "core/error.h"
+#include "eval/ranks.h"
 #include "tools/evla/checked_options.h"
 #include "tools/evla/command.h"
 
@@ -47,7 +48,16 @@ int main(int argc, char** argv) {
   }
   try {
     for (auto& cmd : evla::tool::commands())
-      if (cmd.selected && cmd.selected->parsed()) return cmd.run();
+      if (cmd.selected && cmd.selected->parsed()) {
+        // Only these split their work across the ranks of an MPI launch (docs/SCALING.md); any
+        // other command would run once per rank, each writing the same outputs.
+        const int ranks = evla::eval::launched_ranks();
+        if (ranks > 1 && cmd.name != "eval" && cmd.name != "train-scheduler")
+          throw evla::Error("evla " + cmd.name + " runs as one of " + std::to_string(ranks) +
+                            " MPI ranks but does not split its work across ranks (only eval and train-scheduler "
+                            "do; docs/SCALING.md): run it without mpirun / srun");
+        return cmd.run();
+      }
   } catch (const evla::Error& e) {
     print_error(e.what());
     return 1;
