@@ -2,6 +2,7 @@
 // tasks: success with a 95% Wilson interval, FLOPs per step and speedup, latency and Hz, level
 // histograms and the action deviation from full compute; --json / --markdown write the table.
 #include <algorithm>
+#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -303,6 +304,7 @@ int run_eval_here(const Ranks& ranks) {
                 ranks.size());
   std::vector<TaskResult> results;
   WireTimes wire;
+  double gather_s = 0;  // rank 0 in the gathers, waiting for the slowest rank included
   for (sim::TaskId task : tasks) {
     const sim::EnvConfig ec = env_config_for(c, task, args.variant, args.wrist);
     sim::Env env(ec);
@@ -405,7 +407,10 @@ int run_eval_here(const Ranks& ranks) {
     }
     if (root) std::fprintf(stderr, "\n");
     // The task's row: every episode's outcome folded in episode order (gathered on rank 0).
-    for (EpisodeOutcome& o : gather_outcomes(ranks, std::move(mine))) {
+    const auto gather_start = std::chrono::steady_clock::now();
+    std::vector<EpisodeOutcome> outcomes = gather_outcomes(ranks, std::move(mine));
+    gather_s += std::chrono::duration<double>(std::chrono::steady_clock::now() - gather_start).count();
+    for (EpisodeOutcome& o : outcomes) {
       r.episodes++;
       r.successes += o.success;
       r.sim_seconds += o.sim_seconds;
@@ -507,6 +512,10 @@ int run_eval_here(const Ranks& ranks) {
     std::printf("evla eval: %d policy calls, %zu events in %s (Chrome trace JSON: chrome://tracing or ui.perfetto.dev)\n",
                 trace_calls, trace->size(), args.trace.c_str());
   }
+  if (ranks.distributed())
+    std::printf("evla eval: %d ranks; rank 0 spent %.3f s in the gathers (%.3f ms per episode), waiting for the "
+                "other ranks' last episodes included\n",
+                ranks.size(), gather_s, 1e3 * gather_s / std::max(1, results.back().episodes));
   if (plots) std::printf("evla eval: %d schedule timelines and rollout contact sheets in %s\n", plots, args.plot.c_str());
   if (!args.markdown.empty()) {
     std::ostringstream f;
