@@ -25,6 +25,8 @@ nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode
           {"img_front", num(r.xi.img_front)},
           {"img_wrist", num(r.xi.img_wrist)},
           {"age", num(r.xi.age)},
+          {"plan_trans", num(r.xi.plan_trans)},
+          {"plan_grip", num(r.xi.plan_grip)},
           {"forced_full", r.forced_full},
           {"in_window", r.in_window},
           {"flops", r.flops},

@@ -14,7 +14,7 @@ namespace evla::eval {
 
 // One call's line: episode (its seed), task, step (call index in the episode), lB, lH, rho (null
 // when not measured; signals rounded to 6 decimals), v_grip, v_trans, v_rot, progress, img_front,
-// img_wrist, forced_full, in_window, flops,
+// img_wrist, age, plan_trans, plan_grip, forced_full, in_window, flops,
 // scheduler_flops, wall_ms, deviation (the chunk's relative L2 deviation from full compute with
 // `evla eval --deviation`, else null).
 nlohmann::ordered_json call_trace_json(const std::string& task, uint64_t episode, int step, const sched::StepRecord& r,

@@ -121,7 +121,8 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
   auto policy = Policy::load(o.model, popt);
   const ModelConfig& c = policy->model().config();
 
-  sched::ActorCritic net(o.hidden, static_cast<uint64_t>(o.seed));
+  const sched::FeatureSubset features = sched::FeatureSubset::parse(o.obs);
+  sched::ActorCritic net(o.hidden, static_cast<uint64_t>(o.seed), features.inputs());
   int start_iteration = 0;
   if (!o.resume.empty()) {
     net = sched::ActorCritic::load(o.resume);
@@ -142,7 +143,7 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
   } else if (!o.init.empty()) {
     net = sched::ActorCritic::load(o.init);  // stage 2 starts from stage 1
   } else {
-    net.features = sched::FeatureSubset::parse(o.obs);
+    net.features = features;
   }
   sched::MaskablePpo ppo(net, o.ppo);
   sched::PpoSamplingPolicy sampler(net, ppo, static_cast<uint64_t>(o.seed) + start_iteration);

@@ -6,6 +6,7 @@
 
 #include "kernels/kernels.h"
 #include "core/error.h"
+#include "scheduler/instruction_code.h"
 
 namespace evla::sched {
 
@@ -44,6 +45,7 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
       probe_(model.pool(), model.config().max_tokens(), model.config().llm.width, device_cka(model)),
       motion_(opt.motion),
       image_(model.config().image.cameras, model.config().image.height, model.config().image.width),
+      plan_(model.config().head.horizon, model.config().head.action_dim, opt.executed_actions),
       dev_(device_ladder(model)) {
   const ModelConfig& c = model.config();
   L_ = c.llm.layers;
@@ -71,6 +73,8 @@ void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {
   probe_.clear();
   motion_.reset();
   image_.reset();
+  plan_.reset();
+  plan_flops_ = 0;
   t_ = -1;
   max_steps_ = std::max(1, max_steps);
   have_full_ = have_deltas_ = false;
@@ -133,6 +137,18 @@ void ComputeLadder::begin_step(std::span<const float> state, std::span<const Ima
   xi_.progress = static_cast<float>(t_) / static_cast<float>(max_steps_);
   xi_.age = static_cast<float>(since_backbone_) / 4.f;
   xi_.rho = last_rho_;
+  xi_.plan_trans = plan_.trans();
+  xi_.plan_grip = plan_.grip();
+  rec_.scheduler_flops += plan_flops_;
+  plan_flops_ = 0;
+}
+
+void ComputeLadder::end_step(const ActionChunk& chunk) {
+  const bool fresh = decided_ && rec_.decision.head < kHeadLevels - 1;
+  const auto t0 = Clock::now();
+  plan_.update(chunk, fresh);
+  rec_.scheduler_seconds += seconds_since(t0);
+  if (fresh) plan_flops_ = plan_.flops();
 }
 
 bool ComputeLadder::output_finite(const SegmentId& seg, const SegmentIO& io) const {
@@ -166,6 +182,9 @@ void ComputeLadder::decide() {
   const auto t0 = Clock::now();
   rec_.mask = current_mask();
   rec_.in_window = window_left_ > 0;
+  // The instruction is tokenised by Policy::step before the forward that calls this.
+  static_assert(sizeof(xi_.task) / sizeof(xi_.task[0]) == kInstructionCodeDims);
+  instruction_code(model_.text_ids(), xi_.task);
   Decision d;
   if (!xi_.finite() || !state_ok_) {
     // A non-finite signal never drives reuse: full compute, counted (docs/ROBUSTNESS.md,

@@ -11,6 +11,7 @@
 #include "runtime/hooks.h"
 #include "runtime/vla_model.h"
 #include "scheduler/image_change.h"
+#include "scheduler/plan_change.h"
 #include "scheduler/levels.h"
 #include "scheduler/policies.h"
 #include "scheduler/signals.h"
@@ -52,6 +53,9 @@ struct LadderOptions {
   // steps that is the velocity of step 0 held over the reused steps; no cross-call cache, so
   // lH >= 1 is valid from an episode's first call. Excludes head_shift.
   bool head_within = false;
+  // Actions executed between two calls (the cadence); the plan-change signal compares a fresh
+  // chunk with the previous one moved by this many rows. 0: unknown, the signal stays 0.
+  int executed_actions = 0;
 };
 
 
@@ -79,6 +83,9 @@ class ComputeLadder : public ExecutionHooks {
   // Call before Policy::step with the observation's robot state and camera images; after it,
   // record() describes the step. Without images the image-change signals stay 0.
   void begin_step(std::span<const float> state, std::span<const ImageView> images = {});
+  // Call after Policy::step with the chunk it returned: feeds the plan-change signal of the next
+  // step (without it that signal stays 0).
+  void end_step(const ActionChunk& chunk);
   const StepRecord& record() const { return rec_; }
   int step_index() const { return t_; }
   // Counters over the episode.
@@ -120,6 +127,8 @@ class ComputeLadder : public ExecutionHooks {
   CkaProbe probe_;
   MotionSignals motion_;
   ImageChange image_;
+  PlanChange plan_;
+  double plan_flops_ = 0;  // the last end_step's measurement, counted at the next step
   DeviceLadder* dev_ = nullptr;  // the caches on the device, or null: the host arrays below
   Arena arena_;
   Tensor h1_tau_, h1_now_, u_;

@@ -93,7 +93,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
     const float v = static_cast<float>(parsed);
     if (!std::isfinite(v))
       throw Error("scheduler '" + excerpt(spec) + "': '" + excerpt(kv) +
-                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh, refresh_l1)");
+                  "' must be key=number (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, plan_fresh, plan_grip_fresh, b_max, age_full, age_fresh, refresh_l1)");
     if (key.size() == 4 && key.rfind("rho", 0) == 0 && key[3] >= '1' && key[3] <= '4') {
       if (v < 0.f || v > 1.f) throw Error("scheduler '" + spec + "': " + key + " must be in [0, 1]");
       p.rho[key[3] - '1'] = v;
@@ -119,6 +119,10 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.refresh_l1 = v == 1.f;
     } else if (key == "img_fresh") {
       p.img_fresh = v;
+    } else if (key == "plan_fresh") {
+      p.plan_fresh = v;
+    } else if (key == "plan_grip_fresh") {
+      p.plan_grip_fresh = v;
     } else if (key == "grip") {
       p.grip_fresh = v;
     } else if (key == "rot") {
@@ -129,7 +133,7 @@ ThresholdParams parse_threshold_params(const std::string& args, const std::strin
       p.trans_smooth = v;
     } else {
       throw Error("scheduler '" + excerpt(spec) + "': unknown threshold key '" + excerpt(key) +
-                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, b_max, age_full, age_fresh, refresh_l1)");
+                  "' (keys rho1..rho4, img1..img4, tr1..tr4, grip_b, grip, rot, trans_fresh, trans_smooth, img_fresh, plan_fresh, plan_grip_fresh, b_max, age_full, age_fresh, refresh_l1)");
     }
   });
   for (int j = 1; j < 4; ++j)

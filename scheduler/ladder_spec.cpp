@@ -12,6 +12,7 @@ LadderOptions LadderSpec::options(int executed_actions) const {
   o.level1 = parse_level1_form(level1);
   o.max_reuse_steps = max_reuse;
   apply_head_reuse(head_reuse, executed_actions, o);
+  o.executed_actions = executed_actions;
   return o;
 }
 

@@ -69,7 +69,7 @@ Decision ThresholdPolicy::teacher(const Signals& xi) const {
   const float img = std::max(xi.img_front, xi.img_wrist);
   if (xi.age >= p_.age_full) return {p_.refresh_l1 ? 1 : 0, 0};
   const bool fresh = xi.v_grip > p_.grip_fresh || xi.v_rot > p_.rot_fresh || xi.v_trans > p_.trans_fresh ||
-                     img > p_.img_fresh;
+                     img > p_.img_fresh || xi.plan_trans > p_.plan_fresh || xi.plan_grip > p_.plan_grip_fresh;
   if (fresh && xi.age >= p_.age_fresh) return {0, 0};
   for (int j = p_.max_backbone; j >= 1; --j)
     if (xi.rho >= p_.rho[j - 1] && img <= p_.img[j - 1] && xi.v_trans >= p_.trans_reuse[j - 1] &&

@@ -79,6 +79,11 @@ struct ThresholdParams {
   float img[4] = {INFINITY, INFINITY, INFINITY, INFINITY};
   // Image change above: head level 0 (the scene moved where the policy looks).
   float img_fresh = INFINITY;
+  // Plan change above (ours, off by default): head level 0, as the motion keys. plan_fresh is
+  // for plan_trans (the last fresh plan's path correction / 0.01 m), plan_grip_fresh for
+  // plan_grip (its gripper-target correction, 0..1); scheduler/plan_change.h.
+  float plan_fresh = INFINITY;
+  float plan_grip_fresh = INFINITY;
   // Motion gates of backbone reuse (ours, off by default): level j also needs v_trans >=
   // trans_reuse[j-1] (reuse while the arm travels, compute when it slows near an object) and
   // v_grip <= grip_reuse (no backbone reuse while the gripper moves).

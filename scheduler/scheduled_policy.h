@@ -22,6 +22,7 @@ class ScheduledPolicy {
     ladder_.begin_step(obs.state, obs.images);
     policy_.set_hooks(&ladder_);
     policy_.step(obs, out);
+    ladder_.end_step(out);
   }
   const StepRecord& record() const { return ladder_.record(); }
   ComputeLadder& ladder() { return ladder_; }

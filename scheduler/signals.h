@@ -1,6 +1,7 @@
 // Scheduler signals xi_t = [rho, v_grip, v_trans, v_rot, p] (docs/SCHEDULER.md, "Signals"), and
 // ours: the image change of camera 0 and of the other cameras since the anchor frame
-// (scheduler/image_change.h), and the age of the cached backbone.
+// (scheduler/image_change.h), the age of the cached backbone, and how much the last fresh plan
+// corrected the executed one (scheduler/plan_change.h), and a code of the instruction.
 #pragma once
 #include <cmath>
 #include <cstdint>
@@ -24,15 +25,21 @@ struct Signals {
   // Steps since the last full backbone (lB = 0) before this one, / 4 (the longest reuse window):
   // 0 when the previous step computed it. What a periodic refresh (stride-K) keys on.
   float age = 0.f;
+  float plan_trans = 0.f;  // the last fresh plan's path correction / 0.01 m
+  float plan_grip = 0.f;   // its largest gripper-target correction, 0..1
+  float task[4] = {0.f, 0.f, 0.f, 0.f};  // the instruction's code (scheduler/instruction_code.h)
   bool finite() const {
     return std::isfinite(rho) && std::isfinite(v_grip) && std::isfinite(v_trans) &&
            std::isfinite(v_rot) && std::isfinite(progress) && std::isfinite(img_front) &&
-           std::isfinite(img_wrist) && std::isfinite(age);
+           std::isfinite(img_wrist) && std::isfinite(age) && std::isfinite(plan_trans) &&
+           std::isfinite(plan_grip) && std::isfinite(task[0]) && std::isfinite(task[1]) && std::isfinite(task[2]) &&
+           std::isfinite(task[3]);
   }
-  static constexpr int kSize = 8;
+  static constexpr int kSize = 14;
   void to_array(float* out) const {
     out[0] = rho; out[1] = v_grip; out[2] = v_trans; out[3] = v_rot; out[4] = progress;
-    out[5] = img_front; out[6] = img_wrist; out[7] = age;
+    out[5] = img_front; out[6] = img_wrist; out[7] = age; out[8] = plan_trans; out[9] = plan_grip;
+    for (int d = 0; d < 4; ++d) out[10 + d] = task[d];
   }
 };
 

@@ -31,7 +31,7 @@ TEST_CASE("eval trace: a call's line has every key, rho null when not measured, 
   r.in_window = true;
   const nlohmann::ordered_json j = eval::call_trace_json("stack", 42, 7, r, 0.0025);
   for (const char* k : {"episode", "task", "step", "lB", "lH", "rho", "v_grip", "v_trans", "v_rot", "progress",
-                        "img_front", "img_wrist", "forced_full", "in_window", "flops", "scheduler_flops", "wall_ms", "deviation"})
+                        "img_front", "img_wrist", "age", "plan_trans", "plan_grip", "forced_full", "in_window", "flops", "scheduler_flops", "wall_ms", "deviation"})
     CHECK_MESSAGE(j.contains(k), k);
   const nlohmann::json back = nlohmann::json::parse(j.dump());
   CHECK(back["rho"].is_null());

@@ -198,6 +198,7 @@ TEST_CASE("scheduler first camera: level-1 steps allocate nothing either") {
     sp.step(obs.view(), chunk);
     level1 += sp.record().decision.backbone == 1;
   }
+  const uint64_t allocs = diag::alloc_count() - before;  // before doctest's CHECK (it allocates on first use)
   CHECK(level1 >= 8);
-  CHECK(diag::alloc_count() - before == 0);
+  CHECK(allocs == 0);
 }

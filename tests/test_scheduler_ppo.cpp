@@ -207,7 +207,7 @@ TEST_CASE("ppo: scheduler files with fewer inputs (before the image or age featu
     REQUIRE(n_in < Signals::kSize);
     ActorCritic ac = ActorCritic::load(path);
     const int in = ac.pi.sizes()[0], hidden = ac.pi.sizes()[1];
-    REQUIRE(in == Signals::kSize);
+    REQUIRE(in == FeatureSubset::kInputsBeforePlan);  // padded to the 8 inputs before the plan signals
     const float* w = ac.pi.params().data() + ac.pi.weight_offset(0);
     evla::Tensor file_w = st.get("sched.pi.0.weight", {hidden, n_in});
     for (int o = 0; o < hidden; ++o)

@@ -80,20 +80,25 @@ TEST_CASE("scheduler: aligned head reuse allocates nothing per step either (delt
     sched::StridePolicy stride(2);  // reuse levels every other step
     sched::LadderOptions opt;
     opt.head_shift = 3;
+    opt.executed_actions = 3;  // the plan-change signal measured too
     sched::ScheduledPolicy sp(*p, stride, opt);
     ActionChunk chunk = p->make_chunk();
     sp.reset(1, 200);
     for (int i = 0; i < 4; ++i) sp.step(obs.view(), chunk);
     const uint64_t before = diag::alloc_count();
-    int reused = 0;
+    int reused = 0, measured = 0;
     for (int i = 0; i < 50; ++i) {
       obs.state[0] += 0.01f;
       sp.step(obs.view(), chunk);
       reused += sp.record().decision.head > 0;
+      measured += sp.record().xi.plan_trans > 0.f;
     }
+    // Counted before doctest's INFO and CHECK, which allocate on their first use in a process.
+    const uint64_t allocs = diag::alloc_count() - before;
     INFO(name);
     CHECK(reused >= 20);
-    CHECK(diag::alloc_count() - before == 0);
+    CHECK(measured >= 20);
+    CHECK(allocs == 0);
   }
 }
 

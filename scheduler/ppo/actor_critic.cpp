@@ -22,7 +22,9 @@ FeatureSubset FeatureSubset::parse(const std::string& spec) {
     else if (w == "progress") f.use[4] = true;
     else if (w == "image") f.use[5] = f.use[6] = true;
     else if (w == "age") f.use[7] = true;
-    else throw Error("--obs '" + spec + "': unknown feature '" + w + "' (expected cka, speed, progress, image, age)");
+    else if (w == "plan") f.use[8] = f.use[9] = true;
+    else if (w == "task") f.use[10] = f.use[11] = f.use[12] = f.use[13] = true;
+    else throw Error("--obs '" + spec + "': unknown feature '" + w + "' (expected cka, speed, progress, image, age, plan, task)");
     if (q == std::string::npos) break;
     p = q + 1;
   }
@@ -36,6 +38,8 @@ std::string FeatureSubset::name() const {
   if (use[4]) s += std::string(s.empty() ? "" : ",") + "progress";
   if (use[5] || use[6]) s += std::string(s.empty() ? "" : ",") + "image";
   if (use[7]) s += std::string(s.empty() ? "" : ",") + "age";
+  if (use[8] || use[9]) s += std::string(s.empty() ? "" : ",") + "plan";
+  if (use[10]) s += std::string(s.empty() ? "" : ",") + "task";
   return s;
 }
 
@@ -66,8 +70,10 @@ int MaskedCategorical::argmax(const float* logits, const bool* valid, int n) {
   return best < 0 ? 0 : best;
 }
 
-ActorCritic::ActorCritic(int hidden, uint64_t seed)
-    : pi({Signals::kSize, hidden, hidden, kLogits}), vf({Signals::kSize, hidden, hidden, 1}) {
+ActorCritic::ActorCritic(int hidden, uint64_t seed, int inputs)
+    : pi({inputs, hidden, hidden, kLogits}), vf({inputs, hidden, hidden, 1}) {
+  if (inputs < 1 || inputs > Signals::kSize)
+    throw Error("scheduler network: 1.." + std::to_string(Signals::kSize) + " inputs, not " + std::to_string(inputs));
   pi.init(seed, 0.01f);  // sb3: small policy output gain, near-uniform start
   vf.init(seed + 7, 1.f);
 }
@@ -101,9 +107,10 @@ ActorCritic ActorCritic::load(const std::string& path) {
   int64_t hidden = 0;
   if (!try_parse_int(it->second, hidden) || hidden < 1 || hidden > 4096)
     throw Error(path + ": metadata 'hidden' must be 1..4096 (a decimal integer), not '" + excerpt(it->second) + "'");
-  ActorCritic ac(static_cast<int>(hidden), 0);
   auto f = st.metadata().find("features");
-  ac.features = FeatureSubset::parse(f == st.metadata().end() ? "cka,speed,progress" : f->second);
+  const FeatureSubset features = FeatureSubset::parse(f == st.metadata().end() ? "cka,speed,progress" : f->second);
+  ActorCritic ac(static_cast<int>(hidden), 0, features.inputs());
+  ac.features = features;
   auto get = [&](const std::string& prefix, Mlp& m) {
     for (int l = 0; l < m.layers(); ++l) {
       const int in = m.sizes()[l], out = m.sizes()[l + 1];

@@ -45,7 +45,7 @@ Registrar reg{"train-scheduler",
                 c->add_option("--variant", args.variant, "visual_matching | variant_aggregation | perturbed");
                 c->add_option("--latency", args.latency, "none | measured | flops");
                 c->add_option("--profile", args.profile, "device profile for --latency flops");
-                c->add_option("--obs", args.obs, "scheduler inputs: cka,speed,progress,image or a subset (default cka,speed,progress)");
+                c->add_option("--obs", args.obs, "scheduler inputs: a subset of cka,speed,progress,image,age,plan,task (default cka,speed,progress; docs/SCHEDULER.md, \"Signals\")");
                 c->add_option("--execute-actions,--call-every", args.execute_actions, "cadence: a call every N control ticks")
                     ->check(CLI::PositiveNumber);
                 add_ladder_options(c, args.ladder);  // as evla eval; evaluate with the same
