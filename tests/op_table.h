@@ -9,20 +9,21 @@
 // one output off by its own size among n gives NMSE ~1/n, far above every tolerance here.
 //
 // Tolerance of a case (one formula for every row):
-//   NMSE <= kSlack * (u^2 * terms + u_storage^2) * cond^2
+//   NMSE <= kSlack * u^2 * terms * cond^2
 // u = 2^-24 (F32); terms = the longest chain of F32 roundings behind an output (K + a few for a
 // dot product, the row length for a row statistic, a few for an elementwise op, 0 for a copy);
-// u_storage = the unit roundoff of an input stored narrower than F32 (2^-11 for F16 weights);
 // cond = how much the op amplifies relative rounding errors: the ratio of its intermediates to
 // its output (a row mean far from zero before centring), or the size of a value whose absolute
 // error becomes the output's relative error (an angle before sin/cos, a logit before the
 // softmax); 1 otherwise. kSlack covers the spread of the statistic and the few-ulp exp/tanh
-// approximations.
+// approximations. An input a kernel stores narrower than F32 (F16 weights) holds values of that
+// format, so its reference is exact and the F32 bound applies (F16 storage, F32 arithmetic).
 #pragma once
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <functional>
+#include <iterator>
 #include <map>
 #include <stdexcept>
 #include <string>
@@ -34,8 +35,7 @@
 
 namespace evla::optable {
 
-constexpr double kU = 0x1p-24;    // F32 unit roundoff
-constexpr double kU16 = 0x1p-11;  // F16 unit roundoff
+constexpr double kU = 0x1p-24;  // F32 unit roundoff
 constexpr double kSlack = 16;
 
 // NMSE of y against ref (sum y^2 when ref is all zeros); infinite on a non-finite y or a size
@@ -75,13 +75,20 @@ struct OpCase {
   std::map<std::string, HostTensor> in;
   cpu::OpAttrs attrs;
   std::map<std::string, Expected> ref;
-  double terms = 1, cond = 1, storage_u = 0;  // the tolerance model (top of this file)
-  int64_t pad = 0;         // row padding of matrix inputs and 2-D outputs (gaps hold sentinels)
+  double terms = 1, cond = 1;  // the tolerance model (top of this file)
+  int64_t pad = 0;         // row padding of 2-D outputs; matrix inputs get in_pad (gaps hold sentinels)
   bool in_place = false;   // the kernel writes its output over its input ("y may alias x")
   bool cpu = true;         // false: a combination only the Vulkan kernel takes
 
-  double tolerance() const { return kSlack * (kU * kU * terms + storage_u * storage_u) * cond * cond; }
+  double tolerance() const { return kSlack * kU * kU * terms * cond * cond; }
   bool has(const std::string& name) const { return in.count(name) != 0; }
+  // Row padding of matrix input `name`: 0 when the case has none, else pad + 1 + the input's
+  // index, so that no two operands share a row stride (a kernel reading one operand with
+  // another's stride fails).
+  int64_t in_pad(const std::string& name) const {
+    auto it = in.find(name);
+    return pad && it != in.end() ? pad + 1 + std::distance(in.begin(), it) : 0;
+  }
   const HostTensor& t(const std::string& name) const {
     auto it = in.find(name);
     if (it == in.end()) throw std::logic_error("op table case '" + label + "' has no input " + name);

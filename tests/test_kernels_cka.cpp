@@ -1,9 +1,8 @@
-// Reference tests for linear CKA: against a double-precision feature-form reference in both the
-// Gram (T < D) and feature (T >= D) regimes, its invariances (identical inputs give 1, isotropic
-// scaling and orthogonal rotation of the features leave it unchanged, a constant side gives 0),
-// and the anchor variant (centred_gram + cka_with_anchor) equal to the direct value.
-// Tolerance: absolute 1e-5 on CKA (a ratio in [0, 1]; F32 Gram products with double sums reach
-// ~1e-6).
+// linear CKA's invariances (identical inputs give 1, isotropic scaling and orthogonal rotation of
+// the features leave it unchanged, a constant side gives 0) and the anchor variant
+// (centred_gram + cka_with_anchor) equal to the direct value and to a double-precision
+// feature-form reference. Its values at many shapes are rows of the op table
+// (tests/test_op_table.cpp). Tolerance: absolute 1e-5 on CKA (a ratio in [0, 1]).
 #include "tests/test_kernels_common.h"
 
 using namespace evla;
@@ -59,25 +58,6 @@ std::vector<double> orthogonal(int64_t D, Rng& rng) {
   return q;
 }
 }  // namespace
-
-TEST_CASE("kernels: linear_cka matches a double reference in Gram and feature form") {
-  Rng rng(31);
-  struct S { int64_t T, D; };
-  int n = 0;
-  // The last two are large enough (> 2 MFLOP per Gram) to run split over the pool.
-  for (S s : {S{7, 64}, S{33, 192}, S{80, 96}, S{257, 32}, S{64, 64}, S{100, 7}, S{2, 5},
-              S{100, 512}, S{300, 256}}) {
-    ThreadPool pool(1 + n++ % 3);
-    Mat x(s.T, s.D, 3), y(s.T, s.D);
-    x.randn(rng);
-    // Y correlated with X so CKA is away from both 0 and 1.
-    for (int64_t r = 0; r < s.T; ++r)
-      for (int64_t c = 0; c < s.D; ++c) y.at(r, c) = 0.7f * x.at(r, c) + rng.normal() + 3.f;
-    const double ref = cka_ref(x, y), got = cka(pool, x, y);
-    INFO("T " << s.T << " D " << s.D << " ref " << ref << " got " << got);
-    CHECK(std::fabs(got - ref) < kTol);
-  }
-}
 
 TEST_CASE("kernels: linear_cka invariances and the anchor variant") {
   Rng rng(32);

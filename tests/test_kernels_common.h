@@ -81,12 +81,6 @@ inline std::vector<double> to_double(const std::vector<float>& v) {
   return std::vector<double>(v.begin(), v.end());
 }
 
-// Naive double references used by several files.
-inline double gelu_ref(double x) {
-  return 0.5 * x * (1.0 + std::tanh(std::sqrt(2.0 / M_PI) * (x + 0.044715 * x * x * x)));
-}
-inline double silu_ref(double x) { return x / (1.0 + std::exp(-x)); }
-
 // y[M, N] = x[M, K] w[N, K]^T + b
 inline std::vector<double> matmul_ref(const std::vector<double>& x, const std::vector<double>& w,
                                       const float* b, int64_t M, int64_t K, int64_t N) {

@@ -13,6 +13,7 @@
 #include <sstream>
 
 #include "core/error.h"
+#include "core/f16.h"
 #include "kernels/cpu/panel_gemm.h"
 #include "tests/op_table.h"
 #include "tests/test_helpers.h"
@@ -118,10 +119,10 @@ struct evla::optable::CpuEnv {
   std::map<std::string, HostBuf> ins, outs;
   std::vector<std::unique_ptr<float[]>> scratch_;
 
-  // A 2-D input [rows, cols]; matrices with the case's row padding.
+  // A 2-D input [rows, cols]; matrices with their row padding (OpCase::in_pad).
   Tensor in(const std::string& name) {
     const HostTensor& t = c.t(name);
-    Layout l{t.rows(), t.cols(), t.cols() + (t.matrix ? c.pad : 0)};
+    Layout l{t.rows(), t.cols(), t.cols() + (t.matrix ? c.in_pad(name) : 0)};
     return ins.emplace(name, HostBuf(l, &t.v)).first->second.view();
   }
   // An input's values, contiguous.
@@ -187,7 +188,7 @@ struct evla::optable::VkEnv {
   }
   vk::Mat in(const std::string& name) {
     const HostTensor& t = c.t(name);
-    return upload(ins, name, Layout{t.rows(), t.cols(), t.cols() + (t.matrix ? c.pad : 0)}, &t.v).view();
+    return upload(ins, name, Layout{t.rows(), t.cols(), t.cols() + (t.matrix ? c.in_pad(name) : 0)}, &t.v).view();
   }
   // A weight matrix stored as F16; with row padding a view 2 rows into a larger matrix (an
   // offset in F16 elements, as for a part of a fused weight; sub-buffers start on whole words).
@@ -279,8 +280,7 @@ void check_inputs(const OpRow& row, const OpCase& c, const std::string& backend,
                            std::to_string(n) + " floats)");
 }
 
-Verdict run_cpu(const OpRow& row, const OpCase& c, ThreadPool& pool) {
-  const std::string backend = "cpu";
+Verdict run_cpu(const OpRow& row, const OpCase& c, ThreadPool& pool, const std::string& backend = "cpu") {
   Verdict v;
   CpuEnv e{pool, c, {}, {}, {}};
   row.cpu(e);
@@ -380,30 +380,33 @@ std::string fmt(double v) {
   return s.str();
 }
 
-// linear: 1-row (sgemv / one-row sgemm), few-row, many-row and skinny (17 x 1536 x 1536) shapes;
-// bias, GELU/SiLU epilogues, residual accumulate, padded x and y.
-std::vector<OpCase> linear_cases(uint64_t seed, bool packed_shapes) {
+// linear: 1-row (sgemv / one-row sgemm), few-row, many-row and skinny (17 x 1536 x 1536) shapes,
+// K below the SIMD width; bias, GELU/SiLU epilogues, residual accumulate, padded x and y.
+// f16_weights: weights rounded to F16 values (the F16-weights row stores them exactly).
+std::vector<OpCase> linear_cases(uint64_t seed, bool packed_shapes, bool f16_weights = false) {
   struct S { int64_t M, N, K; };
   const std::vector<S> shapes =
       packed_shapes
           ? std::vector<S>{{1, 130, 65}, {7, 64, 33}, {17, 200, 129}, {96, 70, 40}, {100, 130, 65}, {17, 520, 520}}
-          : std::vector<S>{{1, 1, 1},     {1, 7, 16},     {1, 700, 600},  {3, 130, 257}, {7, 33, 80},
-                           {17, 384, 128}, {33, 65, 65},  {64, 1, 1},     {257, 96, 193}, {17, 1536, 1536}};
+          : std::vector<S>{{1, 1, 1},     {1, 7, 16},    {1, 700, 600},  {3, 130, 257},  {7, 33, 80},
+                           {17, 384, 128}, {33, 65, 65}, {33, 200, 7},   {64, 1, 1},     {257, 96, 193},
+                           {17, 1536, 1536}};
   ktest::Rng g = rng_for(seed);
   std::vector<OpCase> out;
   int i = 0;
   for (const S& s : shapes)
     for (int rep = 0; rep < (s.N * s.K > 1000000 ? 1 : 2); ++rep, ++i) {
       OpCase c;
-      // 0 bias, 1 gelu, 2 silu + bias, 3 bias + accumulate, 4 accumulate, 5 gelu + bias +
-      // accumulate (an activation with accumulate: Vulkan only, the CPU rejects it)
+      // 0 bias, 1 gelu, 2 silu + bias, 3 bias + accumulate, 4 accumulate, 5 neither (an
+      // activation with accumulate is rejected by both backends)
       const int kind = i % 6;
-      const std::string ep = kind == 1 || kind == 5 ? "gelu" : kind == 2 ? "silu" : "none";
-      const bool bias = kind != 1 && kind != 4, acc = kind >= 3;
-      c.cpu = kind != 5;
+      const std::string ep = kind == 1 ? "gelu" : kind == 2 ? "silu" : "none";
+      const bool bias = kind == 0 || kind == 2 || kind == 3, acc = kind == 3 || kind == 4;
       c.pad = (i % 2) * 3;
       c.in["x"] = randn(g, {s.M, s.K});
       c.in["w"] = weight(g, s.N, s.K, 1.f / std::sqrt(float(s.K)));
+      if (f16_weights)
+        for (float& v : c.in["w"].v) v = f16_to_f32(f32_to_f16(v));
       if (bias) c.in["b"] = randv(g, s.N);
       if (acc) c.in["y"] = randn(g, {s.M, s.N});
       if (ep != "none") c.attrs["epilogue"] = ep;
@@ -433,13 +436,11 @@ std::vector<OpCase> linear_tiles_cases() {
   return cs;
 }
 
-// linear with F16 weights against the F32 weights' reference (F16 storage, F32 arithmetic).
+// linear with F16 weights: weights that F16 represents, so the reference is exact and the F32
+// bound checks F32 arithmetic on them (F16 storage only).
 std::vector<OpCase> linear_f16_cases() {
-  std::vector<OpCase> cs = linear_cases(102, false);
-  for (auto& c : cs) {
-    c.storage_u = kU16;
-    c.cpu = false;
-  }
+  std::vector<OpCase> cs = linear_cases(102, false, true);
+  for (auto& c : cs) c.cpu = false;
   return cs;
 }
 
@@ -518,8 +519,8 @@ std::vector<OpCase> attention_cases(uint64_t seed, int max_hd) {
 // Row norms: 1-column and 1-row shapes, widths off the SIMD width, rows with a large mean
 // (cond: the centring), in place and out of place, LayerNorm with each affine subset.
 std::vector<OpCase> norm_cases(uint64_t seed, Norm kind) {
-  const int64_t shapes[][2] = {{1, 1},    {3, 1},     {1, 32},   {2, 17},  {7, 80},
-                               {33, 192}, {257, 128}, {5, 1000}, {2, 4099}};
+  const int64_t shapes[][2] = {{1, 1},     {3, 1},   {1, 32},   {2, 17},   {33, 7},
+                               {7, 80},    {33, 192}, {257, 128}, {5, 1000}, {2, 4099}};
   ktest::Rng g = rng_for(seed);
   std::vector<OpCase> out;
   int i = 0;
@@ -563,12 +564,13 @@ std::vector<OpCase> norm_cases(uint64_t seed, Norm kind) {
   return out;
 }
 
-// RoPE: head dims 2..80 (18: a half not a multiple of the SIMD width), pos0 up to 1000, two
-// thetas. cond: the largest angle (an F32 angle of size a carries an error of ~u a).
+// RoPE: head dims 2..80 (18: a half not a multiple of the SIMD width; 16: a half of 8 floats),
+// pos0 up to 1000, two thetas. cond: the largest angle (an F32 angle of size a carries an error
+// of ~u a).
 std::vector<OpCase> rope_cases() {
   struct S { int64_t T; int heads, hd, pos0; double theta; };
   const S all[] = {{1, 2, 32, 0, 1e4}, {7, 4, 64, 3, 1e4}, {33, 6, 32, 0, 1e4}, {257, 2, 80, 0, 1e4},
-                   {17, 1, 64, 200, 1e4}, {5, 3, 18, 1000, 5e5}, {2, 1, 2, 7, 1e4}};
+                   {17, 1, 64, 200, 1e4}, {5, 3, 18, 1000, 5e5}, {2, 1, 2, 7, 1e4}, {9, 2, 16, 3, 1e4}};
   ktest::Rng g = rng_for(4);
   std::vector<OpCase> out;
   int i = 0;
@@ -634,6 +636,16 @@ std::vector<OpCase> activation_cases(uint64_t seed, double (*f)(double)) {
   c.pad = 1;
   c.label = "negative tail x in [-6, -2] 3x67 pad 1";
   out.push_back(std::move(c));
+  // The whole range [-20, 20] in steps of 0.005.
+  OpCase sweep;
+  HostTensor xs{{3, 2667}, std::vector<float>(8001), true};
+  for (size_t j = 0; j < xs.v.size(); ++j) xs.v[j] = -20.f + 0.005f * float(j);
+  sweep.in["x"] = xs;
+  sweep.ref["out"] = expect(xs.shape, apply_each(xs.d(), f));
+  sweep.terms = 8;
+  sweep.pad = 2;
+  sweep.label = "sweep x in [-20, 20] step 0.005 3x2667 pad 2";
+  out.push_back(std::move(sweep));
   return out;
 }
 
@@ -754,7 +766,8 @@ std::vector<OpCase> mlp_cases(uint64_t seed, bool swiglu) {
 }
 
 std::vector<OpCase> patch_embed_cases() {
-  const int shapes[][4] = {{8, 8, 8, 16}, {24, 40, 8, 33}, {28, 14, 7, 7}, {7, 14, 7, 5}, {32, 48, 16, 40}};
+  const int shapes[][4] = {{8, 8, 8, 16},    {24, 40, 8, 33},   {28, 14, 7, 7}, {7, 14, 7, 5},
+                           {32, 48, 16, 40}, {64, 64, 8, 128}, {24, 40, 4, 33}};
   ktest::Rng g = rng_for(13);
   std::vector<OpCase> out;
   int i = 0;
@@ -802,21 +815,27 @@ std::vector<OpCase> timestep_cases() {
 }
 
 // CKA family. x [T, D] and y = 0.7 x + noise + 3 (CKA away from 0 and 1; the +3 makes the
-// centring matter: cond). Gram form (T < D), feature form (T >= D) and a single token.
+// centring matter: cond). Gram form (T < D), feature form (T >= D), a single token, and a
+// constant x (its Gram is zero: CKA 0, not 0/0; 0.75 with T = 8 centres to exact zeros).
 enum class Cka { Linear, Gram, Anchor };
 std::vector<OpCase> cka_cases(uint64_t seed, Cka which) {
-  // The last two: Grams large enough to split over the pool.
-  const int64_t shapes[][2] = {{7, 64}, {33, 192}, {80, 32}, {257, 32}, {2, 5}, {64, 64}, {100, 7}, {1, 8},
-                               {100, 512}, {300, 256}};
+  // {100, 512}, {300, 256}: Grams large enough to split over the pool; {8, 16}: constant x.
+  const int64_t shapes[][2] = {{7, 64}, {33, 192}, {80, 32}, {257, 32}, {2, 5},     {64, 64},
+                               {100, 7}, {1, 8},   {100, 512}, {300, 256}, {8, 16}};
   ktest::Rng g = rng_for(seed);
   std::vector<OpCase> out;
   int i = 0;
   for (auto& sh : shapes) {
     const int64_t T = sh[0], D = sh[1];
+    const bool constant = T == 8 && D == 16;
     OpCase c;
     c.pad = (i++ % 2) * 3;
     HostTensor x = randn(g, {T, D}), y = randn(g, {T, D}, 1.f, 3.f);
     for (size_t j = 0; j < y.v.size(); ++j) y.v[j] += 0.7f * x.v[j];
+    if (constant) {
+      std::fill(x.v.begin(), x.v.end(), 0.75f);
+      if (which == Cka::Gram) y = x;
+    }
     const auto kx = gram_ref(x.d(), T, D), ky = gram_ref(y.d(), T, D);
     if (which == Cka::Linear) {
       c.in["x"] = x;
@@ -838,7 +857,8 @@ std::vector<OpCase> cka_cases(uint64_t seed, Cka which) {
     }
     c.terms = double(std::max(T, D)) + 16;
     c.cond = 4;  // (|mean| + sd) / sd of y's columns
-    c.label = "T " + std::to_string(T) + " D " + std::to_string(D) + " pad " + std::to_string(c.pad);
+    c.label = "T " + std::to_string(T) + " D " + std::to_string(D) + (constant ? " constant x" : "") +
+              " pad " + std::to_string(c.pad);
     out.push_back(std::move(c));
   }
   return out;
@@ -877,9 +897,14 @@ std::vector<OpCase> nonfinite_cases() {
       c.pad = (i++ % 2) * 2;
       HostTensor x = randn(g, {sh[0], sh[1]}, 1e30f);  // huge but finite
       int64_t n = 0;
-      if (dirty)
+      if (dirty) {
         for (size_t j = 0; j < x.v.size(); j += 37, ++n)
           x.v[j] = n % 3 == 0 ? NAN : n % 3 == 1 ? INFINITY : -INFINITY;
+        if (std::isfinite(x.v.back())) {  // the view's last element too
+          x.v.back() = NAN;
+          ++n;
+        }
+      }
       c.in["x"] = x;
       c.ref["out"] = expect({1}, {double(n)});
       c.terms = 0;  // a count: exact
@@ -1314,17 +1339,30 @@ ThreadPool& cpu_pool() {
   static ThreadPool pool(3);  // 3 threads on any machine: uneven splits
   return pool;
 }
+ThreadPool& cpu_pool2() {
+  static ThreadPool pool(2);  // even splits
+  return pool;
+}
 
 }  // namespace
 
 TEST_CASE("op table: cpu kernels (kernels/kernels.h) against float64 references") {
-  Summary sum{"cpu (3 threads)", {}, {}};
+  Summary sum{"cpu (3 threads, and 2 threads)", {}, {}};
   for (const OpRow& row : table()) {
     if (!row.cpu) {
       sum.notes.push_back(row.name() + ": no CPU kernel");
       continue;
     }
-    run_row(row, cases_of(row), "cpu", sum, [&](const OpCase& c) { return run_cpu(row, c, cpu_pool()); });
+    run_row(row, cases_of(row), "cpu", sum, [&](const OpCase& c) {
+      // Each case on 3 threads, then on 2; one verdict.
+      Verdict v = run_cpu(row, c, cpu_pool());
+      const Verdict v2 = run_cpu(row, c, cpu_pool2(), "cpu (2 threads)");
+      v.problems.insert(v.problems.end(), v2.problems.begin(), v2.problems.end());
+      v.accuracy.insert(v.accuracy.end(), v2.accuracy.begin(), v2.accuracy.end());
+      v.worst_nmse = std::max(v.worst_nmse, v2.worst_nmse);
+      v.worst_ratio = std::max(v.worst_ratio, v2.worst_ratio);
+      return v;
+    });
   }
   MESSAGE(sum.text());
   sum.check_ran();

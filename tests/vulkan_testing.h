@@ -8,7 +8,6 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
-#include <map>
 #include <memory>
 #include <random>
 #include <string>
@@ -151,17 +150,6 @@ inline std::vector<float> read_buffer(Context& ctx, const Buffer& b, size_t n) {
   std::vector<float> out(n);
   ctx.download(b, out.data(), n * 4);
   return out;
-}
-
-// The worst NMSE seen per kernel in this run (printed by the tests: the parity figures).
-inline std::map<std::string, std::pair<double, int>>& nmse_log() {
-  static std::map<std::string, std::pair<double, int>> log;
-  return log;
-}
-inline void print_nmse_log(const char* prefix) {
-  for (auto& [k, v] : nmse_log())
-    if (k.rfind(prefix, 0) == 0)
-      std::printf("vulkan parity: %-22s worst NMSE %.2e over %d outputs\n", k.c_str(), v.first, v.second);
 }
 
 // Normalised mean squared error: sum (a - ref)^2 / sum ref^2 (absolute when ref is all zero).

@@ -322,10 +322,17 @@ bool vulkan_available(std::string* why) {
 VkBuffer Buffer::handle() const { return pool ? pool->buffer() : VK_NULL_HANDLE; }
 
 Buffer Buffer::sub(uint64_t off, uint64_t bytes) const {
-  if (off > size) throw VulkanError(ErrorKind::Runtime, "Buffer::sub: offset past the end");
+  if (off > size)
+    throw VulkanError(ErrorKind::Runtime, "Buffer::sub: offset " + std::to_string(off) +
+                                              " B past the end of a " + std::to_string(size) + " B buffer");
   if (bytes == ~uint64_t{0}) bytes = size - off;
-  if (off + bytes > size || (off & 3))
-    throw VulkanError(ErrorKind::Runtime, "Buffer::sub: range outside the buffer or unaligned");
+  if (off + bytes > size)
+    throw VulkanError(ErrorKind::Runtime, "Buffer::sub: bytes [" + std::to_string(off) + ", " +
+                                              std::to_string(off + bytes) + ") outside a " +
+                                              std::to_string(size) + " B buffer");
+  if (off & 3)
+    throw VulkanError(ErrorKind::Runtime, "Buffer::sub: offset " + std::to_string(off) +
+                                              " B is not a multiple of 4 (kernels address 4-byte words)");
   return Buffer{pool, offset + off, bytes};
 }
 

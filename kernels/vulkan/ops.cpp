@@ -66,8 +66,22 @@ Mat::Mat(const Buffer& b, uint32_t r, uint32_t c, uint32_t s, DType dt)
         std::to_string(stride) + " does not fit a buffer of " + std::to_string(b.size) + " B");
 }
 
+namespace {
+// A slice's Buffer starts on a whole 4-byte word (Buffer::sub), so a slice of an F16 view must
+// start at an even element offset; say so in the view's terms rather than as a bare offset.
+void check_slice_start(const Mat& m, const char* what, const std::string& first, uint64_t elem) {
+  const uint64_t bytes = elem * m.esize();
+  if (bytes % 4 == 0) return;
+  bad(std::string(what) + ": " + first + " of an " + (m.dtype == DType::F16 ? "F16" : "F32") + " view [" +
+      std::to_string(m.rows) + ", " + std::to_string(m.cols) + "] with row stride " + std::to_string(m.stride) +
+      " is at element " + std::to_string(elem) + " = byte offset " + std::to_string(bytes) +
+      "; a slice must start at a byte offset that is a multiple of 4 (for F16: an even element offset)");
+}
+}  // namespace
+
 Mat Mat::col_slice(uint32_t c0, uint32_t n) const {
   if (c0 + n > cols) bad("Mat::col_slice out of range");
+  check_slice_start(*this, "Mat::col_slice", "column " + std::to_string(c0), c0);
   Mat m = *this;
   m.buf = buf.sub(uint64_t(c0) * esize());
   m.cols = n;
@@ -76,6 +90,7 @@ Mat Mat::col_slice(uint32_t c0, uint32_t n) const {
 
 Mat Mat::row_slice(uint32_t r0, uint32_t n) const {
   if (r0 + n > rows) bad("Mat::row_slice out of range");
+  check_slice_start(*this, "Mat::row_slice", "row " + std::to_string(r0), uint64_t(r0) * stride);
   Mat m = *this;
   m.buf = buf.sub(uint64_t(r0) * stride * esize());
   m.rows = n;
@@ -115,6 +130,8 @@ void linear(Cmd& cmd, const Mat& x, const Mat& w, const Buffer& bias, const Mat&
     throw VulkanError(ErrorKind::MissingFeature,
                       "linear: F16 weights need storageBuffer16BitAccess, which '" +
                           cmd.context().device().name + "' lacks (use F32 weights)");
+  // As cpu::linear: the residual add composes with a bias, not with an activation epilogue.
+  if (accumulate && ep != Epilogue::None) bad("linear: accumulate with an activation epilogue is not supported");
   const MatmulTiles t = tiles ? *tiles : default_tiles(cmd.context().device(), M, N, K);
   struct {
     uint32_t M, N, K, x_off, x_stride, w_off, w_stride, b_off, y_off, y_stride, flags;

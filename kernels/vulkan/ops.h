@@ -27,6 +27,8 @@ struct Mat {
   uint32_t off() const { return static_cast<uint32_t>(buf.offset / esize()); }  // in elements
   uint64_t span_floats() const { return rows ? uint64_t(rows - 1) * stride + cols : 0; }  // elements
   Range range() const { return Range{buf.handle(), buf.offset, buf.offset + span_floats() * esize()}; }
+  // Views of part of this one. They start on a 4-byte boundary: for F16, an even element offset
+  // (c0, or r0 * stride); any other start is a VulkanError.
   Mat col_slice(uint32_t c0, uint32_t n) const;
   Mat row_slice(uint32_t r0, uint32_t n) const;
 };
@@ -43,7 +45,8 @@ struct MatmulTiles {
 };
 MatmulTiles default_tiles(const DeviceInfo& d, uint32_t M, uint32_t N, uint32_t K);
 
-// y = epilogue(x W^T + b) (+ y if accumulate: the residual add after the epilogue).
+// y = epilogue(x W^T + b) (+ y if accumulate: the residual add). As in kernels.h, accumulate
+// composes with a bias but not with an activation epilogue (a VulkanError).
 // x [M, K], w [N, K], bias [N] or an empty Buffer, y [M, N]; all with row strides.
 // w may be F16 (w.dtype == DType::F16; needs DeviceInfo::storage_16bit, else MissingFeature).
 void linear(Cmd& cmd, const Mat& x, const Mat& w, const Buffer& bias, const Mat& y,
