@@ -1,5 +1,6 @@
 #include "eval/scheduler_trainer.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstring>
@@ -23,12 +24,13 @@ namespace {
 
 using clock_type = std::chrono::steady_clock;
 
-// Everything one task needs: its environment and its full-step FLOPs.
+// Everything one task needs: its environment, its full-step FLOPs and its success reward.
 struct TaskSlot {
   sim::TaskId id;
   std::unique_ptr<sim::Env> env;
   double full_flops = 0;
   int max_calls = 0;
+  float r_succ = 1.f;  // the task's success reward (--r-succ-task, else --r-succ)
 };
 
 // The info metadata says how the weights were trained: evaluate them the same way.
@@ -37,6 +39,8 @@ void save_checkpoint(const std::string& path, const sched::ActorCritic& net, con
   nlohmann::json info = {{"iteration", iteration}, {"stage", o.stage}, {"updates", ppo.updates()},
                          {"head_reuse", o.ladder.head_reuse}, {"probe", o.ladder.probe}, {"level1", o.ladder.level1}, {"max_reuse", o.ladder.max_reuse}, {"execute_actions", o.execute_actions},
                          {"ensemble", o.ensemble}, {"reward_per_tick", o.reward_per_tick}};
+  if (!o.r_succ_task.empty()) info["r_succ_task"] = o.r_succ_task;
+  if (!o.init_add_obs.empty()) info["init_add_obs"] = o.init_add_obs;
   net.save(path, info.dump());
 }
 
@@ -102,6 +106,35 @@ float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const
   return o.reward_per_tick ? rew * static_cast<float>(o.execute_actions) / 8.f : rew;
 }
 
+float task_success_reward(const std::string& spec, sim::TaskId task, float base) {
+  float value = base;
+  std::vector<sim::TaskId> seen;
+  size_t p = 0;
+  while (!spec.empty() && p <= spec.size()) {
+    const size_t q = spec.find(',', p);
+    const std::string entry = spec.substr(p, q == std::string::npos ? std::string::npos : q - p);
+    const size_t eq = entry.find('=');
+    if (eq == std::string::npos)
+      throw Error("--r-succ-task '" + spec + "': entry '" + entry + "' is not TASK=VALUE");
+    sim::TaskId t;
+    try {
+      t = sim::parse_task(entry.substr(0, eq));
+    } catch (const std::exception& e) {
+      throw Error("--r-succ-task '" + spec + "': " + e.what());
+    }
+    if (std::find(seen.begin(), seen.end(), t) != seen.end())
+      throw Error("--r-succ-task '" + spec + "': task '" + entry.substr(0, eq) + "' given twice");
+    seen.push_back(t);
+    double v = 0;
+    if (!try_parse_float(entry.substr(eq + 1), v) || !std::isfinite(v) || v < 0)
+      throw Error("--r-succ-task '" + spec + "': the value of '" + entry + "' must be a finite number >= 0");
+    if (t == task) value = static_cast<float>(v);
+    if (q == std::string::npos) break;
+    p = q + 1;
+  }
+  return value;
+}
+
 void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool success, float r_succ) {
   if (buffer.size() <= first) return;  // no decision was sampled in this episode
   buffer.back().reward += success ? r_succ : 0.f;
@@ -121,6 +154,8 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
   auto policy = Policy::load(o.model, popt);
   const ModelConfig& c = policy->model().config();
 
+  if (!o.init_add_obs.empty() && o.init.empty())
+    throw Error("train-scheduler: --init-add-obs adds inputs to the --init network; give --init");
   const sched::FeatureSubset features = sched::FeatureSubset::parse(o.obs);
   sched::ActorCritic net(o.hidden, static_cast<uint64_t>(o.seed), features.inputs());
   int start_iteration = 0;
@@ -142,6 +177,7 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
     }
   } else if (!o.init.empty()) {
     net = sched::ActorCritic::load(o.init);  // stage 2 starts from stage 1
+    if (!o.init_add_obs.empty()) net = net.with_features(sched::FeatureSubset::parse(o.init_add_obs));
   } else {
     net.features = features;
   }
@@ -160,6 +196,7 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
     policy->model().set_text(ids);
     s.full_flops = policy->model().full_step_flops();
     s.max_calls = s.env->step_limit() / std::max(1, o.execute_actions) + 2;
+    s.r_succ = task_success_reward(o.r_succ_task, t, o.r_succ);
     slots.push_back(std::move(s));
   }
   std::ofstream log;
@@ -202,7 +239,7 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
       const uint64_t seed = static_cast<uint64_t>(o.seed + episode);
       rank_position = "iteration " + std::to_string(it + 1) + ", episode seed " + std::to_string(seed) + ": ";
       sim::EpisodeResult er = sim::run_episode(*slot.env, agent, seed, ro);
-      end_episode(ppo.buffer(), 0, er.success, o.r_succ);
+      end_episode(ppo.buffer(), 0, er.success, slot.r_succ);
       mine.success = er.success;
       mine.transitions = ppo.buffer();
       int64_t taken = 0;

@@ -15,6 +15,7 @@
 #include "scheduler/compute_ladder.h"
 #include "scheduler/ladder_spec.h"
 #include "scheduler/ppo/maskable_ppo.h"
+#include "sim/tasks.h"
 
 namespace evla::eval {
 
@@ -22,6 +23,8 @@ struct TrainerOptions {
   std::string model, out = "scheduler.safetensors", init, resume, log;
   std::string tasks = "all", variant = "visual_matching", latency = "flops", profile = "robot-72ms";
   std::string obs = "cka,speed,progress";
+  std::string init_add_obs;  // with init: inputs added to the init network, their weights zero
+  std::string r_succ_task;   // "stack=3,move_near=2": r_succ of those tasks (others r_succ)
   std::string ensemble = "none";     // sim::parse_ensemble
   sched::LadderSpec ladder;          // the ladder the scheduler is trained under
   bool reward_per_tick = false;
@@ -49,5 +52,9 @@ float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const
 // if it succeeded and marks that decision done (GAE neither bootstraps nor carries past it).
 // Nothing when the episode sampled no decision.
 void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool success, float r_succ);
+// r_succ of `task` under spec ("stack=3,move_near=2", as --r-succ-task): the task's value if the
+// spec names it, else base. Throws naming the entry for an unknown task, a value that is not a
+// finite number >= 0, or a task given twice.
+float task_success_reward(const std::string& spec, sim::TaskId task, float base);
 
 }  // namespace evla::eval

@@ -221,3 +221,39 @@ TEST_CASE("ppo: scheduler files with fewer inputs (before the image or age featu
     CHECK(x[7] == 0.f);
   }
 }
+
+TEST_CASE("ppo: with_features adds zero input columns: the same outputs until those weights move") {
+  ActorCritic net(16, 77);
+  net.features = FeatureSubset::parse("speed,progress,age");
+  const ActorCritic wide = net.with_features(FeatureSubset::parse("task"));
+  CHECK(wide.features.name() == "speed,progress,age,task");
+  REQUIRE(wide.pi.sizes()[0] == Signals::kSize);  // task is the last input
+  CHECK(wide.pi.sizes()[1] == 16);
+  ActorCritic a = net, b = wide;
+  Rng64 rng(5);
+  for (int i = 0; i < 50; ++i) {
+    auto u = [&] { return static_cast<float>(rng.uniform() * 2 - 1); };
+    Signals xi;
+    xi.rho = u(), xi.v_grip = u(), xi.v_trans = u(), xi.v_rot = u(), xi.progress = u();
+    xi.img_front = u(), xi.img_wrist = u(), xi.age = u(), xi.plan_trans = u(), xi.plan_grip = u();
+    for (float& t : xi.task) t = u();
+    float xa[Signals::kSize], xb[Signals::kSize];
+    a.input(xi, xa);
+    b.input(xi, xb);
+    CHECK(xb[10] == xi.task[0]);  // the new input reaches the network ...
+    const float* la = a.pi.forward(xa);
+    const float* lb = b.pi.forward(xb);
+    for (int k = 0; k < kLogits; ++k) CHECK(lb[k] == doctest::Approx(la[k]).epsilon(1e-6));  // ... with zero weight
+    CHECK(b.vf.forward(xb)[0] == doctest::Approx(a.vf.forward(xa)[0]).epsilon(1e-6));
+  }
+  // A weight on a new column changes the output: the column is live, not dropped.
+  Signals xi;
+  xi.task[0] = 1.f;
+  float x[Signals::kSize];
+  b.input(xi, x);
+  const float before = b.pi.forward(x)[0];
+  b.pi.params()[b.pi.weight_offset(0) + 10] = 0.5f;  // hidden unit 0, input 10 (task[0])
+  CHECK(b.pi.forward(x)[0] != before);
+  // Already-known features change nothing.
+  CHECK(net.with_features(FeatureSubset::parse("speed")).pi.sizes()[0] == net.pi.sizes()[0]);
+}

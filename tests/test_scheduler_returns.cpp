@@ -7,6 +7,7 @@
 
 #include "scheduler/ppo/maskable_ppo.h"
 #include "eval/scheduler_trainer.h"
+#include "test_helpers.h"
 
 using namespace evla;
 using namespace evla::sched;
@@ -152,4 +153,24 @@ TEST_CASE("trainer: the reward of a decision, stage 1 and stage 2, and the succe
   std::vector<Transition> none(2);
   eval::end_episode(none, 2, false, 1.f);
   CHECK_FALSE(none[1].done);
+}
+
+TEST_CASE("trainer: --r-succ-task gives the named tasks their own success reward, the others r_succ") {
+  using evla::sim::TaskId;
+  CHECK(eval::task_success_reward("", TaskId::Stack, 1.f) == 1.f);
+  CHECK(eval::task_success_reward("stack=3", TaskId::Stack, 1.f) == 3.f);
+  CHECK(eval::task_success_reward("stack=3", TaskId::PickPlace, 0.5f) == 0.5f);
+  CHECK(eval::task_success_reward("stack=3,move_near=2.5", TaskId::MoveNear, 1.f) == 2.5f);
+  CHECK(eval::task_success_reward("stack=0", TaskId::Stack, 1.f) == 0.f);
+  // Each bad entry is named.
+  evla::test::check_error_mentions([] { eval::task_success_reward("stack", TaskId::Stack, 1.f); },
+                                   {"--r-succ-task", "'stack'", "TASK=VALUE"});
+  evla::test::check_error_mentions([] { eval::task_success_reward("stak=2", TaskId::Stack, 1.f); },
+                                   {"--r-succ-task", "stak"});
+  evla::test::check_error_mentions([] { eval::task_success_reward("stack=-1", TaskId::Stack, 1.f); },
+                                   {"stack=-1", ">= 0"});
+  evla::test::check_error_mentions([] { eval::task_success_reward("stack=nan", TaskId::Stack, 1.f); },
+                                   {"stack=nan"});
+  evla::test::check_error_mentions([] { eval::task_success_reward("stack=2,stack=3", TaskId::Stack, 1.f); },
+                                   {"given twice"});
 }

@@ -141,4 +141,24 @@ ActorCritic ActorCritic::load(const std::string& path) {
   return ac;
 }
 
+ActorCritic ActorCritic::with_features(const FeatureSubset& more) const {
+  FeatureSubset all = features;
+  for (int i = 0; i < Signals::kSize; ++i) all.use[i] = all.use[i] || more.use[i];
+  ActorCritic out(pi.sizes()[1], 0, std::max(all.inputs(), pi.sizes()[0]));
+  out.features = all;
+  auto widen = [](const Mlp& from, Mlp& to) {
+    for (int l = 0; l < from.layers(); ++l) {
+      const int in = from.sizes()[l], out_n = from.sizes()[l + 1], to_in = to.sizes()[l];
+      const float* src = from.params().data() + from.weight_offset(l);
+      float* dst = to.params().data() + to.weight_offset(l);
+      for (int o = 0; o < out_n; ++o)
+        for (int i = 0; i < to_in; ++i) dst[int64_t(o) * to_in + i] = i < in ? src[int64_t(o) * in + i] : 0.f;
+      std::copy(src + int64_t(in) * out_n, src + int64_t(in) * out_n + out_n, dst + int64_t(to_in) * out_n);
+    }
+  };
+  widen(pi, out.pi);
+  widen(vf, out.vf);
+  return out;
+}
+
 }  // namespace evla::sched

@@ -51,6 +51,10 @@ struct ActorCritic {
   void input(const Signals& xi, float* x) const;  // applies the subset
   void save(const std::string& path, const std::string& metadata_json = "{}") const;
   static ActorCritic load(const std::string& path);
+  // The same networks over this subset and `more`: the input layers gain zero columns for the
+  // inputs that are new, so the outputs are unchanged until training moves those weights (a
+  // stage 2 that learns to use an input its stage 1 did not see).
+  ActorCritic with_features(const FeatureSubset& more) const;
 };
 
 }  // namespace evla::sched

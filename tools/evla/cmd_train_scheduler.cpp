@@ -31,6 +31,8 @@ Registrar reg{"train-scheduler",
                 c->add_option("--stage", args.stage, "1: teacher-shaped reward; 2: success and compute only")->check(CLI::Range(1, 2));
                 c->add_option("--out", args.out, "scheduler weights / checkpoint written every iteration");
                 c->add_option("--init", args.init, "start from these weights (stage 2: the stage-1 result)");
+                c->add_option("--init-add-obs", args.init_add_obs,
+                              "with --init: inputs to add to its network (e.g. task), their weights starting at zero");
                 c->add_option("--resume", args.resume, "resume from a checkpoint written by --out");
                 c->add_option("--log", args.log, "append one JSON line per iteration");
                 c->add_option("--iterations", args.iterations, "PPO iterations (each >= n_steps decisions)")->check(CLI::PositiveNumber);
@@ -61,6 +63,8 @@ Registrar reg{"train-scheduler",
                 c->add_option("--lambda-h", args.lambda_h, "stage 1: head teacher disagreement weight");
                 c->add_option("--lambda-r", args.lambda_r, "reuse-horizon penalty weight");
                 c->add_option("--r-succ", args.r_succ, "reward for a successful episode");
+                c->add_option("--r-succ-task", args.r_succ_task,
+                              "per-task success rewards, TASK=VALUE,... (e.g. stack=3); other tasks get --r-succ");
                 return c;
               },
               run};
