@@ -43,6 +43,8 @@ class Ctx {
     if (t.ndim == 2) return t;
     if (t.ndim == 1) return Tensor(t.data, {1, t.shape[0]});
     if (!t.contiguous()) fail("tensor '" + name + "' must be contiguous");
+    // The leading extents cannot be recovered from numel / cols when the last one is 0.
+    if (t.cols() == 0) fail("tensor '" + name + "' has shape " + shape_str(t) + ": an empty last dimension");
     return Tensor(t.data, {t.numel() / t.cols(), t.cols()});
   }
   Tensor raw(const std::string& name) {
