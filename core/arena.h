@@ -35,4 +35,22 @@ class Arena {
   size_t used_ = 0;
 };
 
+// A planner over an arena for plan_io / plan_activations (runtime/activations.h): without an
+// arena it only adds up the bytes (the first pass); with one it allocates (the second).
+class ArenaPlanner {
+ public:
+  using Mat = Tensor;
+  explicit ArenaPlanner(Arena* arena = nullptr) : arena_(arena) {}
+  Tensor mat(int64_t rows, int64_t cols, const char* what) {
+    if (arena_) return arena_->alloc({rows, cols}, what);
+    bytes_ += (size_t(rows) * size_t(cols) * sizeof(float) + Arena::kAlign - 1) / Arena::kAlign * Arena::kAlign;
+    return Tensor();
+  }
+  size_t bytes() const { return bytes_; }
+
+ private:
+  Arena* arena_;
+  size_t bytes_ = 0;
+};
+
 }  // namespace evla

@@ -46,9 +46,9 @@ void PackedWeights::pack(ModelWeights& w, const ModelConfig& c, const SafeTensor
     add(l.k, T);
     add(l.v, T);
     add(l.o, T);
-    jobs.push_back({&l.gate, T, &l.gate_panels});
-    jobs.push_back({&l.up, T, &l.up_panels});
-    jobs.push_back({&l.down, T, &l.down_panels});
+    add(l.gate, T);
+    add(l.up, T);
+    add(l.down, T);
   }
   HeadWeights& h = w.head;
   for (auto& b : h.blocks) {

@@ -1,7 +1,5 @@
 // First-camera reuse for the level-1 form `camera` (runtime/vla_model.h, docs/SCHEDULER.md): the
 // cache of camera 0's causal-prefix rows and the checks around it.
-#include <cstring>
-
 #include "core/error.h"
 #include "runtime/vla_model.h"
 
@@ -23,11 +21,11 @@ void VlaModel::enable_prefix_reuse() {
     p += R * cols;
     return t;
   };
-  prefix_.vision = take(Dl);
+  prefix_.rows.vision = take(Dl);
   for (int64_t i = 0; i < L; ++i) {
-    prefix_.out.push_back(take(Dl));
-    prefix_.k.push_back(take(KVhd));
-    prefix_.v.push_back(take(KVhd));
+    prefix_.rows.out.push_back(take(Dl));
+    prefix_.rows.k.push_back(take(KVhd));
+    prefix_.rows.v.push_back(take(KVhd));
   }
   prefix_.enabled = true;
 }
@@ -36,11 +34,6 @@ void VlaModel::reuse_prefix_next() {
   if (!prefix_.enabled) throw Error("model: reuse_prefix_next() before enable_prefix_reuse()");
   if (!prefix_.valid) throw Error("model: reuse_prefix_next() with no cached first-camera rows (run a full step first)");
   prefix_next_ = true;
-}
-
-// Rows [0, R) of `from` into `to` (both at least R rows, the same columns).
-void VlaModel::copy_prefix_rows(const Tensor& from, const Tensor& to, int64_t R) {
-  for (int64_t r = 0; r < R; ++r) std::memcpy(to.row(r), from.row(r), size_t(from.cols()) * sizeof(float));
 }
 
 }  // namespace evla

@@ -7,6 +7,7 @@
 #include <filesystem>
 
 #include "core/error.h"
+#include "runtime/cpu_ops.h"
 
 namespace evla {
 
@@ -54,70 +55,21 @@ VlaModel::VlaModel(ModelConfig config, SafeTensors weights, ThreadPool& pool)
 
 void VlaModel::alloc_buffers() {
   const ModelConfig& c = cfg_;
-  const int64_t P = c.vision.patch, Dv = c.vision.width, Dl = c.llm.width, Dh = c.head.width;
-  const int64_t Np = c.patches_per_camera(), Tm = c.max_tokens();
-  const int64_t Hhd = int64_t(c.llm.heads) * c.llm.head_dim, KVhd = int64_t(c.llm.kv_heads) * c.llm.head_dim;
-  const int64_t K = c.head.horizon, A = c.head.action_dim, Nh = 1 + K, M = c.head.steps;
-  const int64_t ncross = c.head.type == HeadType::FlowDit ? c.head.layers / 2 : 0;
-  const int64_t flow_mod_floats = c.head.type == HeadType::FlowDit ? M * flow_modulation_cols(c.head) : 0;
-  // Size the arena exactly: every buffer below, each rounded up to the arena alignment.
-  auto r = [](int64_t n) { return (n * 4 + 63) / 64 * 64; };
-  size_t bytes = r(Np * P * P * 3) + 4 * r(Np * Dv) + r(Np * 3 * Dv) + r(Np * c.vision.mlp) +
-                 4 * r(Tm * Dl) + 2 * r(Tm * Hhd) + 2 * r(Tm * KVhd) + r(2 * Tm * c.llm.mlp) +
-                 r(c.head.state_input_dim()) + 2 * ncross * r(Tm * Dh) + 6 * r(Dh) + r(6 * Dh) +
-                 7 * r(Nh * Dh) + r(Nh * c.head.mlp) + r(K * 2 * Dh) + r(K * Dh) + 3 * r(K * A) +
-                 (M + 1) * r(K * A) + r(Dl) + flow_mod_floats * 4 + 64;
-  arena_.reserve(bytes);
-  Arena& a = arena_;
-  patches_ = a.alloc({Np, P * P * 3}, "vision patches");
-  vx_ = a.alloc({Np, Dv}, "vision hidden");
-  vtmp_ = a.alloc({Np, Dv}, "vision norm");
-  vqkv_ = a.alloc({Np, 3 * Dv}, "vision qkv");
-  vattn_ = a.alloc({Np, Dv}, "vision attention");
-  vmlp_ = a.alloc({Np, c.vision.mlp}, "vision mlp");
-  io_.hid[0] = a.alloc({Tm, Dl}, "llm hidden a");
-  io_.hid[1] = a.alloc({Tm, Dl}, "llm hidden b");
-  io_.z = a.alloc({Tm, Dl}, "z");
-  ntmp_ = a.alloc({Tm, Dl}, "llm norm");
-  q_ = a.alloc({Tm, Hhd}, "llm q");
-  attn_ = a.alloc({Tm, Hhd}, "llm attention");
-  k_ = a.alloc({Tm, KVhd}, "llm k");
-  v_ = a.alloc({Tm, KVhd}, "llm v");
-  llm_mlp_scratch_ = a.alloc_floats(2 * Tm * c.llm.mlp, "llm mlp");
-  io_.state = a.alloc({c.head.state_input_dim()}, "state");
+  std::vector<bool> cross;
+  for (const auto& b : w_.head.blocks) cross.push_back(b.cross);
+  const bool flow = c.head.type == HeadType::FlowDit;
+  // Two passes over one list: the first sizes the arena exactly, the second allocates from it.
+  auto plan = [&](ArenaPlanner& p) {
+    plan_io(c, p, io_);
+    plan_activations(c, cross, p, act_);
+    if (flow) flow_mod_ = p.mat(c.head.steps, flow_modulation_cols(c.head), "head adaLN modulation per step");
+  };
+  ArenaPlanner measure;
+  plan(measure);
+  arena_.reserve(measure.bytes() + Arena::kAlign);
+  ArenaPlanner alloc(&arena_);
+  plan(alloc);
   vision_state_.assign(c.head.state_since_vision ? c.head.state_dim : 0, 0.f);
-  cross_k_.resize(c.head.layers);
-  cross_v_.resize(c.head.layers);
-  for (int b = 0; b < c.head.layers; ++b)
-    if (w_.head.blocks[b].cross) {
-      cross_k_[b] = a.alloc({Tm, Dh}, "head cross k");
-      cross_v_[b] = a.alloc({Tm, Dh}, "head cross v");
-    }
-  s_tok_ = a.alloc({1, Dh}, "head state token");
-  temb_ = a.alloc({1, Dh}, "head temb");
-  c_ = a.alloc({1, Dh}, "head cond");
-  csilu_ = a.alloc({1, Dh}, "head silu cond");
-  cbase_ = a.alloc({1, Dh}, "head cbase");
-  cond_ = a.alloc({1, Dh}, "head cond token");
-  mod_ = a.alloc({1, 6 * Dh}, "head modulation");
-  X_ = a.alloc({Nh, Dh}, "head X");
-  Xn_ = a.alloc({Nh, Dh}, "head Xn");
-  hq_ = a.alloc({Nh, Dh}, "head q");
-  hk_ = a.alloc({Nh, Dh}, "head k");
-  hv_ = a.alloc({Nh, Dh}, "head v");
-  hattn_ = a.alloc({Nh, Dh}, "head attention");
-  hbranch_ = a.alloc({Nh, Dh}, "head branch");
-  hmlp_ = a.alloc({Nh, c.head.mlp}, "head mlp");
-  ain_ = a.alloc({K, 2 * Dh}, "head action in");
-  atmp_ = a.alloc({K, Dh}, "head action tmp");
-  vel_ = a.alloc({K, A}, "head velocity");
-  eps_c_ = a.alloc({K, A}, "head eps");
-  eps_n_ = a.alloc({K, A}, "head eps null");
-  io_.xs.resize(M + 1);
-  for (int m = 0; m <= M; ++m) io_.xs[m] = a.alloc({K, A}, "head x");
-  pooled_ = a.alloc({1, Dl}, "head pooled z");
-  if (flow_mod_floats > 0)
-    flow_mod_ = a.alloc({M, flow_modulation_cols(c.head)}, "head adaLN modulation per step");
 }
 
 void VlaModel::set_images(std::span<const ImageView> images) {
@@ -151,7 +103,7 @@ SegmentIO VlaModel::segment_io(const SegmentId& s) {
       break;
     case SegmentKind::HeadPrepare:
       io.input = io_.z.row_slice(0, T);
-      io.output = cfg_.head.type == HeadType::FlowDit ? s_tok_ : cbase_;
+      io.output = cfg_.head.type == HeadType::FlowDit ? act_.s_tok : act_.cbase;
       break;
     case SegmentKind::HeadStep:
       io.input = io_.xs[s.index];
@@ -188,13 +140,42 @@ void VlaModel::run_segment(const SegmentId& s, SegmentIO& io) {
     device_->run(s, tokens(), prepare_ran_kv_);
     return;
   }
+  CpuOps ops(pool_, images_, cfg_.image.height, cfg_.image.width);
+  const SegmentForward<CpuOps> forward(cfg_, w_, act_, io_, flow_mod_, ddim_schedule(),
+                                       prefix_.enabled ? &prefix_.rows : nullptr);
   switch (s.kind) {
-    case SegmentKind::Vision: run_vision(io.output); break;
-    case SegmentKind::LlmLayer: run_llm_layer(s.index, io.input, io.output); break;
-    case SegmentKind::HeadPrepare: flow ? run_flow_prepare() : run_ddim_prepare(); break;
-    case SegmentKind::HeadStep:
-      flow ? run_flow_step(s.index, io.input, io.output) : run_ddim_step(s.index, io.input, io.output);
+    case SegmentKind::Vision:
+      forward.vision(ops, io.output, prefix_now_);
+      write_text_rows(io.output);
       break;
+    case SegmentKind::LlmLayer: forward.llm_layer(ops, s.index, io.input, io.output, tokens(), prefix_now_); break;
+    case SegmentKind::HeadPrepare: forward.head_prepare(ops, tokens(), prepare_ran_kv_); break;
+    case SegmentKind::HeadStep: forward.head_step(ops, s.index, tokens()); break;
+  }
+}
+
+void VlaModel::write_text_rows(const Tensor& out) {
+  const int64_t Dl = cfg_.llm.width;
+  for (int t = 0; t < n_text_; ++t)
+    std::memcpy(out.row(vis_tokens_ + t), w_.llm.embed.row(text_ids_[t]), Dl * sizeof(float));
+}
+
+// flow_dit: every head step's adaLN modulations and the action encoder's temb, on the CPU at load.
+void VlaModel::precompute_flow_modulation() {
+  const auto& h = w_.head;
+  const HeadConfig& c = cfg_.head;
+  const int64_t Dh = c.width, L = c.layers;
+  CpuOps ops(pool_, images_, cfg_.image.height, cfg_.image.width);
+  const SegmentForward<CpuOps> forward(cfg_, w_, act_, io_, flow_mod_, ddim_schedule());
+  for (int m = 0; m < c.steps; ++m) {
+    // Timestep conditioning c and silu(c), shared by every block's adaLN.
+    forward.time_condition(ops, flow_tau(m, c.steps));
+    std::memcpy(act_.csilu.data, act_.time_cond.data, Dh * sizeof(float));
+    cpu::silu(act_.csilu.data, Dh);
+    float* row = flow_mod_.row(m);
+    for (int64_t bi = 0; bi < L; ++bi) ops.linear(act_.csilu, h.blocks[bi].ada, Tensor(row + bi * 6 * Dh, {1, 6 * Dh}));
+    ops.linear(act_.csilu, h.final_ada, Tensor(row + L * 6 * Dh, {1, 2 * Dh}));
+    std::memcpy(row + flow_modulation_temb_col(c), act_.temb.data, Dh * sizeof(float));  // action encoder's
   }
 }
 

@@ -11,6 +11,8 @@
 #include "runtime/hooks.h"
 #include "kernels/kernels.h"
 #include "runtime/observation.h"
+#include "runtime/activations.h"
+#include "runtime/segment_forward.h"
 #include "runtime/packed_weights.h"
 #include "runtime/safetensors.h"
 #include "runtime/segment_device.h"
@@ -19,21 +21,10 @@
 
 namespace evla {
 
-// flow_dit timestep of head step m (docs/MODEL.md): tau_m = 1000 m / M.
-inline float flow_tau(int m, int steps) { return 1000.f * static_cast<float>(m) / static_cast<float>(steps); }
-// Layout of a VlaModel::flow_modulation() row: [layers x 6 Dh | final 2 Dh | temb Dh].
-inline int64_t flow_modulation_temb_col(const HeadConfig& h) { return int64_t(h.layers) * 6 * h.width + 2 * h.width; }
-inline int64_t flow_modulation_cols(const HeadConfig& h) { return flow_modulation_temb_col(h) + h.width; }
-
 // The buffers segments read and write across the plan (SegmentIO views point into them): the
 // LLM hidden ping-pong, z, the normalised state and x^0..x^M. In the arena on the CPU; in
 // host-visible device memory when a SegmentDevice is attached.
-struct ModelIo {
-  Tensor hid[2];           // [max_tokens, Dl]
-  Tensor z;                // [max_tokens, Dl]
-  Tensor state;            // [state_dim]
-  std::vector<Tensor> xs;  // M + 1 of [horizon, action_dim]
-};
+using ModelIo = ModelIoT<Tensor>;
 
 class VlaModel {
  public:
@@ -116,26 +107,14 @@ class VlaModel {
   // ddim_dit only: alpha_bar at train timestep i, and the M timesteps of the DDIM schedule.
   float alpha_bar(int i) const { return alpha_bar_[i]; }
   int ddim_timestep(int m) const { return ddim_timesteps_[m]; }
+  DdimSchedule ddim_schedule() const { return {alpha_bar_, ddim_timesteps_}; }
 
  private:
   void alloc_buffers();
   SegmentIO segment_io(const SegmentId& s);
   void run_segment(const SegmentId& s, SegmentIO& io);
-  void run_vision(Tensor& out);
-  void write_text_rows(Tensor& out);  // the instruction embeddings, rows vis_tokens.. of out
-  void run_llm_layer(int i, const Tensor& in, Tensor& out);
-  void run_flow_prepare();
-  void run_flow_step(int m, const Tensor& x, Tensor& out);
+  void write_text_rows(const Tensor& out);  // the instruction embeddings, rows vis_tokens.. of out
   void precompute_flow_modulation();
-  void run_ddim_prepare();
-  void run_ddim_step(int m, const Tensor& x, Tensor& out);
-  void ddim_eps(const float* cond, const Tensor& x, Tensor& eps);
-  void dit_self_attention(const DitBlockWeights& b, int rows, Tensor& xn, Tensor& branch);
-  // cpu::linear with the Linear's bias and its packed panels (if any).
-  void apply_linear(const Tensor& x, const Linear& l, Tensor& y,
-                    cpu::Epilogue ep = cpu::Epilogue::None, bool accumulate = false) {
-    cpu::linear(pool_, x, l.w, l.b, y, ep, accumulate, l.panels);
-  }
 
   ModelConfig cfg_;
   SafeTensors st_;
@@ -153,18 +132,10 @@ class VlaModel {
   ModelIo io_;
   std::unique_ptr<SegmentDevice> device_;
 
-  // Vision scratch.
-  Tensor patches_, vx_, vtmp_, vqkv_, vattn_, vmlp_;
-  // LLM scratch (the hidden states and z are in io_).
-  Tensor ntmp_, q_, k_, v_, attn_;
-  float* llm_mlp_scratch_ = nullptr;
-  // Head.
-  Tensor s_tok_, temb_, c_, csilu_, mod_, X_, Xn_, hq_, hk_, hv_, hattn_, hbranch_, hmlp_;
-  Tensor ain_, atmp_, vel_, eps_c_, eps_n_, cbase_, cond_, pooled_;
-  std::vector<Tensor> cross_k_, cross_v_;  // per block (empty tensors for self blocks)
+  Activations<Tensor> act_;  // the segments' scratch (runtime/activations.h)
   // flow_dit: the adaLN modulation of every block and the final one, per head step m (row m:
-  // layers x 6 Dh, then 2 Dh). The condition is a function of the step's timestep alone, so it is
-  // computed once at load instead of streaming the ada weights (GR00T: 0.9 GB) at every step.
+  // layers x 6 Dh, then 2 Dh, then temb). The condition is a function of the step's timestep
+  // alone, so it is computed once at load instead of streaming the ada weights at every step.
   Tensor flow_mod_;
   // Cross-attention K/V depend on z only: head_prepare recomputes them only when the last LLM
   // layer ran since the previous prepare (a scheduler reusing z_bar keeps them).
@@ -178,11 +149,9 @@ class VlaModel {
   // K/V (post-RoPE), from the last run that computed them.
   struct PrefixCache {
     std::vector<float> store;
-    Tensor vision;
-    std::vector<Tensor> out, k, v;  // per LLM layer
+    PrefixRows<Tensor> rows;
     bool enabled = false, valid = false;
   } prefix_;
-  static void copy_prefix_rows(const Tensor& from, const Tensor& to, int64_t rows);
   bool prefix_next_ = false;  // reuse_prefix_next() was called for the coming run
   int prefix_now_ = 0;        // rows reused in the running step (0: none)
   std::vector<float> alpha_bar_;           // ddim schedule, computed at load

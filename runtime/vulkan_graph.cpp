@@ -7,6 +7,7 @@
 
 #include "kernels/vulkan/context.h"
 #include "kernels/vulkan/ops.h"
+#include "runtime/vulkan_ops.h"
 #include "core/error.h"
 #include "core/f16.h"
 
@@ -30,7 +31,8 @@ class Planner {
     total_ += (bytes + 255) / 256 * 256;
     return b;
   }
-  Mat mat(int64_t rows, int64_t cols) {
+  using Mat = vk::Mat;
+  Mat mat(int64_t rows, int64_t cols, const char* = nullptr) {
     return Mat(alloc(uint64_t(rows) * cols * 4), uint32_t(rows), uint32_t(cols));
   }
   bool real() const { return pool_ != nullptr; }
@@ -39,18 +41,6 @@ class Planner {
  private:
   vk::Pool* pool_;
   uint64_t total_ = 0;
-};
-
-struct DLinear {
-  Mat w;
-  Buffer b;  // empty when the layer has no bias
-};
-struct DVit { Buffer ln1_w, ln1_b, ln2_w, ln2_b; DLinear qkv, out, fc1, fc2; };
-struct DLlm { Buffer attn_norm, mlp_norm; DLinear q, k, v, o; Mat gate, up, down; };
-struct DDit {
-  Buffer ln1_w, ln1_b, ln2_w, ln2_b;
-  bool cross = false;
-  DLinear q, k, v, o, fc1, fc2;
 };
 
 // Which group a segment belongs to (the fallback unit: the head's segments share the cross
@@ -76,30 +66,11 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   bool on_device[3] = {true, true, true};
   std::string log;
 
-  // Weights.
-  DLinear patch, proj;
-  Mat vpos;
-  std::vector<DVit> vit;
-  Buffer ln_post_w, ln_post_b;
-  std::vector<DLlm> llm;
-  Buffer final_norm;
-  DLinear state_fc1, state_fc2, time_fc1, time_fc2, act_w1, act_w2, act_w3, dec_fc1,
-      dec_fc2, cond_proj, action_enc, out;
-  Mat hpos;
-  std::vector<DDit> dit;
-  Buffer ln_out_w, ln_out_b, null_cond;
-
-  // Activations (device-local).
-  Mat patches, vx, vtmp, vqkv, vattn, vmlp;
-  Mat ntmp, q, k, v, attn;
-  Buffer llm_mlp;
-  std::vector<Mat> cross_k, cross_v;
-  Mat fmod;  // flow_dit: [steps, layers x 6 Dh + 2 Dh] adaLN modulations (VlaModel::flow_modulation)
-  Mat s_tok, temb, cvec, csilu, cbase, mod, X, Xn, hq, hk, hv, hattn, hbranch, hmlp, ain, atmp,
-      vel, eps_c, eps_n, diff, pooled;
+  DeviceWeights dw;
+  Mat fmod;  // flow_dit: [steps, flow_modulation_cols] adaLN modulations (VlaModel::flow_modulation)
+  Activations<Mat> act;
   // Shared with the host (ModelIo and the camera images).
-  Mat hid[2], z, state;
-  std::vector<Mat> xs;
+  ModelIoT<Mat> io;
   std::vector<Buffer> images;
   uint64_t image_bytes = 0;
   // The CKA probe: Grams and norms device-local, the result host-visible.
@@ -157,119 +128,81 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     }
     return Mat(b, rows, cols);
   }
-  DLinear lin(Planner& p, const Linear& l) {
-    DLinear d;
+  DeviceLinear lin(Planner& p, const Linear& l) {
+    DeviceLinear d;
     d.w = mat(p, l.w, opt.f16_weights);
     if (l.b) d.b = vec(p, l.b, l.out());
     return d;
   }
   Buffer opt_vec(Planner& p, const float* data, int64_t n) { return data ? vec(p, data, n) : Buffer{}; }
 
+  // The CPU's bound weights, copied into the same layout (runtime/weights.h). Not uploaded: the
+  // vocabulary embedding (the instruction rows are written on the host) and flow_dit's adaLN and
+  // time weights, replaced by the modulation table the CPU model computed at load.
   void upload_weights(Planner& p) {
     const ModelWeights& w = model.weights();
     const int64_t Dv = c.vision.width, Dl = c.llm.width, Dh = c.head.width;
-    patch = lin(p, w.vision.patch_embed);
-    vpos = mat(p, w.vision.pos_embed);
-    vit.clear();
+    DeviceWeights d;
+    d.vision.patch_embed = lin(p, w.vision.patch_embed);
+    d.vision.pos_embed = mat(p, w.vision.pos_embed);
     for (const auto& b : w.vision.blocks)
-      vit.push_back({vec(p, b.ln1_w, Dv), vec(p, b.ln1_b, Dv), vec(p, b.ln2_w, Dv), vec(p, b.ln2_b, Dv),
-                     lin(p, b.qkv), lin(p, b.out), lin(p, b.fc1), lin(p, b.fc2)});
-    ln_post_w = vec(p, w.vision.ln_post_w, Dv);
-    ln_post_b = vec(p, w.vision.ln_post_b, Dv);
-    proj = lin(p, w.vision.proj);
-    llm.clear();
+      d.vision.blocks.push_back({vec(p, b.ln1_w, Dv), vec(p, b.ln1_b, Dv), vec(p, b.ln2_w, Dv), vec(p, b.ln2_b, Dv),
+                                 lin(p, b.qkv), lin(p, b.out), lin(p, b.fc1), lin(p, b.fc2)});
+    d.vision.ln_post_w = vec(p, w.vision.ln_post_w, Dv);
+    d.vision.ln_post_b = vec(p, w.vision.ln_post_b, Dv);
+    d.vision.proj = lin(p, w.vision.proj);
     for (const auto& l : w.llm.layers)
-      llm.push_back({vec(p, l.attn_norm, Dl), vec(p, l.mlp_norm, Dl), lin(p, l.q), lin(p, l.k),
-                     lin(p, l.v), lin(p, l.o), mat(p, l.gate, opt.f16_weights),
-                     mat(p, l.up, opt.f16_weights), mat(p, l.down, opt.f16_weights)});
-    final_norm = vec(p, w.llm.final_norm, Dl);
+      d.llm.layers.push_back({vec(p, l.attn_norm, Dl), vec(p, l.mlp_norm, Dl), lin(p, l.q), lin(p, l.k), lin(p, l.v),
+                              lin(p, l.o), lin(p, l.gate), lin(p, l.up), lin(p, l.down)});
+    d.llm.final_norm = vec(p, w.llm.final_norm, Dl);
     const HeadWeights& h = w.head;
-    state_fc1 = lin(p, h.state_fc1);
-    state_fc2 = lin(p, h.state_fc2);
-    time_fc1 = lin(p, h.time_fc1);
-    time_fc2 = lin(p, h.time_fc2);
-    hpos = mat(p, h.pos_embed);
-    // flow_dit: the per-step adaLN modulations the CPU model computed at load replace the ada
-    // weights (they depend on the step's timestep only).
+    auto& dh = d.head;
+    dh.state_fc1 = lin(p, h.state_fc1);
+    dh.state_fc2 = lin(p, h.state_fc2);
+    if (!flow()) {
+      dh.time_fc1 = lin(p, h.time_fc1);
+      dh.time_fc2 = lin(p, h.time_fc2);
+    }
+    dh.pos_embed = mat(p, h.pos_embed);
     if (flow()) fmod = mat(p, model.flow_modulation());
-    dit.clear();
     for (const auto& b : h.blocks) {
-      DDit d;
-      d.cross = b.cross;
-      d.ln1_w = opt_vec(p, b.ln1_w, Dh);
-      d.ln1_b = opt_vec(p, b.ln1_b, Dh);
-      d.ln2_w = opt_vec(p, b.ln2_w, Dh);
-      d.ln2_b = opt_vec(p, b.ln2_b, Dh);
-      d.q = lin(p, b.q);
-      d.k = lin(p, b.k);
-      d.v = lin(p, b.v);
-      d.o = lin(p, b.o);
-      d.fc1 = lin(p, b.fc1);
-      d.fc2 = lin(p, b.fc2);
-      dit.push_back(d);
+      DitBlockW<DeviceWeightTypes> db;
+      db.cross = b.cross;
+      db.ln1_w = opt_vec(p, b.ln1_w, Dh);
+      db.ln1_b = opt_vec(p, b.ln1_b, Dh);
+      db.ln2_w = opt_vec(p, b.ln2_w, Dh);
+      db.ln2_b = opt_vec(p, b.ln2_b, Dh);
+      db.q = lin(p, b.q);
+      db.k = lin(p, b.k);
+      db.v = lin(p, b.v);
+      db.o = lin(p, b.o);
+      db.fc1 = lin(p, b.fc1);
+      db.fc2 = lin(p, b.fc2);
+      dh.blocks.push_back(db);
     }
     if (flow()) {
-      act_w1 = lin(p, h.act_w1);
-      act_w2 = lin(p, h.act_w2);
-      act_w3 = lin(p, h.act_w3);
-      dec_fc1 = lin(p, h.dec_fc1);
-      dec_fc2 = lin(p, h.dec_fc2);
+      dh.act_w1 = lin(p, h.act_w1);
+      dh.act_w2 = lin(p, h.act_w2);
+      dh.act_w3 = lin(p, h.act_w3);
+      dh.dec_fc1 = lin(p, h.dec_fc1);
+      dh.dec_fc2 = lin(p, h.dec_fc2);
     } else {
-      cond_proj = lin(p, h.cond_proj);
-      action_enc = lin(p, h.action_enc);
-      out = lin(p, h.out);
-      ln_out_w = vec(p, h.ln_out_w, Dh);
-      ln_out_b = vec(p, h.ln_out_b, Dh);
-      if (h.null_cond) null_cond = vec(p, h.null_cond, Dh);
+      dh.cond_proj = lin(p, h.cond_proj);
+      dh.action_enc = lin(p, h.action_enc);
+      dh.out = lin(p, h.out);
+      dh.ln_out_w = vec(p, h.ln_out_w, Dh);
+      dh.ln_out_b = vec(p, h.ln_out_b, Dh);
+      if (h.null_cond) dh.null_cond = vec(p, h.null_cond, Dh);
     }
+    dw = std::move(d);
   }
 
-  // ---- activations (the CPU graph's list, runtime/vla_model.cpp) ----
+  // ---- activations: the one list (runtime/activations.h), then the scheduler's device buffers ----
   void alloc_activations(Planner& p) {
-    const int64_t P = c.vision.patch, Dv = c.vision.width, Dl = c.llm.width, Dh = c.head.width;
-    const int64_t Np = c.patches_per_camera(), Tm = c.max_tokens();
-    const int64_t Hhd = int64_t(c.llm.heads) * c.llm.head_dim, KVhd = int64_t(c.llm.kv_heads) * c.llm.head_dim;
-    const int64_t K = c.head.horizon, A = c.head.action_dim, Nh = 1 + K;
-    patches = p.mat(Np, P * P * 3);
-    vx = p.mat(Np, Dv);
-    vtmp = p.mat(Np, Dv);
-    vqkv = p.mat(Np, 3 * Dv);
-    vattn = p.mat(Np, Dv);
-    vmlp = p.mat(Np, c.vision.mlp);
-    ntmp = p.mat(Tm, Dl);
-    q = p.mat(Tm, Hhd);
-    attn = p.mat(Tm, Hhd);
-    k = p.mat(Tm, KVhd);
-    v = p.mat(Tm, KVhd);
-    llm_mlp = p.alloc(uint64_t(2 * Tm * c.llm.mlp) * 4);
-    cross_k.assign(c.head.layers, Mat());
-    cross_v.assign(c.head.layers, Mat());
-    for (int b = 0; b < c.head.layers; ++b)
-      if (model.weights().head.blocks[b].cross) {
-        cross_k[b] = p.mat(Tm, Dh);
-        cross_v[b] = p.mat(Tm, Dh);
-      }
-    s_tok = p.mat(1, Dh);
-    temb = p.mat(1, Dh);
-    cvec = p.mat(1, Dh);
-    csilu = p.mat(1, Dh);
-    cbase = p.mat(1, Dh);
-    mod = p.mat(1, 6 * Dh);
-    X = p.mat(Nh, Dh);
-    Xn = p.mat(Nh, Dh);
-    hq = p.mat(Nh, Dh);
-    hk = p.mat(Nh, Dh);
-    hv = p.mat(Nh, Dh);
-    hattn = p.mat(Nh, Dh);
-    hbranch = p.mat(Nh, Dh);
-    hmlp = p.mat(Nh, c.head.mlp);
-    ain = p.mat(K, 2 * Dh);
-    atmp = p.mat(K, Dh);
-    vel = p.mat(K, A);
-    eps_c = p.mat(K, A);
-    eps_n = p.mat(K, A);
-    diff = p.mat(K, A);
-    pooled = p.mat(1, Dl);
+    const int64_t Dl = c.llm.width, Tm = c.max_tokens(), K = c.head.horizon, A = c.head.action_dim;
+    std::vector<bool> cross;
+    for (const auto& b : model.weights().head.blocks) cross.push_back(b.cross);
+    plan_activations(c, cross, p, act);
     gram_now = p.alloc(uint64_t(Tm) * Tm * 4);
     gram_anchor = p.alloc(uint64_t(Tm) * Tm * 4);
     norm_now = p.alloc(16);
@@ -284,13 +217,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   }
 
   void alloc_io(Planner& p) {
-    const int64_t Tm = c.max_tokens(), Dl = c.llm.width, K = c.head.horizon, A = c.head.action_dim;
-    hid[0] = p.mat(Tm, Dl);
-    hid[1] = p.mat(Tm, Dl);
-    z = p.mat(Tm, Dl);
-    state = p.mat(1, c.head.state_input_dim());
-    xs.clear();
-    for (int m = 0; m <= c.head.steps; ++m) xs.push_back(p.mat(K, A));
+    plan_io(c, p, io);
     image_bytes = uint64_t(c.image.height) * c.image.width * 3;
     images.clear();
     for (int cam = 0; cam < c.image.cameras; ++cam) images.push_back(p.alloc(image_bytes));
@@ -298,193 +225,23 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     finite_out = p.alloc(16);
   }
 
-  Tensor host(const Mat& m, std::initializer_list<int64_t> shape) {
+  Tensor host(const Mat& m) {
     auto* base = static_cast<char*>(iopool->mapped());
-    return Tensor(reinterpret_cast<float*>(base + m.buf.offset), shape);
+    return Tensor(reinterpret_cast<float*>(base + m.buf.offset), {int64_t(m.rows), int64_t(m.cols)});
   }
 
   void share_io() {
-    const int64_t Tm = c.max_tokens(), Dl = c.llm.width, K = c.head.horizon, A = c.head.action_dim;
-    ModelIo io;
-    io.hid[0] = host(hid[0], {Tm, Dl});
-    io.hid[1] = host(hid[1], {Tm, Dl});
-    io.z = host(z, {Tm, Dl});
-    io.state = host(state, {c.head.state_input_dim()});
-    for (const Mat& x : xs) io.xs.push_back(host(x, {K, A}));
-    model.set_io(io);
+    ModelIo h;
+    h.hid[0] = host(io.hid[0]);
+    h.hid[1] = host(io.hid[1]);
+    h.z = host(io.z);
+    h.state = host(io.state);
+    for (const Mat& x : io.xs) h.xs.push_back(host(x));
+    model.set_io(h);
   }
 
+  // ---- recording: the one forward (runtime/segment_forward.h) on the Vulkan ops ----
   // ---- recording: one function per segment, mirroring the CPU code ----
-  cpu::AttentionShape self_shape(int heads, int width) const {
-    cpu::AttentionShape as;
-    as.heads = as.kv_heads = heads;
-    as.head_dim = width / heads;
-    return as;
-  }
-
-  void rec_vision(vk::Cmd& cmd) {
-    const int Np = c.patches_per_camera(), Dv = c.vision.width;
-    const float eps = c.vision.eps;
-    const cpu::AttentionShape as = self_shape(c.vision.heads, Dv);
-    Mat qm = vqkv.col_slice(0, Dv), km = vqkv.col_slice(Dv, Dv), vm = vqkv.col_slice(2 * Dv, Dv);
-    for (int cam = 0; cam < c.image.cameras; ++cam) {
-      vk::patch_embed(cmd, images[cam], c.image.height, c.image.width, c.vision.patch, patch.w,
-                      patch.b, vpos, vx, patches.buf);
-      for (const DVit& b : vit) {
-        vk::layernorm(cmd, vx, b.ln1_w, b.ln1_b, eps, vtmp);
-        vk::linear(cmd, vtmp, b.qkv.w, b.qkv.b, vqkv);
-        vk::attention(cmd, qm, km, vm, vattn, as);
-        vk::linear(cmd, vattn, b.out.w, b.out.b, vx, cpu::Epilogue::None, true);
-        vk::layernorm(cmd, vx, b.ln2_w, b.ln2_b, eps, vtmp);
-        vk::gelu_mlp(cmd, vtmp, b.fc1.w, b.fc1.b, b.fc2.w, b.fc2.b, vx, vmlp.buf, true);
-      }
-      vk::layernorm(cmd, vx, ln_post_w, ln_post_b, eps, vtmp);
-      vk::linear(cmd, vtmp, proj.w, proj.b, hid[0].row_slice(uint32_t(cam) * Np, Np));
-    }
-  }
-
-  void rec_llm(vk::Cmd& cmd, int i, uint32_t T) {
-    const DLlm& l = llm[i];
-    const LlmConfig& lc = c.llm;
-    const int L = lc.layers;
-    Mat in = hid[i % 2].row_slice(0, T);
-    Mat o = (i == L - 1 ? z : hid[(i + 1) % 2]).row_slice(0, T);
-    Mat n = ntmp.row_slice(0, T), qm = q.row_slice(0, T), km = k.row_slice(0, T),
-        vm = v.row_slice(0, T), a = attn.row_slice(0, T);
-    vk::rmsnorm(cmd, in, l.attn_norm, lc.eps, n);
-    vk::linear(cmd, n, l.q.w, Buffer{}, qm);
-    vk::linear(cmd, n, l.k.w, Buffer{}, km);
-    vk::linear(cmd, n, l.v.w, Buffer{}, vm);
-    vk::rope(cmd, qm, lc.heads, lc.head_dim, lc.rope_theta);
-    vk::rope(cmd, km, lc.kv_heads, lc.head_dim, lc.rope_theta);
-    cpu::AttentionShape as;
-    as.heads = lc.heads;
-    as.kv_heads = lc.kv_heads;
-    as.head_dim = lc.head_dim;
-    as.causal = true;
-    vk::attention(cmd, qm, km, vm, a, as);
-    cmd.copy(in.buf, o.buf, uint64_t(T) * lc.width * 4);
-    vk::linear(cmd, a, l.o.w, Buffer{}, o, cpu::Epilogue::None, true);
-    vk::rmsnorm(cmd, o, l.mlp_norm, lc.eps, n);
-    vk::swiglu_mlp(cmd, n, l.gate, l.up, l.down, o, llm_mlp, true);
-    if (i == L - 1) vk::rmsnorm(cmd, o, final_norm, lc.eps, o);
-  }
-
-  void rec_state_token(vk::Cmd& cmd, const Mat& out, bool accumulate) {
-    vk::linear(cmd, state, state_fc1.w, state_fc1.b, temb, cpu::Epilogue::Silu);
-    vk::linear(cmd, temb, state_fc2.w, state_fc2.b, out, cpu::Epilogue::None, accumulate);
-  }
-
-  void rec_flow_prepare(vk::Cmd& cmd, uint32_t T, bool with_kv) {
-    rec_state_token(cmd, s_tok, false);
-    if (!with_kv) return;
-    Mat zm = z.row_slice(0, T);
-    for (size_t b = 0; b < dit.size(); ++b) {
-      if (!dit[b].cross) continue;
-      vk::linear(cmd, zm, dit[b].k.w, dit[b].k.b, cross_k[b].row_slice(0, T));
-      vk::linear(cmd, zm, dit[b].v.w, dit[b].v.b, cross_v[b].row_slice(0, T));
-    }
-  }
-
-  void rec_self_attention(vk::Cmd& cmd, const DDit& b) {
-    vk::linear(cmd, Xn, b.q.w, b.q.b, hq);
-    vk::linear(cmd, Xn, b.k.w, b.k.b, hk);
-    vk::linear(cmd, Xn, b.v.w, b.v.b, hv);
-    vk::attention(cmd, hq, hk, hv, hattn, self_shape(c.head.heads, c.head.width));
-    vk::linear(cmd, hattn, b.o.w, b.o.b, hbranch);
-  }
-
-  void rec_time_condition(vk::Cmd& cmd, float tau) {
-    const uint32_t Dh = c.head.width;
-    vk::timestep_embedding(cmd, tau, Dh, temb.buf);
-    vk::linear(cmd, temb, time_fc1.w, time_fc1.b, csilu, cpu::Epilogue::Silu);
-    vk::linear(cmd, csilu, time_fc2.w, time_fc2.b, cvec);
-  }
-
-  void rec_flow_step(vk::Cmd& cmd, int m, uint32_t T) {
-    const HeadConfig& hc = c.head;
-    const uint32_t Dh = hc.width, K = hc.horizon;
-    const uint64_t row = uint64_t(m) * fmod.cols;
-    vk::linear(cmd, xs[m], act_w1.w, act_w1.b, ain.col_slice(0, Dh));
-    // temb(tau_m) from the load-time table, broadcast to all K rows.
-    vk::copy(cmd, fmod.row_slice(m, 1).col_slice(static_cast<uint32_t>(flow_modulation_temb_col(hc)), Dh),
-             ain.col_slice(Dh, Dh));
-    vk::linear(cmd, ain, act_w2.w, act_w2.b, atmp, cpu::Epilogue::Silu);
-    vk::linear(cmd, atmp, act_w3.w, act_w3.b, X.row_slice(1, K));
-    vk::copy(cmd, s_tok, X.row_slice(0, 1));
-    vk::add(cmd, X, hpos, X);
-    const cpu::AttentionShape as = self_shape(hc.heads, Dh);
-    for (size_t bi = 0; bi < dit.size(); ++bi) {
-      const DDit& b = dit[bi];
-      const uint64_t o = row + bi * 6 * Dh;
-      const Buffer sh1 = fmod.buf.sub_floats(o, Dh), sc1 = fmod.buf.sub_floats(o + Dh, Dh),
-                   g1 = fmod.buf.sub_floats(o + 2 * Dh, Dh), sh2 = fmod.buf.sub_floats(o + 3 * Dh, Dh),
-                   sc2 = fmod.buf.sub_floats(o + 4 * Dh, Dh), g2 = fmod.buf.sub_floats(o + 5 * Dh, Dh);
-      vk::adaln_modulate(cmd, X, sh1, sc1, hc.eps, Xn);
-      if (b.cross) {
-        vk::linear(cmd, Xn, b.q.w, b.q.b, hq);
-        vk::attention(cmd, hq, cross_k[bi].row_slice(0, T), cross_v[bi].row_slice(0, T), hattn, as);
-        vk::linear(cmd, hattn, b.o.w, b.o.b, hbranch);
-      } else {
-        rec_self_attention(cmd, b);
-      }
-      vk::gated_residual(cmd, X, hbranch, g1);
-      vk::adaln_modulate(cmd, X, sh2, sc2, hc.eps, Xn);
-      vk::gelu_mlp(cmd, Xn, b.fc1.w, b.fc1.b, b.fc2.w, b.fc2.b, hbranch, hmlp.buf);
-      vk::gated_residual(cmd, X, hbranch, g2);
-    }
-    const uint64_t fo = row + uint64_t(dit.size()) * 6 * Dh;
-    vk::adaln_modulate(cmd, X.row_slice(1, K), fmod.buf.sub_floats(fo, Dh), fmod.buf.sub_floats(fo + Dh, Dh),
-                       hc.eps, Xn.row_slice(1, K));
-    vk::linear(cmd, Xn.row_slice(1, K), dec_fc1.w, dec_fc1.b, atmp, cpu::Epilogue::Silu);
-    vk::linear(cmd, atmp, dec_fc2.w, dec_fc2.b, vel);
-    vk::copy(cmd, xs[m], xs[m + 1]);
-    vk::euler_step(cmd, xs[m + 1].buf, vel.buf, 1.f / static_cast<float>(hc.steps), K * hc.action_dim);
-  }
-
-  void rec_ddim_prepare(vk::Cmd& cmd, uint32_t T) {
-    if (c.head.pool == HeadPool::Last)
-      vk::copy(cmd, z.row_slice(T - 1, 1), pooled);
-    else
-      vk::mean_rows(cmd, z.row_slice(0, T), pooled.buf);
-    vk::linear(cmd, pooled, cond_proj.w, cond_proj.b, cbase);
-    rec_state_token(cmd, cbase, true);
-  }
-
-  void rec_ddim_eps(vk::Cmd& cmd, const Buffer& cond, const Mat& x, const Mat& eps) {
-    const HeadConfig& hc = c.head;
-    const uint32_t Dh = hc.width, K = hc.horizon;
-    vk::add(cmd, cond, cvec.buf, X.buf, Dh);
-    vk::linear(cmd, x, action_enc.w, action_enc.b, X.row_slice(1, K));
-    vk::add(cmd, X, hpos, X);
-    for (const DDit& b : dit) {
-      vk::layernorm(cmd, X, b.ln1_w, b.ln1_b, hc.eps, Xn);
-      rec_self_attention(cmd, b);
-      vk::add(cmd, X, hbranch, X);
-      vk::layernorm(cmd, X, b.ln2_w, b.ln2_b, hc.eps, Xn);
-      vk::gelu_mlp(cmd, Xn, b.fc1.w, b.fc1.b, b.fc2.w, b.fc2.b, X, hmlp.buf, true);
-    }
-    vk::layernorm(cmd, X.row_slice(1, K), ln_out_w, ln_out_b, hc.eps, Xn.row_slice(1, K));
-    vk::linear(cmd, Xn.row_slice(1, K), out.w, out.b, eps);
-  }
-
-  void rec_ddim_step(vk::Cmd& cmd, int m) {
-    const HeadConfig& hc = c.head;
-    const int tau = model.ddim_timestep(m);
-    rec_time_condition(cmd, static_cast<float>(tau));
-    rec_ddim_eps(cmd, cbase.buf, xs[m], eps_c);
-    if (hc.cfg_scale != 1.f) {
-      rec_ddim_eps(cmd, null_cond, xs[m], eps_n);
-      vk::axpy(cmd, eps_c, eps_n, -1.f, diff);               // eps_c - eps_n
-      vk::axpy(cmd, eps_n, diff, hc.cfg_scale, eps_c);       // eps_n + s (eps_c - eps_n)
-    }
-    const float a = model.alpha_bar(tau);
-    const float a_prev = m + 1 < hc.steps ? model.alpha_bar(model.ddim_timestep(m + 1)) : 1.f;
-    vk::copy(cmd, xs[m], xs[m + 1]);
-    vk::ddim_step(cmd, xs[m + 1].buf, eps_c.buf, a, a_prev, hc.clip_sample,
-                  uint32_t(hc.horizon) * hc.action_dim);
-  }
-
   // Variants of a segment: the n_text values whose token count changes its shapes.
   bool depends_on_tokens(const SegmentId& s) const {
     if (s.kind == SegmentKind::Vision) return false;
@@ -495,13 +252,18 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   std::unique_ptr<vk::Cmd> record(const SegmentId& s, uint32_t T, bool with_kv) {
     auto cmd = ctx.new_cmd();
     cmd->begin();
+    VulkanOps ops(*cmd, images, c.image.height, c.image.width);
+    const SegmentForward<VulkanOps> forward(c, dw, act, io, fmod, model.ddim_schedule());
+    const int L = c.llm.layers;
     switch (s.kind) {
-      case SegmentKind::Vision: rec_vision(*cmd); break;
-      case SegmentKind::LlmLayer: rec_llm(*cmd, s.index, T); break;
-      case SegmentKind::HeadPrepare:
-        flow() ? rec_flow_prepare(*cmd, T, with_kv) : rec_ddim_prepare(*cmd, T);
+      case SegmentKind::Vision: forward.vision(ops, io.hid[0], 0); break;
+      case SegmentKind::LlmLayer: {
+        const Mat& out = s.index == L - 1 ? io.z : io.hid[(s.index + 1) % 2];
+        forward.llm_layer(ops, s.index, io.hid[s.index % 2], out, T, 0);
         break;
-      case SegmentKind::HeadStep: flow() ? rec_flow_step(*cmd, s.index, T) : rec_ddim_step(*cmd, s.index); break;
+      }
+      case SegmentKind::HeadPrepare: forward.head_prepare(ops, T, with_kv); break;
+      case SegmentKind::HeadStep: forward.head_step(ops, s.index, T); break;
     }
     cmd->end();
     ++n_cmds;
@@ -546,7 +308,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   void record_cka() {
     if (!on_device[kLlm]) return;
     const int max_text = c.llm.max_text_tokens, vis = c.vision_tokens();
-    const Mat& h1 = c.llm.layers == 1 ? z : hid[1];  // llm_layer(0)'s output buffer
+    const Mat& h1 = c.llm.layers == 1 ? io.z : io.hid[1];  // llm_layer(0)'s output buffer
     cka_measure.clear();
     cka_measure.resize(max_text + 1);
     for (int n = 1; n <= max_text; ++n) {
@@ -581,8 +343,8 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   void record_ladder() {
     if (!on_device[kLlm] || !on_device[kHead]) return;
     const int max_text = c.llm.max_text_tokens, vis = c.vision_tokens(), L = c.llm.layers;
-    const Mat& h1 = L == 1 ? z : hid[1];  // llm_layer(0)'s output
-    const Mat& last_in = hid[(L - 1) % 2];  // the last layer's input
+    const Mat& h1 = L == 1 ? io.z : io.hid[1];  // llm_layer(0)'s output
+    const Mat& last_in = io.hid[(L - 1) % 2];  // the last layer's input
     for (auto* v : {&save_h1_now, &save_h1_both, &save_u_cmd, &level1_res, &level1_plain, &finite_h1, &finite_z}) {
       v->clear();
       v->resize(max_text + 1);
@@ -598,7 +360,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
       save_u_cmd[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(last_in.buf, u_cache.buf, bytes); });
       level1_plain[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(u_cache.buf, last_in.buf, bytes); });
       finite_h1[n] = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, h1.row_slice(0, T), finite_out); });
-      finite_z[n] = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, z.row_slice(0, T), finite_out); });
+      finite_z[n] = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, io.z.row_slice(0, T), finite_out); });
       level1_res[n] = record_op([&](vk::Cmd& cmd) {  // h1 + (u - h1_tau), the CPU's order
         vk::axpy(cmd, u_cache.row_slice(0, T), h1_tau.row_slice(0, T), -1.f, l1_tmp.row_slice(0, T));
         vk::add(cmd, h1_now.row_slice(0, T), l1_tmp.row_slice(0, T), last_in.row_slice(0, T));
@@ -608,11 +370,11 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     apply_delta_cmd.clear();
     apply_first_delta_cmd.clear();
     for (int m = 0; m < c.head.steps; ++m) {
-      save_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::axpy(cmd, xs[m + 1], xs[m], -1.f, delta[m]); }));
-      apply_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, xs[m], delta[m], xs[m + 1]); }));
-      apply_first_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, xs[m], delta[0], xs[m + 1]); }));
+      save_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::axpy(cmd, io.xs[m + 1], io.xs[m], -1.f, delta[m]); }));
+      apply_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, io.xs[m], delta[m], io.xs[m + 1]); }));
+      apply_first_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, io.xs[m], delta[0], io.xs[m + 1]); }));
     }
-    finite_chunk = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, xs[c.head.steps], finite_out); });
+    finite_chunk = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, io.xs[c.head.steps], finite_out); });
   }
 
   const vk::Cmd& by_tokens(const std::vector<std::unique_ptr<vk::Cmd>>& v, int tokens) const {
@@ -630,7 +392,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   // x^M is the scratch: shift_deltas runs before a step, after the last chunk was read out.
   void prepare_shift(int rows) override {
     const uint32_t K = uint32_t(c.head.horizon), keep = rows < int(K) ? K - uint32_t(rows) : 0;
-    const Mat& tmp = xs[c.head.steps];
+    const Mat& tmp = io.xs[c.head.steps];
     shift_cmd = record_op([&](vk::Cmd& cmd) {
       for (const Mat& d : delta) {
         if (keep > 0) vk::copy(cmd, d.row_slice(K - keep, keep), tmp.row_slice(0, keep));

@@ -69,9 +69,9 @@ ModelWeights bind_weights_with(const TensorGetter& get, const ModelConfig& c, in
     l.k = b.lin(p + "attn.k", Hkv * hd, Dl, false);
     l.v = b.lin(p + "attn.v", Hkv * hd, Dl, false);
     l.o = b.lin(p + "attn.o", Dl, H * hd, false);
-    l.gate = b.t(p + "mlp.gate.weight", {c.llm.mlp, Dl});
-    l.up = b.t(p + "mlp.up.weight", {c.llm.mlp, Dl});
-    l.down = b.t(p + "mlp.down.weight", {Dl, c.llm.mlp});
+    l.gate = b.lin(p + "mlp.gate", c.llm.mlp, Dl, false);
+    l.up = b.lin(p + "mlp.up", c.llm.mlp, Dl, false);
+    l.down = b.lin(p + "mlp.down", Dl, c.llm.mlp, false);
     w.llm.layers.push_back(l);
   }
   w.llm.final_norm = b.v("llm.norm.weight", Dl);

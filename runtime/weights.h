@@ -19,55 +19,77 @@ struct Linear {
   int64_t in() const { return w.cols(); }
 };
 
-struct VitBlockWeights {
-  const float *ln1_w, *ln1_b, *ln2_w, *ln2_b;
-  Linear qkv, out, fc1, fc2;
+// The weight structs are templates over a backend's storage types `B` (B::Vec a vector, B::Mat a
+// matrix, B::Lin a linear layer), so the CPU views below and the Vulkan graph's device copies
+// (runtime/device_weights.h) have one layout that the one forward (runtime/segment_forward.h) reads.
+template <class B>
+struct VitBlockW {
+  typename B::Vec ln1_w{}, ln1_b{}, ln2_w{}, ln2_b{};
+  typename B::Lin qkv, out, fc1, fc2;
 };
-struct VisionWeights {
-  Linear patch_embed;
-  Tensor pos_embed;  // [Np, Dv]
-  std::vector<VitBlockWeights> blocks;
-  const float *ln_post_w, *ln_post_b;
-  Linear proj;
+template <class B>
+struct VisionW {
+  typename B::Lin patch_embed;
+  typename B::Mat pos_embed;  // [Np, Dv]
+  std::vector<VitBlockW<B>> blocks;
+  typename B::Vec ln_post_w{}, ln_post_b{};
+  typename B::Lin proj;
 };
-struct LlmLayerWeights {
-  const float *attn_norm, *mlp_norm;
-  Linear q, k, v, o;
-  Tensor gate, up, down;
-  const float *gate_panels = nullptr, *up_panels = nullptr, *down_panels = nullptr;  // see Linear
+template <class B>
+struct LlmLayerW {
+  typename B::Vec attn_norm{}, mlp_norm{};
+  typename B::Lin q, k, v, o;
+  typename B::Lin gate, up, down;  // no bias
 };
-struct LlmWeights {
-  Tensor embed;  // [vocab, Dl]
-  std::vector<LlmLayerWeights> layers;
-  const float* final_norm;
+template <class B>
+struct LlmW {
+  Tensor embed;  // [vocab, Dl], host only: the instruction rows are written on the host
+  std::vector<LlmLayerW<B>> layers;
+  typename B::Vec final_norm{};
 };
-struct DitBlockWeights {
+template <class B>
+struct DitBlockW {
   // flow_dit: adaLN modulation and either self- or cross-attention; ddim_dit: ln1/ln2 + self.
-  Linear ada;                            // flow only, [6Dh, Dh]
-  const float *ln1_w = nullptr, *ln1_b = nullptr, *ln2_w = nullptr, *ln2_b = nullptr;  // ddim
+  typename B::Lin ada;  // flow only, [6Dh, Dh]; host only (the modulations are computed at load)
+  typename B::Vec ln1_w{}, ln1_b{}, ln2_w{}, ln2_b{};  // ddim
   bool cross = false;
-  Linear q, k, v, o;                     // attn.* or cross_attn.* (k, v: [Dh, Dl] when cross)
-  Linear fc1, fc2;
+  typename B::Lin q, k, v, o;  // attn.* or cross_attn.* (k, v: [Dh, Dl] when cross)
+  typename B::Lin fc1, fc2;
 };
-struct HeadWeights {
-  Linear state_fc1, state_fc2;
-  Linear time_fc1, time_fc2;
-  Tensor pos_embed;  // [1+K, Dh]
-  std::vector<DitBlockWeights> blocks;
-  // flow_dit
-  Linear act_w1, act_w2, act_w3, final_ada, dec_fc1, dec_fc2;
+template <class B>
+struct HeadW {
+  typename B::Lin state_fc1, state_fc2;
+  typename B::Lin time_fc1, time_fc2;
+  typename B::Mat pos_embed;  // [1+K, Dh]
+  std::vector<DitBlockW<B>> blocks;
+  // flow_dit (final_ada: host only, like the blocks' ada)
+  typename B::Lin act_w1, act_w2, act_w3, final_ada, dec_fc1, dec_fc2;
   // ddim_dit
-  Linear cond_proj, action_enc, out;
-  const float *ln_out_w = nullptr, *ln_out_b = nullptr;
-  const float* null_cond = nullptr;
+  typename B::Lin cond_proj, action_enc, out;
+  typename B::Vec ln_out_w{}, ln_out_b{};
+  typename B::Vec null_cond{};
 };
-
-struct ModelWeights {
-  VisionWeights vision;
-  LlmWeights llm;
-  HeadWeights head;
+template <class B>
+struct ModelW {
+  VisionW<B> vision;
+  LlmW<B> llm;
+  HeadW<B> head;
   int vocab_size = 0;
 };
+
+// The CPU's storage: views into the weights file (and the packed panels).
+struct CpuWeightTypes {
+  using Vec = const float*;
+  using Mat = Tensor;
+  using Lin = Linear;
+};
+using VitBlockWeights = VitBlockW<CpuWeightTypes>;
+using VisionWeights = VisionW<CpuWeightTypes>;
+using LlmLayerWeights = LlmLayerW<CpuWeightTypes>;
+using LlmWeights = LlmW<CpuWeightTypes>;
+using DitBlockWeights = DitBlockW<CpuWeightTypes>;
+using HeadWeights = HeadW<CpuWeightTypes>;
+using ModelWeights = ModelW<CpuWeightTypes>;
 
 // Returns the F32 view of a tensor of the given shape (or throws naming it).
 using TensorGetter = std::function<Tensor(const std::string& name, const std::vector<int64_t>& shape)>;

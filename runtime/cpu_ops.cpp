@@ -1,0 +1,34 @@
+#include "runtime/cpu_ops.h"
+
+#include <cstring>
+
+namespace evla {
+
+void CpuOps::copy(const Mat& src, const Mat& dst) {
+  const size_t bytes = size_t(dst.cols()) * sizeof(float);
+  const bool broadcast = src.rows() == 1;
+  for (int64_t r = 0; r < dst.rows(); ++r) std::memcpy(dst.row(r), src.row(broadcast ? 0 : r), bytes);
+}
+
+void CpuOps::add(const Mat& a, const Mat& b, const Mat& y) {
+  if (a.contiguous() && b.contiguous() && y.contiguous()) {
+    cpu::add(a.data, b.data, y.data, y.numel());
+    return;
+  }
+  for (int64_t r = 0; r < y.rows(); ++r) cpu::add(a.row(r), b.row(r), y.row(r), y.cols());
+}
+
+void CpuOps::mean_rows(const Mat& x, const Mat& out) {
+  const int64_t D = x.cols(), T = x.rows();
+  std::memset(out.data, 0, size_t(D) * sizeof(float));
+  for (int64_t r = 0; r < T; ++r) cpu::add(out.data, x.row(r), out.data, D);
+  const float inv = 1.f / static_cast<float>(T);
+  for (int64_t j = 0; j < D; ++j) out.data[j] *= inv;
+}
+
+void CpuOps::guidance(const Mat& eps_c, const Mat& eps_n, float scale, const Mat&) {
+  const int64_t n = eps_c.numel();
+  for (int64_t i = 0; i < n; ++i) eps_c.data[i] = eps_n.data[i] + scale * (eps_c.data[i] - eps_n.data[i]);
+}
+
+}  // namespace evla

@@ -1,0 +1,85 @@
+// The Vulkan backend of the one forward (runtime/segment_forward.h): each op records its compute
+// shader into a command buffer (kernels/vulkan/ops.h), run later as the segment. Views are vk::Mats,
+// vectors vk::Buffers, linear layers a device matrix (F32 or F16) and a bias buffer.
+#pragma once
+#if EVLA_HAVE_VULKAN
+#include <vector>
+
+#include "kernels/vulkan/ops.h"
+#include "runtime/weights.h"
+
+namespace evla {
+
+struct DeviceLinear {
+  vk::Mat w;
+  vk::Buffer b;  // empty when the layer has no bias
+};
+struct DeviceWeightTypes {
+  using Vec = vk::Buffer;
+  using Mat = vk::Mat;
+  using Lin = DeviceLinear;
+};
+using DeviceWeights = ModelW<DeviceWeightTypes>;
+
+class VulkanOps {
+ public:
+  using Types = DeviceWeightTypes;
+  using Mat = vk::Mat;
+  using Vec = vk::Buffer;
+  using Lin = DeviceLinear;
+
+  // `images`: the cameras' RGB bytes in device memory (image_height x image_width x 3 each).
+  VulkanOps(vk::Cmd& cmd, const std::vector<vk::Buffer>& images, int image_height, int image_width)
+      : cmd_(cmd), images_(images), height_(image_height), width_(image_width) {}
+
+  void linear(const Mat& x, const Lin& l, const Mat& y, cpu::Epilogue ep = cpu::Epilogue::None, bool accumulate = false) {
+    vk::linear(cmd_, x, l.w, l.b, y, ep, accumulate);
+  }
+  void layernorm(const Mat& x, const Vec& w, const Vec& b, float eps, const Mat& y) { vk::layernorm(cmd_, x, w, b, eps, y); }
+  void rmsnorm(const Mat& x, const Vec& w, float eps, const Mat& y) { vk::rmsnorm(cmd_, x, w, eps, y); }
+  void adaln_modulate(const Mat& x, const Vec& shift, const Vec& scale, float eps, const Mat& y) {
+    vk::adaln_modulate(cmd_, x, shift, scale, eps, y);
+  }
+  void attention(const Mat& q, const Mat& k, const Mat& v, const Mat& out, const cpu::AttentionShape& s) {
+    vk::attention(cmd_, q, k, v, out, s);
+  }
+  void rope(const Mat& x, int heads, int head_dim, float theta, int pos0) { vk::rope(cmd_, x, heads, head_dim, theta, pos0); }
+  void gelu_mlp(const Mat& x, const Lin& fc1, const Lin& fc2, const Mat& y, const Mat& scratch, bool accumulate) {
+    vk::gelu_mlp(cmd_, x, fc1.w, fc1.b, fc2.w, fc2.b, y, scratch.buf, accumulate);
+  }
+  void swiglu_mlp(const Mat& x, const Lin& gate, const Lin& up, const Lin& down, const Mat& y, const Mat& scratch,
+                  bool accumulate) {
+    vk::swiglu_mlp(cmd_, x, gate.w, up.w, down.w, y, scratch.buf, accumulate);
+  }
+  void patch_embed(int camera, const Lin& l, const Mat& pos, const Mat& out, const Mat& scratch, int patch) {
+    vk::patch_embed(cmd_, images_[camera], uint32_t(height_), uint32_t(width_), uint32_t(patch), l.w, l.b, pos, out,
+                    scratch.buf);
+  }
+  void copy(const Mat& src, const Mat& dst) { vk::copy(cmd_, src, dst); }
+  void add(const Mat& a, const Mat& b, const Mat& y) { vk::add(cmd_, a, b, y); }
+  void add_vectors(const Vec& a, const Vec& b, const Mat& y) { vk::add(cmd_, a, b, y.buf, y.cols); }
+  void gated_residual(const Mat& x, const Mat& y, const Vec& gate) { vk::gated_residual(cmd_, x, y, gate); }
+  void mean_rows(const Mat& x, const Mat& out) { vk::mean_rows(cmd_, x, out.buf); }
+  void timestep_embedding(float t, const Mat& out) { vk::timestep_embedding(cmd_, t, out.cols, out.buf); }
+  void euler_step(const Mat& x, const Mat& v, float dt) {
+    vk::euler_step(cmd_, x.buf, v.buf, dt, x.rows * x.cols);
+  }
+  void ddim_step(const Mat& x, const Mat& eps, float alpha_bar, float alpha_bar_prev, float clip) {
+    vk::ddim_step(cmd_, x.buf, eps.buf, alpha_bar, alpha_bar_prev, clip, x.rows * x.cols);
+  }
+  void guidance(const Mat& eps_c, const Mat& eps_n, float scale, const Mat& diff) {
+    vk::axpy(cmd_, eps_c, eps_n, -1.f, diff);     // eps_c - eps_n
+    vk::axpy(cmd_, eps_n, diff, scale, eps_c);    // eps_n + s (eps_c - eps_n)
+  }
+  Vec vec(const Mat& m, int64_t row, int64_t col = 0, int64_t n = 0) const {
+    return m.buf.sub_floats(uint64_t(row) * m.stride + uint64_t(col), n > 0 ? uint64_t(n) : m.cols - uint64_t(col));
+  }
+
+ private:
+  vk::Cmd& cmd_;
+  const std::vector<vk::Buffer>& images_;
+  int height_, width_;
+};
+
+}  // namespace evla
+#endif  // EVLA_HAVE_VULKAN
