@@ -1,5 +1,6 @@
 #include "runtime/cpu_ops.h"
 
+#include <cmath>
 #include <cstring>
 
 namespace evla {
@@ -16,6 +17,23 @@ void CpuOps::add(const Mat& a, const Mat& b, const Mat& y) {
     return;
   }
   for (int64_t r = 0; r < y.rows(); ++r) cpu::add(a.row(r), b.row(r), y.row(r), y.cols());
+}
+
+void CpuOps::axpy(const Mat& a, const Mat& b, float s, const Mat& y) {
+  for (int64_t r = 0; r < y.rows(); ++r) {
+    const float *pa = a.row(r), *pb = b.row(r);
+    float* py = y.row(r);
+    for (int64_t j = 0; j < y.cols(); ++j) py[j] = pa[j] + s * pb[j];
+  }
+}
+
+void CpuOps::count_nonfinite(const Mat& x, const Mat& out) {
+  int64_t n = 0;
+  for (int64_t r = 0; r < x.rows(); ++r) {
+    const float* p = x.row(r);
+    for (int64_t j = 0; j < x.cols(); ++j) n += !std::isfinite(p[j]);
+  }
+  out.data[0] = static_cast<float>(n);
 }
 
 void CpuOps::mean_rows(const Mat& x, const Mat& out) {

@@ -52,6 +52,10 @@ class CpuOps {
   void copy(const Mat& src, const Mat& dst);
   // y = a + b elementwise (y may alias a).
   void add(const Mat& a, const Mat& b, const Mat& y);
+  // y = a + s b elementwise.
+  void axpy(const Mat& a, const Mat& b, float s, const Mat& y);
+  // out[0] = the number of NaN / Inf floats in x.
+  void count_nonfinite(const Mat& x, const Mat& out);
   // Row 0 of y = a + b over y.cols() floats.
   void add_vectors(Vec a, Vec b, const Mat& y) { cpu::add(a, b, y.data, y.cols()); }
   void gated_residual(Mat x, const Mat& y, Vec gate) { cpu::gated_residual(x, y, gate); }
@@ -63,6 +67,7 @@ class CpuOps {
   }
   // Classifier-free guidance: eps_c <- eps_n + scale (eps_c - eps_n) (`diff` is scratch on devices).
   void guidance(const Mat& eps_c, const Mat& eps_n, float scale, const Mat& diff);
+  static int64_t rows(const Mat& m) { return m.rows(); }
   // Row `row` of a matrix as a vector, from column `col` (n floats).
   Vec vec(const Mat& m, int64_t row, int64_t col = 0, int64_t n = 0) const { return m.row(row) + col; }
 

@@ -18,30 +18,7 @@ namespace {
 using vk::Buffer;
 using vk::Mat;
 
-// Two passes over one allocation list: the first (no pool) measures, the second allocates from a
-// pool of exactly that size, so pools are sized at load and never grow.
-class Planner {
- public:
-  explicit Planner(vk::Pool* pool = nullptr) : pool_(pool) {}
-  Buffer alloc(uint64_t bytes) {
-    if (pool_) return pool_->alloc(bytes);
-    Buffer b;
-    b.offset = total_;
-    b.size = (bytes + 3) & ~uint64_t{3};
-    total_ += (bytes + 255) / 256 * 256;
-    return b;
-  }
-  using Mat = vk::Mat;
-  Mat mat(int64_t rows, int64_t cols, const char* = nullptr) {
-    return Mat(alloc(uint64_t(rows) * cols * 4), uint32_t(rows), uint32_t(cols));
-  }
-  bool real() const { return pool_ != nullptr; }
-  uint64_t total() const { return total_ + 256; }
-
- private:
-  vk::Pool* pool_;
-  uint64_t total_ = 0;
-};
+using Planner = vk::PoolPlanner;
 
 // Which group a segment belongs to (the fallback unit: the head's segments share the cross
 // K/V and condition buffers, so they run on one side together).
@@ -57,7 +34,7 @@ const char* group_name(int g) { return g == kVision ? "vision" : g == kLlm ? "ll
 
 }  // namespace
 
-struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
+struct VulkanGraph::Impl : DeviceCka {
   vk::Context& ctx;
   VlaModel& model;
   const ModelConfig& c;
@@ -77,16 +54,6 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
   Buffer gram_now, gram_anchor, norm_now, norm_anchor, cka_scratch, cka_out;
   std::vector<std::unique_ptr<vk::Cmd>> cka_measure;  // [n_text]
   std::unique_ptr<vk::Cmd> cka_promote;
-  // The ladder's caches and their ops: [n_text] for the backbone ones, [m] for the head ones.
-  Mat h1_now, h1_tau, u_cache, l1_tmp;
-  std::vector<Mat> delta;
-  std::vector<std::unique_ptr<vk::Cmd>> save_h1_now, save_h1_both, save_u_cmd, level1_res, level1_plain;
-  std::vector<std::unique_ptr<vk::Cmd>> save_delta_cmd, apply_delta_cmd, apply_first_delta_cmd;
-  std::unique_ptr<vk::Cmd> shift_cmd;
-  std::vector<std::unique_ptr<vk::Cmd>> finite_h1, finite_z;  // [n_text]
-  std::unique_ptr<vk::Cmd> finite_chunk;
-  Buffer finite_out;  // host-visible: the count
-
   // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0;
   // flow head_prepare without K/V at [index][max_text + n_text].
   std::vector<std::vector<std::unique_ptr<vk::Cmd>>> cmds;
@@ -199,7 +166,7 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
 
   // ---- activations: the one list (runtime/activations.h), then the scheduler's device buffers ----
   void alloc_activations(Planner& p) {
-    const int64_t Dl = c.llm.width, Tm = c.max_tokens(), K = c.head.horizon, A = c.head.action_dim;
+    const int64_t Dl = c.llm.width, Tm = c.max_tokens();
     std::vector<bool> cross;
     for (const auto& b : model.weights().head.blocks) cross.push_back(b.cross);
     plan_activations(c, cross, p, act);
@@ -208,12 +175,6 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     norm_now = p.alloc(16);
     norm_anchor = p.alloc(16);
     cka_scratch = p.alloc(vk::cka_scratch_floats(uint32_t(Tm), uint32_t(Dl)) * 4);
-    h1_now = p.mat(Tm, Dl);
-    h1_tau = p.mat(Tm, Dl);
-    u_cache = p.mat(Tm, Dl);
-    l1_tmp = p.mat(Tm, Dl);
-    delta.clear();
-    for (int m = 0; m < c.head.steps; ++m) delta.push_back(p.mat(K, A));
   }
 
   void alloc_io(Planner& p) {
@@ -222,7 +183,6 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     images.clear();
     for (int cam = 0; cam < c.image.cameras; ++cam) images.push_back(p.alloc(image_bytes));
     cka_out = p.alloc(16);
-    finite_out = p.alloc(16);
   }
 
   Tensor host(const Mat& m) {
@@ -329,92 +289,6 @@ struct VulkanGraph::Impl : DeviceCka, DeviceLadder {
     ++n_cmds;
   }
 
-  template <class F>
-  std::unique_ptr<vk::Cmd> record_op(F&& body) {
-    auto cmd = ctx.new_cmd();
-    cmd->begin();
-    body(*cmd);
-    cmd->end();
-    ++n_cmds;
-    return cmd;
-  }
-
-  // The ladder's ops (only when both the LLM and the head run here).
-  void record_ladder() {
-    if (!on_device[kLlm] || !on_device[kHead]) return;
-    const int max_text = c.llm.max_text_tokens, vis = c.vision_tokens(), L = c.llm.layers;
-    const Mat& h1 = L == 1 ? io.z : io.hid[1];  // llm_layer(0)'s output
-    const Mat& last_in = io.hid[(L - 1) % 2];  // the last layer's input
-    for (auto* v : {&save_h1_now, &save_h1_both, &save_u_cmd, &level1_res, &level1_plain, &finite_h1, &finite_z}) {
-      v->clear();
-      v->resize(max_text + 1);
-    }
-    for (int n = 1; n <= max_text; ++n) {
-      const uint32_t T = uint32_t(vis + n);
-      const uint64_t bytes = uint64_t(T) * c.llm.width * 4;
-      save_h1_now[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(h1.buf, h1_now.buf, bytes); });
-      save_h1_both[n] = record_op([&](vk::Cmd& cmd) {
-        cmd.copy(h1.buf, h1_now.buf, bytes);
-        cmd.copy(h1.buf, h1_tau.buf, bytes);
-      });
-      save_u_cmd[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(last_in.buf, u_cache.buf, bytes); });
-      level1_plain[n] = record_op([&](vk::Cmd& cmd) { cmd.copy(u_cache.buf, last_in.buf, bytes); });
-      finite_h1[n] = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, h1.row_slice(0, T), finite_out); });
-      finite_z[n] = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, io.z.row_slice(0, T), finite_out); });
-      level1_res[n] = record_op([&](vk::Cmd& cmd) {  // h1 + (u - h1_tau), the CPU's order
-        vk::axpy(cmd, u_cache.row_slice(0, T), h1_tau.row_slice(0, T), -1.f, l1_tmp.row_slice(0, T));
-        vk::add(cmd, h1_now.row_slice(0, T), l1_tmp.row_slice(0, T), last_in.row_slice(0, T));
-      });
-    }
-    save_delta_cmd.clear();
-    apply_delta_cmd.clear();
-    apply_first_delta_cmd.clear();
-    for (int m = 0; m < c.head.steps; ++m) {
-      save_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::axpy(cmd, io.xs[m + 1], io.xs[m], -1.f, delta[m]); }));
-      apply_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, io.xs[m], delta[m], io.xs[m + 1]); }));
-      apply_first_delta_cmd.push_back(record_op([&](vk::Cmd& cmd) { vk::add(cmd, io.xs[m], delta[0], io.xs[m + 1]); }));
-    }
-    finite_chunk = record_op([&](vk::Cmd& cmd) { vk::count_nonfinite(cmd, io.xs[c.head.steps], finite_out); });
-  }
-
-  const vk::Cmd& by_tokens(const std::vector<std::unique_ptr<vk::Cmd>>& v, int tokens) const {
-    const int n_text = tokens - c.vision_tokens();
-    if (n_text < 1 || n_text >= int(v.size()) || !v[n_text])
-      throw Error("vulkan: no ladder command buffer for " + std::to_string(tokens) + " tokens");
-    return *v[n_text];
-  }
-  void save_h1(int tokens, bool anchor) override { ctx.run(by_tokens(anchor ? save_h1_both : save_h1_now, tokens)); }
-  void save_u(int tokens) override { ctx.run(by_tokens(save_u_cmd, tokens)); }
-  void level1_input(int tokens, bool residual) override {
-    ctx.run(by_tokens(residual ? level1_res : level1_plain, tokens));
-  }
-  void save_delta(int m) override { ctx.run(*save_delta_cmd.at(m)); }
-  // x^M is the scratch: shift_deltas runs before a step, after the last chunk was read out.
-  void prepare_shift(int rows) override {
-    const uint32_t K = uint32_t(c.head.horizon), keep = rows < int(K) ? K - uint32_t(rows) : 0;
-    const Mat& tmp = io.xs[c.head.steps];
-    shift_cmd = record_op([&](vk::Cmd& cmd) {
-      for (const Mat& d : delta) {
-        if (keep > 0) vk::copy(cmd, d.row_slice(K - keep, keep), tmp.row_slice(0, keep));
-        vk::copy(cmd, d.row_slice(K - 1, 1), tmp.row_slice(keep, K - keep));
-        vk::copy(cmd, tmp, d);
-      }
-    });
-  }
-  void shift_deltas() override {
-    if (!shift_cmd) throw Error("vulkan: shift_deltas before prepare_shift");
-    ctx.run(*shift_cmd);
-  }
-  void apply_delta(int m) override { ctx.run(*apply_delta_cmd.at(m)); }
-  void apply_first_delta(int m) override { ctx.run(*apply_first_delta_cmd.at(m)); }
-  bool output_finite(const SegmentId& s, int tokens) override {
-    if (s.kind == SegmentKind::LlmLayer && s.index == 0) ctx.run(by_tokens(finite_h1, tokens));
-    else if (s.kind == SegmentKind::LlmLayer && s.index == c.llm.layers - 1) ctx.run(by_tokens(finite_z, tokens));
-    else if (s.kind == SegmentKind::HeadStep && s.index == c.head.steps - 1) ctx.run(*finite_chunk);
-    else throw Error("vulkan: no finiteness check for this segment");
-    return static_cast<const float*>(ctx.host_ptr(finite_out))[0] == 0.f;
-  }
-
   double measure(int tokens) override {
     const int n_text = tokens - c.vision_tokens();
     if (n_text < 1 || n_text > c.llm.max_text_tokens || !cka_measure[n_text])
@@ -496,7 +370,6 @@ VulkanGraph::VulkanGraph(vk::Context& ctx, VlaModel& model, const VulkanGraphOpt
   m.share_io();
   m.record_all();
   m.record_cka();
-  m.record_ladder();
 }
 
 VulkanGraph::~VulkanGraph() {
@@ -505,11 +378,6 @@ VulkanGraph::~VulkanGraph() {
   impl_->cmds.clear();
   impl_->cka_measure.clear();
   impl_->cka_promote.reset();
-  for (auto* v : {&impl_->save_h1_now, &impl_->save_h1_both, &impl_->save_u_cmd, &impl_->level1_res,
-                  &impl_->level1_plain, &impl_->save_delta_cmd, &impl_->apply_delta_cmd, &impl_->apply_first_delta_cmd, &impl_->finite_h1,
-                  &impl_->finite_z})
-    v->clear();
-  impl_->finite_chunk.reset();
   // The pools' destructors free the cached descriptor sets that name their buffers.
 }
 
@@ -518,7 +386,8 @@ std::string VulkanGraph::name() const { return "vulkan (" + impl_->ctx.device().
 bool VulkanGraph::runs(const SegmentId& s) const { return impl_->on_device[group_of(s.kind)]; }
 
 DeviceCka* VulkanGraph::cka() { return impl_->cka_promote ? impl_.get() : nullptr; }
-DeviceLadder* VulkanGraph::ladder() { return impl_->save_delta_cmd.empty() ? nullptr : impl_.get(); }
+vk::Context& VulkanGraph::context() { return impl_->ctx; }
+const ModelIoT<vk::Mat>& VulkanGraph::device_io() const { return impl_->io; }
 
 void VulkanGraph::run(const SegmentId& s, int tokens, bool with_kv) {
   Impl& m = *impl_;

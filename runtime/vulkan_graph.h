@@ -14,6 +14,7 @@
 
 namespace evla::vk {
 class Context;
+struct Mat;
 }
 
 namespace evla {
@@ -41,7 +42,10 @@ class VulkanGraph : public SegmentDevice {
   bool runs(const SegmentId& s) const override;
   void run(const SegmentId& s, int tokens, bool with_kv) override;
   DeviceCka* cka() override;  // the probe on the device when the LLM runs here
-  DeviceLadder* ladder() override;  // the ladder's caches here when the LLM and the head are
+  // For code above the runtime that records its own programs on the model's buffers (the
+  // scheduler's caches, scheduler/ladder_caches.h): the context and the segment buffers' views.
+  vk::Context& context();
+  const ModelIoT<vk::Mat>& device_io() const;
 
   struct Memory { uint64_t weights = 0, activations = 0, io = 0; };  // bytes per pool
   Memory memory() const;

@@ -5,10 +5,39 @@
 #if EVLA_HAVE_VULKAN
 #include <vector>
 
+#include "kernels/vulkan/context.h"
 #include "kernels/vulkan/ops.h"
 #include "runtime/weights.h"
 
 namespace evla {
+
+namespace vk {
+// Two passes over one allocation list (plan_io, plan_activations, ...): the first (no pool)
+// measures, the second allocates from a pool of exactly that size, so pools are sized at load
+// and never grow.
+class PoolPlanner {
+ public:
+  using Mat = vk::Mat;
+  explicit PoolPlanner(Pool* pool = nullptr) : pool_(pool) {}
+  Buffer alloc(uint64_t bytes) {
+    if (pool_) return pool_->alloc(bytes);
+    Buffer b;
+    b.offset = total_;
+    b.size = (bytes + 3) & ~uint64_t{3};
+    total_ += (bytes + 255) / 256 * 256;
+    return b;
+  }
+  Mat mat(int64_t rows, int64_t cols, const char* = nullptr) {
+    return Mat(alloc(uint64_t(rows) * cols * 4), uint32_t(rows), uint32_t(cols));
+  }
+  bool real() const { return pool_ != nullptr; }
+  uint64_t total() const { return total_ + 256; }
+
+ private:
+  Pool* pool_;
+  uint64_t total_ = 0;
+};
+}  // namespace vk
 
 struct DeviceLinear {
   vk::Mat w;
@@ -57,6 +86,9 @@ class VulkanOps {
   }
   void copy(const Mat& src, const Mat& dst) { vk::copy(cmd_, src, dst); }
   void add(const Mat& a, const Mat& b, const Mat& y) { vk::add(cmd_, a, b, y); }
+  void axpy(const Mat& a, const Mat& b, float s, const Mat& y) { vk::axpy(cmd_, a, b, s, y); }
+  // out[0] = the number of NaN / Inf floats in x.
+  void count_nonfinite(const Mat& x, const Mat& out) { vk::count_nonfinite(cmd_, x, out.buf); }
   void add_vectors(const Vec& a, const Vec& b, const Mat& y) { vk::add(cmd_, a, b, y.buf, y.cols); }
   void gated_residual(const Mat& x, const Mat& y, const Vec& gate) { vk::gated_residual(cmd_, x, y, gate); }
   void mean_rows(const Mat& x, const Mat& out) { vk::mean_rows(cmd_, x, out.buf); }
@@ -71,6 +103,7 @@ class VulkanOps {
     vk::axpy(cmd_, eps_c, eps_n, -1.f, diff);     // eps_c - eps_n
     vk::axpy(cmd_, eps_n, diff, scale, eps_c);    // eps_n + s (eps_c - eps_n)
   }
+  static int64_t rows(const Mat& m) { return m.rows; }
   Vec vec(const Mat& m, int64_t row, int64_t col = 0, int64_t n = 0) const {
     return m.buf.sub_floats(uint64_t(row) * m.stride + uint64_t(col), n > 0 ? uint64_t(n) : m.cols - uint64_t(col));
   }

@@ -16,26 +16,6 @@ DeviceCka* device_cka(VlaModel& model) {
   SegmentDevice* d = model.device();
   return d && d->runs(SegmentId{SegmentKind::LlmLayer, 0}) ? d->cka() : nullptr;
 }
-DeviceLadder* device_ladder(VlaModel& model) {
-  SegmentDevice* d = model.device();
-  return d ? d->ladder() : nullptr;
-}
-}  // namespace
-namespace {
-
-bool all_finite(const Tensor& t) {
-  for (int64_t r = 0; r < t.rows(); ++r) {
-    const float* p = t.row(r);
-    for (int64_t j = 0; j < t.cols(); ++j)
-      if (!std::isfinite(p[j])) return false;
-  }
-  return true;
-}
-
-void copy_rows(const Tensor& src, Tensor& dst) {
-  for (int64_t r = 0; r < src.rows(); ++r) std::memcpy(dst.row(r), src.row(r), src.cols() * sizeof(float));
-}
-
 }  // namespace
 
 ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOptions opt)
@@ -45,18 +25,11 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
       probe_(model.pool(), model.config().max_tokens(), model.config().llm.width, device_cka(model)),
       motion_(opt.motion),
       image_(model.config().image.cameras, model.config().image.height, model.config().image.width),
-      plan_(model.config().head.horizon, model.config().head.action_dim, opt.executed_actions),
-      dev_(device_ladder(model)) {
+      plan_(model.config().head.horizon, model.config().head.action_dim, opt.executed_actions) {
   const ModelConfig& c = model.config();
   L_ = c.llm.layers;
   M_ = c.head.steps;
-  const int64_t Tm = c.max_tokens(), Dl = c.llm.width, KA = int64_t(c.head.horizon) * c.head.action_dim;
-  arena_.reserve((3 * Tm * Dl + M_ * KA + c.head.action_dim) * sizeof(float) + (4 + M_) * Arena::kAlign);
-  h1_tau_ = arena_.alloc({Tm, Dl}, "ladder h1_tau");
-  h1_now_ = arena_.alloc({Tm, Dl}, "ladder h1_t");
-  u_ = arena_.alloc({Tm, Dl}, "ladder u");
-  for (int m = 0; m < M_; ++m) delta_.push_back(arena_.alloc({c.head.horizon, c.head.action_dim}, "ladder delta"));
-  last_row_ = arena_.alloc({1, c.head.action_dim}, "ladder delta row");
+  const int64_t Tm = c.max_tokens(), Dl = c.llm.width;
   if (opt_.level1 == Level1Form::FirstCamera) {
     if (opt_.probe != ProbeMode::LastProbe)
       throw Error("--level1 camera needs --probe last-probe: camera 0's reuse is decided before vision runs");
@@ -64,7 +37,7 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
   }
   if (opt_.head_shift < 0) throw Error("ladder: head_shift must be >= 0, not " + std::to_string(opt_.head_shift));
   if (opt_.head_within && opt_.head_shift > 0) throw Error("ladder: within-call and aligned head reuse exclude each other");
-  if (dev_ && opt_.head_shift > 0) dev_->prepare_shift(opt_.head_shift);
+  caches_ = make_ladder_caches(model, opt_.head_shift);
   probe_cache_bytes_ = size_t(2 * Tm * Tm + cpu::centred_gram_scratch(Tm, Dl)) * sizeof(float);
 }
 
@@ -86,21 +59,6 @@ void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {
   last_rho_ = 1.f;
 }
 
-void ComputeLadder::shift_deltas() {
-  ++head_moves_;
-  if (dev_) {
-    dev_->shift_deltas();
-    return;
-  }
-  const int64_t K = delta_[0].rows(), A = delta_[0].cols();
-  const int64_t s = opt_.head_shift, keep = std::max<int64_t>(0, K - s);
-  for (Tensor& d : delta_) {
-    std::memcpy(last_row_.data, d.row(K - 1), A * sizeof(float));
-    if (keep > 0) std::memmove(d.data, d.row(K - keep), keep * A * sizeof(float));
-    for (int64_t r = keep; r < K; ++r) std::memcpy(d.row(r), last_row_.data, A * sizeof(float));
-  }
-}
-
 void ComputeLadder::align_noise_tail(Tensor& x0) const {
   // The moved deltas' tail repeats the cached last row, computed (at the last full head, moved
   // since) from the noise now in row K - 1 - moved: give the tail rows that noise too, so x^1
@@ -119,7 +77,10 @@ double seconds_since(Clock::time_point t0) {
 
 void ComputeLadder::begin_step(std::span<const float> state, std::span<const ImageView> images) {
   ++t_;
-  if (opt_.head_shift > 0 && t_ > 0 && have_deltas_) shift_deltas();
+  if (opt_.head_shift > 0 && t_ > 0 && have_deltas_) {
+    ++head_moves_;
+    caches_->shift_deltas();
+  }
   rec_ = StepRecord{};
   decided_ = false;
   keep_cache_ = false;
@@ -152,7 +113,7 @@ void ComputeLadder::end_step(const ActionChunk& chunk) {
 }
 
 bool ComputeLadder::output_finite(const SegmentId& seg, const SegmentIO& io) const {
-  return dev_ ? dev_->output_finite(seg, static_cast<int>(io.output.rows())) : all_finite(io.output);
+  return caches_->output_finite(seg, static_cast<int>(io.output.rows()));
 }
 
 bool ComputeLadder::backbone_ready() const { return have_full_ && full_tokens_ == model_.tokens(); }
@@ -242,27 +203,8 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
       if (seg.index < L_ - 1) return lb == 1;
       // The last layer.
       const int T_in = static_cast<int>(io.input.rows());
-      if (dev_) {
-        if (lb == 1) dev_->level1_input(T_in, opt_.level1 != Level1Form::PlainReuse);
-        else if (!keep_cache_) dev_->save_u(T_in);
-        return false;
-      }
-      if (lb == 1) {
-        const int64_t T = io.input.rows();
-        if (opt_.level1 == Level1Form::PlainReuse) {
-          Tensor u = u_.row_slice(0, T);
-          copy_rows(u, io.input);
-        } else {
-          for (int64_t r = 0; r < T; ++r) {
-            float* dst = io.input.row(r);
-            const float *h1 = h1_now_.row(r), *u = u_.row(r), *h1t = h1_tau_.row(r);
-            for (int64_t j = 0; j < io.input.cols(); ++j) dst[j] = h1[j] + (u[j] - h1t[j]);
-          }
-        }
-      } else if (!keep_cache_) {
-        Tensor u = u_.row_slice(0, io.input.rows());
-        copy_rows(io.input, u);
-      }
+      if (lb == 1) caches_->level1_input(T_in, opt_.level1 != Level1Form::PlainReuse);
+      else if (!keep_cache_) caches_->save_u(T_in);
       return false;
     }
     case SegmentKind::HeadPrepare:
@@ -271,10 +213,7 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
     case SegmentKind::HeadStep: {
       if (seg.index == 0 && opt_.head_shift > 0 && rec_.decision.head > 0) align_noise_tail(io.input);
       if (!head_step_reused(rec_.decision.head, seg.index, M_)) return false;
-      const int src = opt_.head_within ? 0 : seg.index;
-      if (dev_ && opt_.head_within) dev_->apply_first_delta(seg.index);
-      else if (dev_) dev_->apply_delta(seg.index);
-      else cpu::add(io.input.data, delta_[src].data, io.output.data, io.output.numel());
+      caches_->apply_delta(seg.index, opt_.head_within ? 0 : seg.index);
       return true;
     }
   }
@@ -292,10 +231,6 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
   switch (seg.kind) {
     case SegmentKind::LlmLayer:
       if (seg.index == 0) {
-        if (!dev_) {
-          Tensor h1 = h1_now_.row_slice(0, io.output.rows());
-          copy_rows(io.output, h1);
-        }
         const bool finite = output_finite(seg, io);
         auto t0 = Clock::now();
         const double rho = finite ? probe_.measure(io.output) : NAN;
@@ -307,12 +242,7 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
           decide();
         }
         keep_cache_ = rec_.decision.backbone == 0 && !finite;
-        if (dev_) {
-          dev_->save_h1(static_cast<int>(io.output.rows()), rec_.decision.backbone == 0 && finite);
-        } else if (rec_.decision.backbone == 0 && finite) {
-          Tensor tau = h1_tau_.row_slice(0, io.output.rows());
-          copy_rows(io.output, tau);
-        }
+        caches_->save_h1(static_cast<int>(io.output.rows()), rec_.decision.backbone == 0 && finite);
         t0 = Clock::now();
         if (rec_.decision.backbone == 0 && finite) probe_.promote_last_to_anchor();
         rec_.scheduler_seconds += seconds_since(t0);
@@ -327,13 +257,7 @@ void ComputeLadder::after(const SegmentId& seg, SegmentIO& io, bool skipped) {
       }
       break;
     case SegmentKind::HeadStep: {
-      if (dev_) {
-        dev_->save_delta(seg.index);
-      } else {
-        float* d = delta_[seg.index].data;
-        const int64_t n = io.output.numel();
-        for (int64_t i = 0; i < n; ++i) d[i] = io.output.data[i] - io.input.data[i];
-      }
+      caches_->save_delta(seg.index);
       if (seg.index == M_ - 1 && rec_.decision.head == 0) {
         have_deltas_ = output_finite(seg, io);
         head_moves_ = 0;

@@ -13,6 +13,7 @@
 #include "scheduler/image_change.h"
 #include "scheduler/plan_change.h"
 #include "scheduler/levels.h"
+#include "scheduler/ladder_caches.h"
 #include "scheduler/policies.h"
 #include "scheduler/signals.h"
 
@@ -107,8 +108,8 @@ class ComputeLadder : public ExecutionHooks {
   const LadderOptions& options() const { return opt_; }
   bool probe_on_device() const { return probe_.on_device(); }
   // The caches h1, u and the deltas live on the model's device (SegmentDevice::ladder()).
-  bool caches_on_device() const { return dev_ != nullptr; }
-  size_t cache_bytes() const { return arena_.capacity() + probe_cache_bytes_; }
+  bool caches_on_device() const { return caches_->on_device(); }
+  size_t cache_bytes() const { return caches_->bytes() + probe_cache_bytes_; }
 
  private:
   ActionMask current_mask() const;
@@ -116,8 +117,6 @@ class ComputeLadder : public ExecutionHooks {
   bool backbone_ready() const;
   // No NaN / Inf in a segment's output (on the device when the caches are there).
   bool output_finite(const SegmentId& seg, const SegmentIO& io) const;
-  // Aligned head reuse: every Delta^m moves up by opt_.head_shift rows (see LadderOptions).
-  void shift_deltas();
   // At a reuse step: x^0's tail rows <- its row K - 1 - moved (see the .cpp).
   void align_noise_tail(Tensor& x0) const;
 
@@ -129,11 +128,7 @@ class ComputeLadder : public ExecutionHooks {
   ImageChange image_;
   PlanChange plan_;
   double plan_flops_ = 0;  // the last end_step's measurement, counted at the next step
-  DeviceLadder* dev_ = nullptr;  // the caches on the device, or null: the host arrays below
-  Arena arena_;
-  Tensor h1_tau_, h1_now_, u_;
-  std::vector<Tensor> delta_;
-  Tensor last_row_;  // one delta row (shift_deltas)
+  std::unique_ptr<LadderCaches> caches_;  // h1_t, h1_tau, u, Delta^m: host or device (ladder_caches.h)
   size_t probe_cache_bytes_ = 0;
 
   int L_ = 0, M_ = 0;

@@ -159,7 +159,9 @@ EVLA_VK_TEST("vulkan: aligned head reuse on the device caches moves the deltas a
     auto p = Policy::load(test::data_path(model), on_vulkan());
     eval::OwnedObservation obs = eval::load_observation(test::data_path(model) + "/io.safetensors");
     REQUIRE(p->model().device() != nullptr);
-    REQUIRE(p->model().device()->ladder() != nullptr);
+    // The LLM and the head run on the device, so every ladder built on it keeps its caches there.
+    REQUIRE(p->model().device()->runs(SegmentId{SegmentKind::LlmLayer, 0}));
+    REQUIRE(p->model().device()->runs(SegmentId{SegmentKind::HeadStep, 0}));
     for (int shift : {0, 3}) test::check_head_reuse_form(*p, obs, shift);
     test::check_within_call_head_reuse(*p, obs);  // the device's apply_first_delta
     // And the same chunks as the CPU ladder over a changing scene (the host-written x^0 tail
