@@ -36,6 +36,24 @@ void CpuOps::count_nonfinite(const Mat& x, const Mat& out) {
   out.data[0] = static_cast<float>(n);
 }
 
+void CpuOps::centred_gram(const Mat& x, const Mat& gram, const Mat& norm, const Mat& scratch) {
+  double n = 0;
+  cpu::centred_gram(pool_, x, gram.data, &n, scratch.data);
+  std::memcpy(norm.data, &n, sizeof n);
+}
+
+// The Gram of x is `gram` (just computed by centred_gram): rho = <K, K_anchor>_F / (||K|| ||K_anchor||).
+void CpuOps::cka_with_anchor(const Mat& x, const Mat& gram, const Mat& norm, const Mat& anchor_gram,
+                             const Mat& anchor_norm, const Mat&, const Mat& out) {
+  const int64_t n = x.rows() * x.rows();
+  double dot = 0, nx = 0, na = 0;
+  for (int64_t i = 0; i < n; ++i) dot += double(gram.data[i]) * anchor_gram.data[i];
+  std::memcpy(&nx, norm.data, sizeof nx);
+  std::memcpy(&na, anchor_norm.data, sizeof na);
+  const double den = nx * na;
+  out.data[0] = static_cast<float>(den > 0 ? dot / den : 0.0);
+}
+
 void CpuOps::mean_rows(const Mat& x, const Mat& out) {
   const int64_t D = x.cols(), T = x.rows();
   std::memset(out.data, 0, size_t(D) * sizeof(float));

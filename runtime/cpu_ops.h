@@ -67,6 +67,13 @@ class CpuOps {
   }
   // Classifier-free guidance: eps_c <- eps_n + scale (eps_c - eps_n) (`diff` is scratch on devices).
   void guidance(const Mat& eps_c, const Mat& eps_n, float scale, const Mat& diff);
+  // The CKA probe (kernels.h, centred_gram): the centred Gram of x [T, D] into the first T x T
+  // floats of `gram` and its norm into `norm` (a 4-float record holding ||K||_F as a double);
+  // CKA of that Gram against an anchor's gram and norm into out[0].
+  static int64_t cka_scratch_floats(int64_t tokens, int64_t width) { return cpu::centred_gram_scratch(tokens, width); }
+  void centred_gram(const Mat& x, const Mat& gram, const Mat& norm, const Mat& scratch);
+  void cka_with_anchor(const Mat& x, const Mat& gram, const Mat& norm, const Mat& anchor_gram,
+                       const Mat& anchor_norm, const Mat& scratch, const Mat& out);
   static int64_t rows(const Mat& m) { return m.rows(); }
   // Row `row` of a matrix as a vector, from column `col` (n floats).
   Vec vec(const Mat& m, int64_t row, int64_t col = 0, int64_t n = 0) const { return m.row(row) + col; }

@@ -9,20 +9,6 @@
 
 namespace evla {
 
-// The scheduler's CKA probe on the device (scheduler/signals.h, CkaProbe): the centred Gram of
-// llm_layer(0)'s output, the anchor's Gram and norm, and the Frobenius product stay in device
-// memory; one float comes back.
-class DeviceCka {
- public:
-  virtual ~DeviceCka() = default;
-  // Centred Gram of llm_layer(0)'s last output over `tokens` rows, kept as the candidate anchor;
-  // returns linear CKA against the anchor (meaningful only when the anchor had `tokens` rows,
-  // which the caller tracks).
-  virtual double measure(int tokens) = 0;
-  // The last measured Gram becomes the anchor.
-  virtual void promote() = 0;
-};
-
 class SegmentDevice {
  public:
   virtual ~SegmentDevice() = default;
@@ -33,8 +19,6 @@ class SegmentDevice {
   // Runs one segment to completion (the outputs are readable on the host when it returns).
   // tokens: the current sequence length; with_kv: head_prepare recomputes the cross-attention K/V.
   virtual void run(const SegmentId& s, int tokens, bool with_kv) = 0;
-  // The device's CKA probe, or null (then the probe runs on the host).
-  virtual DeviceCka* cka() { return nullptr; }
 };
 
 }  // namespace evla

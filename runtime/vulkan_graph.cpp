@@ -34,7 +34,7 @@ const char* group_name(int g) { return g == kVision ? "vision" : g == kLlm ? "ll
 
 }  // namespace
 
-struct VulkanGraph::Impl : DeviceCka {
+struct VulkanGraph::Impl {
   vk::Context& ctx;
   VlaModel& model;
   const ModelConfig& c;
@@ -50,10 +50,6 @@ struct VulkanGraph::Impl : DeviceCka {
   ModelIoT<Mat> io;
   std::vector<Buffer> images;
   uint64_t image_bytes = 0;
-  // The CKA probe: Grams and norms device-local, the result host-visible.
-  Buffer gram_now, gram_anchor, norm_now, norm_anchor, cka_scratch, cka_out;
-  std::vector<std::unique_ptr<vk::Cmd>> cka_measure;  // [n_text]
-  std::unique_ptr<vk::Cmd> cka_promote;
   // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0;
   // flow head_prepare without K/V at [index][max_text + n_text].
   std::vector<std::vector<std::unique_ptr<vk::Cmd>>> cmds;
@@ -164,17 +160,11 @@ struct VulkanGraph::Impl : DeviceCka {
     dw = std::move(d);
   }
 
-  // ---- activations: the one list (runtime/activations.h), then the scheduler's device buffers ----
+  // ---- activations: the one list (runtime/activations.h) ----
   void alloc_activations(Planner& p) {
-    const int64_t Dl = c.llm.width, Tm = c.max_tokens();
     std::vector<bool> cross;
     for (const auto& b : model.weights().head.blocks) cross.push_back(b.cross);
     plan_activations(c, cross, p, act);
-    gram_now = p.alloc(uint64_t(Tm) * Tm * 4);
-    gram_anchor = p.alloc(uint64_t(Tm) * Tm * 4);
-    norm_now = p.alloc(16);
-    norm_anchor = p.alloc(16);
-    cka_scratch = p.alloc(vk::cka_scratch_floats(uint32_t(Tm), uint32_t(Dl)) * 4);
   }
 
   void alloc_io(Planner& p) {
@@ -182,7 +172,6 @@ struct VulkanGraph::Impl : DeviceCka {
     image_bytes = uint64_t(c.image.height) * c.image.width * 3;
     images.clear();
     for (int cam = 0; cam < c.image.cameras; ++cam) images.push_back(p.alloc(image_bytes));
-    cka_out = p.alloc(16);
   }
 
   Tensor host(const Mat& m) {
@@ -264,40 +253,6 @@ struct VulkanGraph::Impl : DeviceCka {
     }
   }
 
-  // The probe's command buffers (only when the LLM runs here: the probe reads layer 0's output).
-  void record_cka() {
-    if (!on_device[kLlm]) return;
-    const int max_text = c.llm.max_text_tokens, vis = c.vision_tokens();
-    const Mat& h1 = c.llm.layers == 1 ? io.z : io.hid[1];  // llm_layer(0)'s output buffer
-    cka_measure.clear();
-    cka_measure.resize(max_text + 1);
-    for (int n = 1; n <= max_text; ++n) {
-      const uint32_t T = uint32_t(vis + n);
-      auto cmd = ctx.new_cmd();
-      cmd->begin();
-      vk::centred_gram(*cmd, h1.row_slice(0, T), gram_now, norm_now, cka_scratch);
-      vk::cka_with_anchor(*cmd, h1.row_slice(0, T), gram_anchor, norm_anchor, cka_scratch, cka_out);
-      cmd->end();
-      cka_measure[n] = std::move(cmd);
-      ++n_cmds;
-    }
-    cka_promote = ctx.new_cmd();
-    cka_promote->begin();
-    cka_promote->copy(gram_now, gram_anchor, gram_now.size);
-    cka_promote->copy(norm_now, norm_anchor, 16);
-    cka_promote->end();
-    ++n_cmds;
-  }
-
-  double measure(int tokens) override {
-    const int n_text = tokens - c.vision_tokens();
-    if (n_text < 1 || n_text > c.llm.max_text_tokens || !cka_measure[n_text])
-      throw Error("vulkan: no CKA command buffer for " + std::to_string(tokens) + " tokens");
-    ctx.run(*cka_measure[n_text]);
-    return static_cast<const float*>(ctx.host_ptr(cka_out))[0];
-  }
-  void promote() override { ctx.run(*cka_promote); }
-
   void parse_cpu_segments() {
     std::string spec = opt.cpu_segments;
     if (spec.empty()) {
@@ -369,15 +324,12 @@ VulkanGraph::VulkanGraph(vk::Context& ctx, VlaModel& model, const VulkanGraphOpt
   m.alloc_io(ir);
   m.share_io();
   m.record_all();
-  m.record_cka();
 }
 
 VulkanGraph::~VulkanGraph() {
   if (!impl_) return;
   impl_->ctx.wait();
   impl_->cmds.clear();
-  impl_->cka_measure.clear();
-  impl_->cka_promote.reset();
   // The pools' destructors free the cached descriptor sets that name their buffers.
 }
 
@@ -385,7 +337,6 @@ std::string VulkanGraph::name() const { return "vulkan (" + impl_->ctx.device().
 
 bool VulkanGraph::runs(const SegmentId& s) const { return impl_->on_device[group_of(s.kind)]; }
 
-DeviceCka* VulkanGraph::cka() { return impl_->cka_promote ? impl_.get() : nullptr; }
 vk::Context& VulkanGraph::context() { return impl_->ctx; }
 const ModelIoT<vk::Mat>& VulkanGraph::device_io() const { return impl_->io; }
 

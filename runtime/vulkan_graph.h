@@ -41,9 +41,9 @@ class VulkanGraph : public SegmentDevice {
   std::string name() const override;
   bool runs(const SegmentId& s) const override;
   void run(const SegmentId& s, int tokens, bool with_kv) override;
-  DeviceCka* cka() override;  // the probe on the device when the LLM runs here
   // For code above the runtime that records its own programs on the model's buffers (the
-  // scheduler's caches, scheduler/ladder_caches.h): the context and the segment buffers' views.
+  // scheduler's caches and CKA probe, scheduler/ladder_caches.h, scheduler/cka_probe.h): the
+  // context and the segment buffers' views.
   vk::Context& context();
   const ModelIoT<vk::Mat>& device_io() const;
 

@@ -103,6 +103,17 @@ class VulkanOps {
     vk::axpy(cmd_, eps_c, eps_n, -1.f, diff);     // eps_c - eps_n
     vk::axpy(cmd_, eps_n, diff, scale, eps_c);    // eps_n + s (eps_c - eps_n)
   }
+  // The CKA probe on the device (kernels/vulkan/ops.h): the Grams and norms stay in device memory.
+  static int64_t cka_scratch_floats(int64_t tokens, int64_t width) {
+    return int64_t(vk::cka_scratch_floats(uint32_t(tokens), uint32_t(width)));
+  }
+  void centred_gram(const Mat& x, const Mat& gram, const Mat& norm, const Mat& scratch) {
+    vk::centred_gram(cmd_, x, gram.buf, norm.buf, scratch.buf);
+  }
+  void cka_with_anchor(const Mat& x, const Mat&, const Mat&, const Mat& anchor_gram, const Mat& anchor_norm,
+                       const Mat& scratch, const Mat& out) {
+    vk::cka_with_anchor(cmd_, x, anchor_gram.buf, anchor_norm.buf, scratch.buf, out.buf);
+  }
   static int64_t rows(const Mat& m) { return m.rows; }
   Vec vec(const Mat& m, int64_t row, int64_t col = 0, int64_t n = 0) const {
     return m.buf.sub_floats(uint64_t(row) * m.stride + uint64_t(col), n > 0 ? uint64_t(n) : m.cols - uint64_t(col));

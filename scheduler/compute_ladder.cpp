@@ -10,26 +10,17 @@
 
 namespace evla::sched {
 
-namespace {
-// The device's CKA probe when the layer-0 output is computed there (CKA where the model runs).
-DeviceCka* device_cka(VlaModel& model) {
-  SegmentDevice* d = model.device();
-  return d && d->runs(SegmentId{SegmentKind::LlmLayer, 0}) ? d->cka() : nullptr;
-}
-}  // namespace
-
 ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOptions opt)
     : model_(model),
       policy_(policy),
       opt_(opt),
-      probe_(model.pool(), model.config().max_tokens(), model.config().llm.width, device_cka(model)),
+      probe_(model),
       motion_(opt.motion),
       image_(model.config().image.cameras, model.config().image.height, model.config().image.width),
       plan_(model.config().head.horizon, model.config().head.action_dim, opt.executed_actions) {
   const ModelConfig& c = model.config();
   L_ = c.llm.layers;
   M_ = c.head.steps;
-  const int64_t Tm = c.max_tokens(), Dl = c.llm.width;
   if (opt_.level1 == Level1Form::FirstCamera) {
     if (opt_.probe != ProbeMode::LastProbe)
       throw Error("--level1 camera needs --probe last-probe: camera 0's reuse is decided before vision runs");
@@ -38,7 +29,7 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
   if (opt_.head_shift < 0) throw Error("ladder: head_shift must be >= 0, not " + std::to_string(opt_.head_shift));
   if (opt_.head_within && opt_.head_shift > 0) throw Error("ladder: within-call and aligned head reuse exclude each other");
   caches_ = make_ladder_caches(model, opt_.head_shift);
-  probe_cache_bytes_ = size_t(2 * Tm * Tm + cpu::centred_gram_scratch(Tm, Dl)) * sizeof(float);
+  probe_cache_bytes_ = probe_.bytes();
 }
 
 void ComputeLadder::begin_episode(uint64_t seed, int max_steps) {

@@ -10,6 +10,7 @@
 #include "core/arena.h"
 #include "runtime/hooks.h"
 #include "runtime/vla_model.h"
+#include "scheduler/cka_probe.h"
 #include "scheduler/image_change.h"
 #include "scheduler/plan_change.h"
 #include "scheduler/levels.h"

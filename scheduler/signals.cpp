@@ -40,36 +40,4 @@ bool MotionSignals::update(std::span<const float> state, Signals& out) {
   return true;
 }
 
-CkaProbe::CkaProbe(ThreadPool& pool, int max_tokens, int width, DeviceCka* device)
-    : pool_(pool), device_(device), width_(width) {
-  const int64_t tt = int64_t(max_tokens) * max_tokens;
-  const int64_t sc = cpu::centred_gram_scratch(max_tokens, width);
-  arena_.reserve((2 * tt + sc) * sizeof(float) + 3 * Arena::kAlign);
-  gram_now_ = arena_.alloc_floats(tt, "cka gram");
-  gram_anchor_ = arena_.alloc_floats(tt, "cka anchor gram");
-  scratch_ = arena_.alloc_floats(sc, "cka scratch");
-}
-
-double CkaProbe::measure(const Tensor& h) {
-  now_tokens_ = static_cast<int>(h.rows());
-  if (device_) {
-    const double rho = device_->measure(now_tokens_);
-    return anchor_tokens_ == now_tokens_ ? rho : 1.0;
-  }
-  cpu::centred_gram(pool_, h, gram_now_, &norm_now_, scratch_);
-  if (anchor_tokens_ != now_tokens_) return 1.0;
-  const int64_t n = int64_t(now_tokens_) * now_tokens_;
-  double dot = 0;
-  for (int64_t i = 0; i < n; ++i) dot += double(gram_now_[i]) * gram_anchor_[i];
-  const double den = norm_now_ * norm_anchor_;
-  return den > 0 ? dot / den : 0.0;
-}
-
-void CkaProbe::promote_last_to_anchor() {
-  if (device_) device_->promote();
-  std::swap(gram_now_, gram_anchor_);
-  norm_anchor_ = norm_now_;
-  anchor_tokens_ = now_tokens_;
-}
-
 }  // namespace evla::sched

@@ -7,10 +7,6 @@
 #include <cstdint>
 #include <span>
 
-#include "runtime/segment_device.h"
-#include "core/arena.h"
-#include "core/tensor.h"
-#include "core/thread_pool.h"
 
 namespace evla::sched {
 
@@ -66,34 +62,6 @@ class MotionSignals {
   MotionLayout layout_;
   float prev_[8] = {};
   bool have_prev_ = false;
-};
-
-// Linear CKA of the layer-0 hidden states against the anchor, Gram form with the anchor's centred
-// Gram and norm cached (kernels: centred_gram). Buffers sized for max_tokens at construction.
-class CkaProbe {
- public:
-  // With `device`, the Grams and the product are computed where the model runs (the layer-0
-  // output must then be on that device: SegmentDevice::runs(llm_layer(0))).
-  CkaProbe(ThreadPool& pool, int max_tokens, int width, DeviceCka* device = nullptr);
-  bool on_device() const { return device_ != nullptr; }
-  // Gram of H_t (kept as the candidate anchor) and rho against the current anchor (1 if none).
-  double measure(const Tensor& h);
-  // Makes the last measured H_t the anchor (after a full step).
-  void promote_last_to_anchor();
-  bool has_anchor() const { return anchor_tokens_ > 0; }
-  int anchor_tokens() const { return anchor_tokens_; }
-  void clear() { anchor_tokens_ = 0; }
-  // FLOPs of one measure() for t tokens (the Gram and the Frobenius product).
-  double flops(int tokens) const { return 2.0 * tokens * tokens * width_ + 2.0 * tokens * tokens; }
-
- private:
-  ThreadPool& pool_;
-  DeviceCka* device_ = nullptr;
-  int width_;
-  Arena arena_;
-  float *gram_now_, *gram_anchor_, *scratch_;
-  double norm_now_ = 0, norm_anchor_ = 0;
-  int now_tokens_ = 0, anchor_tokens_ = 0;
 };
 
 }  // namespace evla::sched
