@@ -3,6 +3,7 @@
 // vectors vk::Buffers, linear layers a device matrix (F32 or F16) and a bias buffer.
 #pragma once
 #if EVLA_HAVE_VULKAN
+#include <memory>
 #include <vector>
 
 #include "kernels/vulkan/context.h"
@@ -60,6 +61,8 @@ class VulkanOps {
   // `images`: the cameras' RGB bytes in device memory (image_height x image_width x 3 each).
   VulkanOps(vk::Cmd& cmd, const std::vector<vk::Buffer>& images, int image_height, int image_width)
       : cmd_(cmd), images_(images), height_(image_height), width_(image_width) {}
+  // Without camera images (programs that do not run patch_embed).
+  explicit VulkanOps(vk::Cmd& cmd) : VulkanOps(cmd, no_images(), 0, 0) {}
 
   void linear(const Mat& x, const Lin& l, const Mat& y, cpu::Epilogue ep = cpu::Epilogue::None, bool accumulate = false) {
     vk::linear(cmd_, x, l.w, l.b, y, ep, accumulate);
@@ -120,10 +123,25 @@ class VulkanOps {
   }
 
  private:
+  static const std::vector<vk::Buffer>& no_images() {
+    static const std::vector<vk::Buffer> none;
+    return none;
+  }
   vk::Cmd& cmd_;
   const std::vector<vk::Buffer>& images_;
   int height_, width_;
 };
+
+// A command buffer holding what body(VulkanOps&) records (a program run later with ctx.run).
+template <class F>
+std::unique_ptr<vk::Cmd> record_program(vk::Context& ctx, F&& body) {
+  auto cmd = ctx.new_cmd();
+  cmd->begin();
+  VulkanOps ops(*cmd);
+  body(ops);
+  cmd->end();
+  return cmd;
+}
 
 }  // namespace evla
 #endif  // EVLA_HAVE_VULKAN

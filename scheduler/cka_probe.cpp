@@ -85,19 +85,11 @@ class DeviceStore final : public CkaProbe::Store {
 
  private:
   template <class F>
-  std::unique_ptr<vk::Cmd> record(F&& body) {
-    auto cmd = ctx_.new_cmd();
-    cmd->begin();
-    VulkanOps ops(*cmd, no_images_, 0, 0);
-    body(ops);
-    cmd->end();
-    return cmd;
-  }
+  std::unique_ptr<vk::Cmd> record(F&& body) { return record_program(ctx_, body); }
 
   vk::Context& ctx_;
   std::unique_ptr<vk::Pool> pool_, shared_;  // outlive the command buffers below
   CkaProbeOps<VulkanOps> probe_;
-  std::vector<vk::Buffer> no_images_;
   std::vector<std::unique_ptr<vk::Cmd>> measure_;  // [n_text]
   std::unique_ptr<vk::Cmd> promote_;
   int vis_ = 0;

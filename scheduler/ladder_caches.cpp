@@ -128,14 +128,7 @@ class DeviceLadderCaches final : public LadderCaches {
  private:
   using Cmds = std::vector<std::unique_ptr<vk::Cmd>>;
   template <class F>
-  std::unique_ptr<vk::Cmd> record(F&& body) {
-    auto cmd = ctx_.new_cmd();
-    cmd->begin();
-    VulkanOps ops(*cmd, no_images_, 0, 0);
-    body(ops);
-    cmd->end();
-    return cmd;
-  }
+  std::unique_ptr<vk::Cmd> record(F&& body) { return record_program(ctx_, body); }
   const vk::Cmd& by_tokens(const Cmds& v, int tokens) const {
     const int n_text = tokens - vis_;
     if (n_text < 1 || n_text >= int(v.size()) || !v[n_text])
@@ -148,7 +141,6 @@ class DeviceLadderCaches final : public LadderCaches {
   std::unique_ptr<vk::Pool> pool_, shared_;
   LadderCacheOps<VulkanOps> caches_;
   vk::Mat count_;
-  std::vector<vk::Buffer> no_images_;
   Cmds h1_now_, h1_both_, u_, level1_res_, level1_plain_, finite_h1_, finite_z_;  // [n_text]
   Cmds save_delta_, apply_delta_, apply_first_;                                  // [m]
   std::unique_ptr<vk::Cmd> finite_chunk_, shift_;
