@@ -96,16 +96,6 @@ uint64_t sampler_seed(int64_t seed, int64_t episode) {
 
 }  // namespace
 
-float decision_reward(const TrainerOptions& o, const sched::StepRecord& r, const sched::Decision& teacher,
-                      double full_flops) {
-  float rew = -o.lambda_c * static_cast<float>(r.flops / full_flops) -
-              o.lambda_r * sched::reuse_horizon(r.decision.backbone) / 3.f;
-  if (o.stage == 1)
-    rew -= o.lambda_b * std::abs(r.decision.backbone - teacher.backbone) / 4.f +
-           o.lambda_h * std::abs(r.decision.head - teacher.head) / 2.f;
-  return o.reward_per_tick ? rew * static_cast<float>(o.execute_actions) / 8.f : rew;
-}
-
 float task_success_reward(const std::string& spec, sim::TaskId task, float base) {
   float value = base;
   std::vector<sim::TaskId> seen;
@@ -133,12 +123,6 @@ float task_success_reward(const std::string& spec, sim::TaskId task, float base)
     p = q + 1;
   }
   return value;
-}
-
-void end_episode(std::vector<sched::Transition>& buffer, size_t first, bool success, float r_succ) {
-  if (buffer.size() <= first) return;  // no decision was sampled in this episode
-  buffer.back().reward += success ? r_succ : 0.f;
-  buffer.back().done = true;
 }
 
 namespace {
@@ -231,7 +215,7 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
       // Reward of each decision from the step's record (FLOPs, levels, teacher).
       agent.on_record = [&](const sched::StepRecord& r) {
         if (r.forced_full || ppo.buffer().empty()) return;  // no decision was sampled
-        ppo.buffer().back().reward = decision_reward(o, r, teacher.teacher(r.xi), slot.full_flops);
+        ppo.buffer().back().reward = sched::decision_reward(o.reward_weights(), r, teacher.teacher(r.xi), slot.full_flops);
         mine.flops += r.flops;
         mine.full += slot.full_flops;
       };
@@ -239,7 +223,7 @@ TrainerReport train_here(const TrainerOptions& o, const Ranks& ranks) {
       const uint64_t seed = static_cast<uint64_t>(o.seed + episode);
       rank_position = "iteration " + std::to_string(it + 1) + ", episode seed " + std::to_string(seed) + ": ";
       sim::EpisodeResult er = sim::run_episode(*slot.env, agent, seed, ro);
-      end_episode(ppo.buffer(), 0, er.success, slot.r_succ);
+      sched::end_episode(ppo.buffer(), 0, er.success, slot.r_succ);
       mine.success = er.success;
       mine.transitions = ppo.buffer();
       int64_t taken = 0;

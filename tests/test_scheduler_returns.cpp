@@ -102,17 +102,17 @@ TEST_CASE("trainer: the reward of a decision, stage 1 and stage 2, and the succe
   // stage 1: -0.02 * 0.5 - 0.01 * |3 - 1| / 4 - 0.01 * |2 - 0| / 2 - 0.002 * k(3) / 3, k(3) = 2
   //        = -0.01 - 0.005 - 0.01 - 0.0013333 = -0.0263333
   o.stage = 1;
-  CHECK(eval::decision_reward(o, r, teacher, 100.0) == doctest::Approx(-0.0263333333).epsilon(1e-5));
+  CHECK(sched::decision_reward(o.reward_weights(), r, teacher, 100.0) == doctest::Approx(-0.0263333333).epsilon(1e-5));
   // stage 2: the teacher terms dropped: -0.01 - 0.0013333 = -0.0113333
   o.stage = 2;
-  CHECK(eval::decision_reward(o, r, teacher, 100.0) == doctest::Approx(-0.0113333333).epsilon(1e-5));
+  CHECK(sched::decision_reward(o.reward_weights(), r, teacher, 100.0) == doctest::Approx(-0.0113333333).epsilon(1e-5));
   // Full compute agreeing with the teacher: -0.02 * 1 = -0.02 in both stages (k(0) = 0).
   StepRecord full;
   full.flops = 100;
   full.decision = {0, 0};
-  CHECK(eval::decision_reward(o, full, Decision{0, 0}, 100.0) == doctest::Approx(-0.02).epsilon(1e-6));
+  CHECK(sched::decision_reward(o.reward_weights(), full, Decision{0, 0}, 100.0) == doctest::Approx(-0.02).epsilon(1e-6));
   o.stage = 1;
-  CHECK(eval::decision_reward(o, full, Decision{0, 0}, 100.0) == doctest::Approx(-0.02).epsilon(1e-6));
+  CHECK(sched::decision_reward(o.reward_weights(), full, Decision{0, 0}, 100.0) == doctest::Approx(-0.02).epsilon(1e-6));
   // Level 4 (k = 3) against a teacher at (0, 1), 25% of the FLOPs, other lambdas:
   // -0.1 * 0.25 - 0.2 * 4 / 4 - 0.3 * 1 / 2 - 0.4 * 3 / 3 = -0.025 - 0.2 - 0.15 - 0.4 = -0.775
   o.lambda_c = 0.1f;
@@ -122,19 +122,19 @@ TEST_CASE("trainer: the reward of a decision, stage 1 and stage 2, and the succe
   StepRecord deep;
   deep.flops = 25;
   deep.decision = {4, 0};
-  CHECK(eval::decision_reward(o, deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775).epsilon(1e-6));
+  CHECK(sched::decision_reward(o.reward_weights(), deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775).epsilon(1e-6));
   // Per tick: at one call every 2 ticks each decision's terms are 2/8 of that; at 8 ticks unchanged.
   o.reward_per_tick = true;
   o.execute_actions = 2;
-  CHECK(eval::decision_reward(o, deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775 * 0.25).epsilon(1e-6));
+  CHECK(sched::decision_reward(o.reward_weights(), deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775 * 0.25).epsilon(1e-6));
   o.execute_actions = 8;
-  CHECK(eval::decision_reward(o, deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775).epsilon(1e-6));
+  CHECK(sched::decision_reward(o.reward_weights(), deep, Decision{0, 1}, 100.0) == doctest::Approx(-0.775).epsilon(1e-6));
   o.reward_per_tick = false;
 
   // The episode's last decision gets r_succ if it succeeded, and is marked done.
   std::vector<Transition> buf(5);
   for (int i = 0; i < 5; ++i) buf[i].reward = -0.1f * i;
-  eval::end_episode(buf, 2, true, 1.f);
+  sched::end_episode(buf, 2, true, 1.f);
   CHECK(buf[4].done);
   CHECK(buf[4].reward == doctest::Approx(-0.4 + 1.0).epsilon(1e-6));
   CHECK_FALSE(buf[3].done);
@@ -142,16 +142,16 @@ TEST_CASE("trainer: the reward of a decision, stage 1 and stage 2, and the succe
   // A failure: done too, no bonus.
   std::vector<Transition> failed(3);
   for (int i = 0; i < 3; ++i) failed[i].reward = -0.1f * i;
-  eval::end_episode(failed, 1, false, 1.f);
+  sched::end_episode(failed, 1, false, 1.f);
   CHECK(failed[2].done);
   CHECK(failed[2].reward == doctest::Approx(-0.2).epsilon(1e-6));
   CHECK_FALSE(failed[1].done);
   // No decision in this episode (first == size): nothing changes.
   const std::vector<Transition> before = buf;
-  eval::end_episode(buf, 5, true, 1.f);
+  sched::end_episode(buf, 5, true, 1.f);
   CHECK(buf[4].reward == before[4].reward);
   std::vector<Transition> none(2);
-  eval::end_episode(none, 2, false, 1.f);
+  sched::end_episode(none, 2, false, 1.f);
   CHECK_FALSE(none[1].done);
 }
 
