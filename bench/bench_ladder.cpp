@@ -136,6 +136,7 @@ LadderBench bench_ladder_levels(Policy& p, const OwnedObservation& obs, int reps
           switch (stats[i].id.kind) {
             case SegmentKind::Vision: t.vision_ms += s / reps; break;
             case SegmentKind::LlmLayer: t.llm_ms += s / reps; break;
+            case SegmentKind::HeadKv:
             case SegmentKind::HeadPrepare: t.prepare_ms += s / reps; break;
             case SegmentKind::HeadStep: t.head_steps_ms += s / reps; break;
           }

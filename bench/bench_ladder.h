@@ -32,7 +32,7 @@ struct LevelTiming {
   double scheduler_flops = 0;  // CKA probe + policy
   double hooks_ms = 0;         // step wall time minus the segments' time (median over the steps): hooks, CKA, copies
   double scheduler_ms = 0;     // of which the scheduler's own work (StepRecord::scheduler_seconds), median
-  // Sums over the segments of each module (ms).
+  // Sums over the segments of each module (ms); prepare_ms is head_kv and head_prepare.
   double vision_ms = 0, llm_ms = 0, prepare_ms = 0, head_steps_ms = 0;
   int steps = 0;
 };

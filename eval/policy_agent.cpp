@@ -35,7 +35,7 @@ sim::EnvConfig env_config_for(const ModelConfig& c, sim::TaskId task, const std:
 
 PolicyAgent::PolicyAgent(Policy& policy, sched::SchedulingPolicy* scheduler,
                          const sched::LadderOptions& opt, int max_calls, Policy* shadow)
-    : policy_(policy), shadow_(shadow), max_calls_(max_calls), head_shift_(scheduler ? opt.head_shift : 0) {
+    : policy_(policy), shadow_(shadow), max_calls_(max_calls) {
   if (scheduler) scheduled_ = std::make_unique<sched::ScheduledPolicy>(policy, *scheduler, opt);
   chunk_ = policy.make_chunk();
   if (shadow_) shadow_chunk_ = shadow_->make_chunk();
@@ -95,7 +95,7 @@ sim::StepResult PolicyAgent::act(const sim::SimObservation& obs, float* chunk) {
   last_deviation_ = -1;
   if (shadow_) {
     // Full compute on the same x^0 as the scheduled call (aligned head reuse moves it).
-    if (head_shift_ > 0 && !records_.empty()) shadow_->advance_noise(head_shift_);
+    shadow_->set_noise(policy_.noise());
     shadow_->step(o, shadow_chunk_);
     double num = 0, den = 0;
     for (size_t i = 0; i < chunk_.data.size(); ++i) {

@@ -47,7 +47,6 @@ class PolicyAgent : public EvalAgent {
   std::unique_ptr<sched::ScheduledPolicy> scheduled_;
   Policy* shadow_;
   int max_calls_;
-  int head_shift_ = 0;  // LadderOptions::head_shift (aligned head reuse)
   std::vector<ImageView> views_;
   ActionChunk chunk_, shadow_chunk_;
   AgentStats stats_;

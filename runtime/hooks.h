@@ -8,7 +8,7 @@
 
 namespace evla {
 
-enum class SegmentKind : uint8_t { Vision, LlmLayer, HeadPrepare, HeadStep };
+enum class SegmentKind : uint8_t { Vision, LlmLayer, HeadPrepare, HeadStep, HeadKv };
 const char* segment_kind_name(SegmentKind k);
 
 struct SegmentId {
@@ -18,8 +18,10 @@ struct SegmentId {
 
 // Views of a segment's input and output buffers (arena memory, valid for the whole step).
 // vision: input empty, output the LLM input [T, Dl]; llm_layer(i): hidden [T, Dl] in and out
-// (llm_layer(L-1)'s output is z); head_prepare: input z, output the state token / condition
-// [1, Dh]; head_step(m): x^m in, x^{m+1} out, both [horizon, action_dim].
+// (llm_layer(L-1)'s output is z); head_kv (flow_dit only): input z, no output view (it writes the
+// cross-attention K/V of every cross block into the head's buffers, which persist across steps);
+// head_prepare: input z, output the state token / condition [1, Dh]; head_step(m): x^m in,
+// x^{m+1} out, both [horizon, action_dim].
 struct SegmentIO {
   Tensor input;
   Tensor output;
@@ -29,8 +31,8 @@ class ExecutionHooks {
  public:
   virtual ~ExecutionHooks() = default;
   // Called before a segment. A hook may rewrite `io.input`. Returning true skips the segment: the
-  // hook must then have written `io.output` (for head_prepare, a skip keeps the previous step's
-  // cross-attention K/V and state token, which is right only when z and the state are unchanged).
+  // hook must then have written `io.output` (a skipped head_kv keeps the previous step's
+  // cross-attention K/V, which is right only when z is unchanged).
   virtual bool before(const SegmentId& seg, SegmentIO& io) { return false; }
   // Called after a segment (also after a skipped one, with skipped = true).
   virtual void after(const SegmentId& seg, SegmentIO& io, bool skipped) {}

@@ -100,26 +100,8 @@ void Policy::open_vulkan(const PolicyOptions& options) {
 
 void Policy::reset(uint64_t seed) {
   fill_normal(seed, noise_.data(), static_cast<int64_t>(noise_.size()));
-  scale_noise_rows(0);
-  noise_seed_ = seed;
-  noise_next_row_ = model_->config().head.horizon;
-}
-
-void Policy::advance_noise(int rows) {
-  const int K = model_->config().head.horizon, A = model_->config().head.action_dim;
-  if (rows < 0) throw Error("advance_noise: rows must be >= 0, not " + std::to_string(rows));
-  const int keep = std::max(0, K - rows);
-  if (keep > 0) std::memmove(noise_.data(), noise_.data() + size_t(rows) * A, size_t(keep) * A * sizeof(float));
-  // Rows the stream skipped over (rows > K) are never used; the tail continues the stream.
-  noise_next_row_ += std::max(0, rows - K);
-  for (int r = keep; r < K; ++r) fill_normal_row(noise_seed_, noise_next_row_++, noise_.data() + size_t(r) * A, A);
-  scale_noise_rows(keep);
-}
-
-void Policy::scale_noise_rows(int first_row) {
-  if (noise_scale_ == 1.f) return;
-  const size_t A = static_cast<size_t>(model_->config().head.action_dim);
-  for (size_t i = size_t(first_row) * A; i < noise_.size(); ++i) noise_[i] *= noise_scale_;
+  if (noise_scale_ != 1.f)
+    for (float& v : noise_) v *= noise_scale_;
 }
 
 void Policy::set_noise(std::span<const float> x0) {

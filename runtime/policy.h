@@ -53,10 +53,6 @@ class Policy {
   void reset(uint64_t seed);
   // Sets x^0 explicitly (golden tests, replay), used as given (not scaled). n = horizon * action_dim.
   void set_noise(std::span<const float> x0);
-  // Aligned head reuse (docs/SCHEDULER.md): moves x^0 up by `rows` rows (row r <- row r + rows)
-  // and fills the freed tail from the episode's noise stream, so that row r of x^0 always belongs
-  // to the same action of the episode however many chunks were taken. No allocation.
-  void advance_noise(int rows);
   std::span<const float> noise() const { return noise_; }  // x^0 of the next step
   float noise_scale() const { return noise_scale_; }  // head.noise_scale or the load option
 
@@ -82,7 +78,6 @@ class Policy {
   Policy() = default;
   void validate(const Observation& obs) const;
   void open_vulkan(const PolicyOptions& options);
-  void scale_noise_rows(int first_row);  // rows first_row.. of x^0 times noise_scale_
   std::string dir_, backend_, backend_log_;
   std::unique_ptr<vk::Context> own_context_;  // declared before model_: destroyed after it
   std::unique_ptr<ThreadPool> own_pool_;
@@ -93,9 +88,7 @@ class Policy {
   std::string last_instruction_;
   std::vector<int> ids_;
   std::vector<float> noise_;
-  uint64_t noise_seed_ = 0;
   float noise_scale_ = 1.f;
-  int64_t noise_next_row_ = 0;  // the stream row that advance_noise appends next
 };
 
 }  // namespace evla

@@ -17,8 +17,8 @@ class SegmentDevice {
   // (the per-segment fallback, docs/VULKAN.md "Fallback").
   virtual bool runs(const SegmentId& s) const = 0;
   // Runs one segment to completion (the outputs are readable on the host when it returns).
-  // tokens: the current sequence length; with_kv: head_prepare recomputes the cross-attention K/V.
-  virtual void run(const SegmentId& s, int tokens, bool with_kv) = 0;
+  // tokens: the current sequence length.
+  virtual void run(const SegmentId& s, int tokens) = 0;
 };
 
 }  // namespace evla

@@ -108,19 +108,24 @@ class SegmentForward {
     }
   }
 
-  // Segment `head_prepare` over T tokens of z. flow_dit: the state token, and the cross-attention
-  // K/V when `with_kv` (z changed since the last prepare); ddim_dit: the condition base.
-  void head_prepare(Ops& ops, int64_t T, bool with_kv) const {
+  // Segment `head_kv` (flow_dit): the cross-attention K/V of every cross block from T tokens of z.
+  // Its own segment so that a scheduler reusing z_bar skips it and keeps the K/V.
+  void head_kv(Ops& ops, int64_t T) const {
+    const auto& h = w_.head;
+    const M z = io_.z.row_slice(0, T);
+    for (size_t b = 0; b < h.blocks.size(); ++b) {
+      if (!h.blocks[b].cross) continue;
+      ops.linear(z, h.blocks[b].k, a_.cross_k[b].row_slice(0, T));
+      ops.linear(z, h.blocks[b].v, a_.cross_v[b].row_slice(0, T));
+    }
+  }
+
+  // Segment `head_prepare` over T tokens of z. flow_dit: the state token; ddim_dit: the
+  // condition base (pooled z) with the state token added.
+  void head_prepare(Ops& ops, int64_t T) const {
     const auto& h = w_.head;
     if (c_.head.type == HeadType::FlowDit) {
       state_token(ops, a_.s_tok, false);
-      if (!with_kv) return;
-      const M z = io_.z.row_slice(0, T);
-      for (size_t b = 0; b < h.blocks.size(); ++b) {
-        if (!h.blocks[b].cross) continue;
-        ops.linear(z, h.blocks[b].k, a_.cross_k[b].row_slice(0, T));
-        ops.linear(z, h.blocks[b].v, a_.cross_v[b].row_slice(0, T));
-      }
       return;
     }
     if (c_.head.pool == HeadPool::Last)

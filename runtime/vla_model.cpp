@@ -15,6 +15,7 @@ const char* segment_kind_name(SegmentKind k) {
   switch (k) {
     case SegmentKind::Vision: return "vision";
     case SegmentKind::LlmLayer: return "llm_layer";
+    case SegmentKind::HeadKv: return "head_kv";
     case SegmentKind::HeadPrepare: return "head_prepare";
     case SegmentKind::HeadStep: return "head_step";
   }
@@ -28,6 +29,7 @@ VlaModel::VlaModel(ModelConfig config, SafeTensors weights, ThreadPool& pool)
   vis_tokens_ = cfg_.vision_tokens();
   plan_.push_back({SegmentKind::Vision, 0});
   for (int i = 0; i < cfg_.llm.layers; ++i) plan_.push_back({SegmentKind::LlmLayer, i});
+  if (cfg_.head.type == HeadType::FlowDit) plan_.push_back({SegmentKind::HeadKv, 0});
   plan_.push_back({SegmentKind::HeadPrepare, 0});
   for (int m = 0; m < cfg_.head.steps; ++m) plan_.push_back({SegmentKind::HeadStep, m});
   stats_.resize(plan_.size());
@@ -72,6 +74,13 @@ void VlaModel::alloc_buffers() {
   vision_state_.assign(c.head.state_since_vision ? c.head.state_dim : 0, 0.f);
 }
 
+size_t VlaModel::plan_index(const SegmentId& s) const {
+  for (size_t i = 0; i < plan_.size(); ++i)
+    if (plan_[i].kind == s.kind && plan_[i].index == s.index) return i;
+  throw Error(std::string("model: segment ") + segment_kind_name(s.kind) + "(" + std::to_string(s.index) +
+              ") is not in the plan");
+}
+
 void VlaModel::set_images(std::span<const ImageView> images) {
   images_.assign(images.begin(), images.end());
 }
@@ -101,6 +110,9 @@ SegmentIO VlaModel::segment_io(const SegmentId& s) {
       io.input = io_.hid[s.index % 2].row_slice(0, T);
       io.output = s.index == L - 1 ? io_.z.row_slice(0, T) : io_.hid[(s.index + 1) % 2].row_slice(0, T);
       break;
+    case SegmentKind::HeadKv:
+      io.input = io_.z.row_slice(0, T);
+      break;
     case SegmentKind::HeadPrepare:
       io.input = io_.z.row_slice(0, T);
       io.output = cfg_.head.type == HeadType::FlowDit ? act_.s_tok : act_.cbase;
@@ -129,15 +141,9 @@ void VlaModel::set_io(const ModelIo& io) {
 void VlaModel::attach_device(std::unique_ptr<SegmentDevice> device) { device_ = std::move(device); }
 
 void VlaModel::run_segment(const SegmentId& s, SegmentIO& io) {
-  const bool flow = cfg_.head.type == HeadType::FlowDit;
-  if (s.kind == SegmentKind::HeadPrepare) {
-    // The cross-attention K/V (flow_dit) only when z changed since the last prepare.
-    prepare_ran_kv_ = !flow || kv_version_ != z_version_;
-    kv_version_ = z_version_;
-  }
   if (device_ && device_->runs(s)) {
     if (s.kind == SegmentKind::Vision) write_text_rows(io.output);  // host side; the device writes the vision rows
-    device_->run(s, tokens(), prepare_ran_kv_);
+    device_->run(s, tokens());
     return;
   }
   CpuOps ops(pool_, images_, cfg_.image.height, cfg_.image.width);
@@ -149,7 +155,8 @@ void VlaModel::run_segment(const SegmentId& s, SegmentIO& io) {
       write_text_rows(io.output);
       break;
     case SegmentKind::LlmLayer: forward.llm_layer(ops, s.index, io.input, io.output, tokens(), prefix_now_); break;
-    case SegmentKind::HeadPrepare: forward.head_prepare(ops, tokens(), prepare_ran_kv_); break;
+    case SegmentKind::HeadKv: forward.head_kv(ops, tokens()); break;
+    case SegmentKind::HeadPrepare: forward.head_prepare(ops, tokens()); break;
     case SegmentKind::HeadStep: forward.head_step(ops, s.index, tokens()); break;
   }
 }
@@ -203,9 +210,8 @@ void VlaModel::run(ExecutionHooks* hooks) {
     }
     if (!st.skipped) {
       run_segment(s, io);
-      if (s.kind == SegmentKind::LlmLayer && s.index == cfg_.llm.layers - 1) ++z_version_;
       st.seconds = std::chrono::duration<double>(clock::now() - st.start).count();
-      st.flops = segment_flops(s, s.kind != SegmentKind::HeadPrepare || prepare_ran_kv_, prefix_now_);
+      st.flops = segment_flops(s, prefix_now_);
       if (prefix_.enabled && prefix_now_ == 0 && s.kind == SegmentKind::LlmLayer && s.index == cfg_.llm.layers - 1)
         prefix_.valid = true;  // every layer's camera-0 rows were cached in this run
     }
@@ -221,7 +227,7 @@ void VlaModel::write_state_since_vision() {
 }
 
 // ---- FLOPs (docs/MODEL.md, "FLOPs") ----
-double VlaModel::segment_flops(const SegmentId& s, bool with_kv, int reused_rows) const {
+double VlaModel::segment_flops(const SegmentId& s, int reused_rows) const {
   const ModelConfig& c = cfg_;
   const double Dv = c.vision.width, Dl = c.llm.width, Dh = c.head.width, P = c.vision.patch;
   const double T = tokens(), K = c.head.horizon, A = c.head.action_dim, Nh = 1 + K;
@@ -243,15 +249,15 @@ double VlaModel::segment_flops(const SegmentId& s, bool with_kv, int reused_rows
       return lin(rows, Dl, H * hd) + 2 * lin(rows, Dl, Hkv * hd) + 4 * pairs * hd * H +
              lin(rows, H * hd, Dl) + 3 * lin(rows, Dl, c.llm.mlp);
     }
-    case SegmentKind::HeadPrepare: {
-      double f = lin(1, c.head.state_input_dim(), Dh) + lin(1, Dh, Dh);
-      if (c.head.type == HeadType::FlowDit) {
-        for (const auto& b : w_.head.blocks)
-          if (b.cross && with_kv) f += 2 * lin(T, Dl, Dh);
-      } else {
-        f += lin(1, Dl, Dh);
-      }
+    case SegmentKind::HeadKv: {
+      double f = 0;
+      for (const auto& b : w_.head.blocks)
+        if (b.cross) f += 2 * lin(T, Dl, Dh);
       return f;
+    }
+    case SegmentKind::HeadPrepare: {
+      const double f = lin(1, c.head.state_input_dim(), Dh) + lin(1, Dh, Dh);
+      return c.head.type == HeadType::FlowDit ? f : f + lin(1, Dl, Dh);
     }
     case SegmentKind::HeadStep: {
       if (c.head.type == HeadType::FlowDit) {
@@ -283,6 +289,7 @@ VlaModel::ModuleFlops VlaModel::module_flops() const {
     switch (s.kind) {
       case SegmentKind::Vision: mf.vision += f; break;
       case SegmentKind::LlmLayer: mf.llm += f; break;
+      case SegmentKind::HeadKv: mf.head_kv += f; break;
       case SegmentKind::HeadPrepare: mf.head_prepare += f; break;
       case SegmentKind::HeadStep: mf.head_steps += f; break;
     }

@@ -47,17 +47,18 @@ class VlaModel {
   void run(ExecutionHooks* hooks);
   const Tensor& final_actions() const { return io_.xs[cfg_.head.steps]; }
 
-  // The plan: vision, llm_layer(0..L-1), head_prepare, head_step(0..M-1).
+  // The plan: vision, llm_layer(0..L-1), head_kv (flow_dit), head_prepare, head_step(0..M-1).
+  // plan_index(s): the position of segment s in it (s must be in the plan).
   const std::vector<SegmentId>& plan() const { return plan_; }
+  size_t plan_index(const SegmentId& s) const;
   std::span<const SegmentStats> last_stats() const { return stats_; }
   int tokens() const { return vis_tokens_ + n_text_; }
   // Analytic FLOPs of one segment for the current token count (docs/MODEL.md, "FLOPs").
-  // For head_prepare, `with_kv` says whether the cross-attention K/V were (re)computed;
   // `reused_rows` > 0: vision and LLM under first-camera reuse (that many prefix rows reused).
-  double segment_flops(const SegmentId& s, bool with_kv = true, int reused_rows = 0) const;
+  double segment_flops(const SegmentId& s, int reused_rows = 0) const;
   double full_step_flops() const;
   // FLOPs per module for a full step: vision (incl. projector), llm, head.
-  struct ModuleFlops { double vision = 0, llm = 0, head_prepare = 0, head_steps = 0; };
+  struct ModuleFlops { double vision = 0, llm = 0, head_kv = 0, head_prepare = 0, head_steps = 0; };
   ModuleFlops module_flops() const;
 
   size_t arena_bytes() const { return arena_.capacity(); }
@@ -78,10 +79,6 @@ class VlaModel {
   bool prefix_cached() const { return prefix_.valid; }
   void reuse_prefix_next();
   int prefix_rows() const { return cfg_.patches_per_camera(); }
-
-  // A hook that writes z itself (instead of keeping z_bar) must call this so that head_prepare
-  // recomputes the cross-attention K/V.
-  void mark_z_changed() { ++z_version_; }
 
   // Buffers a scheduler may read (valid between runs): z, the LLM hidden ping-pong, x^m.
   const Tensor& z() const { return io_.z; }
@@ -137,10 +134,6 @@ class VlaModel {
   // layers x 6 Dh, then 2 Dh, then temb). The condition is a function of the step's timestep
   // alone, so it is computed once at load instead of streaming the ada weights at every step.
   Tensor flow_mod_;
-  // Cross-attention K/V depend on z only: head_prepare recomputes them only when the last LLM
-  // layer ran since the previous prepare (a scheduler reusing z_bar keeps them).
-  uint64_t z_version_ = 0, kv_version_ = ~uint64_t{0};
-  bool prepare_ran_kv_ = true;
   // head.state_since_vision: the normalised state when the vision segment last ran; head_prepare
   // gets state - vision_state_ in the second half of its state input.
   std::vector<float> vision_state_;

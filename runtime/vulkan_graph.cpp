@@ -50,8 +50,7 @@ struct VulkanGraph::Impl {
   ModelIoT<Mat> io;
   std::vector<Buffer> images;
   uint64_t image_bytes = 0;
-  // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0;
-  // flow head_prepare without K/V at [index][max_text + n_text].
+  // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0.
   std::vector<std::vector<std::unique_ptr<vk::Cmd>>> cmds;
   size_t n_cmds = 0;
 
@@ -190,7 +189,6 @@ struct VulkanGraph::Impl {
   }
 
   // ---- recording: the one forward (runtime/segment_forward.h) on the Vulkan ops ----
-  // ---- recording: one function per segment, mirroring the CPU code ----
   // Variants of a segment: the n_text values whose token count changes its shapes.
   bool depends_on_tokens(const SegmentId& s) const {
     if (s.kind == SegmentKind::Vision) return false;
@@ -198,7 +196,7 @@ struct VulkanGraph::Impl {
     return true;
   }
 
-  std::unique_ptr<vk::Cmd> record(const SegmentId& s, uint32_t T, bool with_kv) {
+  std::unique_ptr<vk::Cmd> record(const SegmentId& s, uint32_t T) {
     auto cmd = ctx.new_cmd();
     cmd->begin();
     VulkanOps ops(*cmd, images, c.image.height, c.image.width);
@@ -211,7 +209,8 @@ struct VulkanGraph::Impl {
         forward.llm_layer(ops, s.index, io.hid[s.index % 2], out, T, 0);
         break;
       }
-      case SegmentKind::HeadPrepare: forward.head_prepare(ops, T, with_kv); break;
+      case SegmentKind::HeadKv: forward.head_kv(ops, T); break;
+      case SegmentKind::HeadPrepare: forward.head_prepare(ops, T); break;
       case SegmentKind::HeadStep: forward.head_step(ops, s.index, T); break;
     }
     cmd->end();
@@ -231,16 +230,12 @@ struct VulkanGraph::Impl {
           const SegmentId& s = plan[i];
           if (group_of(s.kind) != g) continue;
           auto& slots = cmds[i];
-          slots.resize(2 * max_text + 1);
+          slots.resize(max_text + 1);
           if (!depends_on_tokens(s)) {
-            slots[0] = record(s, uint32_t(vis + 1), true);
+            slots[0] = record(s, uint32_t(vis + 1));
             continue;
           }
-          for (int n = 1; n <= max_text; ++n) {
-            slots[n] = record(s, uint32_t(vis + n), true);
-            if (s.kind == SegmentKind::HeadPrepare && flow())
-              slots[max_text + n] = record(s, uint32_t(vis + n), false);
-          }
+          for (int n = 1; n <= max_text; ++n) slots[n] = record(s, uint32_t(vis + n));
         }
       } catch (const vk::VulkanError& e) {
         if (e.kind() != vk::ErrorKind::MissingFeature) throw;
@@ -280,23 +275,14 @@ struct VulkanGraph::Impl {
     }
   }
 
-  const vk::Cmd& cmd_for(const SegmentId& s, int tokens, bool with_kv) const {
-    const auto& plan = model.plan();
-    size_t i = 0;
-    // The plan is vision, llm 0..L-1, prepare, steps 0..M-1: its index follows from the id.
-    switch (s.kind) {
-      case SegmentKind::Vision: i = 0; break;
-      case SegmentKind::LlmLayer: i = 1 + s.index; break;
-      case SegmentKind::HeadPrepare: i = 1 + c.llm.layers; break;
-      case SegmentKind::HeadStep: i = 2 + c.llm.layers + s.index; break;
-    }
-    if (i >= plan.size() || cmds[i].empty()) throw Error("vulkan: no command buffer for a segment");
+  const vk::Cmd& cmd_for(const SegmentId& s, int tokens) const {
+    const size_t i = model.plan_index(s);
+    if (cmds[i].empty()) throw Error("vulkan: no command buffer for a segment");
     const int n_text = tokens - c.vision_tokens();
     if (n_text < 1 || n_text > c.llm.max_text_tokens)
       throw Error("vulkan: " + std::to_string(tokens) + " tokens is outside the recorded range");
     size_t slot = 0;
-    if (depends_on_tokens(s))
-      slot = size_t(n_text) + (s.kind == SegmentKind::HeadPrepare && flow() && !with_kv ? c.llm.max_text_tokens : 0);
+    if (depends_on_tokens(s)) slot = size_t(n_text);
     const auto& cmd = cmds[i][slot];
     if (!cmd) throw Error("vulkan: command buffer missing for a segment variant");
     return *cmd;
@@ -340,9 +326,9 @@ bool VulkanGraph::runs(const SegmentId& s) const { return impl_->on_device[group
 vk::Context& VulkanGraph::context() { return impl_->ctx; }
 const ModelIoT<vk::Mat>& VulkanGraph::device_io() const { return impl_->io; }
 
-void VulkanGraph::run(const SegmentId& s, int tokens, bool with_kv) {
+void VulkanGraph::run(const SegmentId& s, int tokens) {
   Impl& m = *impl_;
-  const vk::Cmd& cmd = m.cmd_for(s, tokens, with_kv);
+  const vk::Cmd& cmd = m.cmd_for(s, tokens);
   if (s.kind == SegmentKind::Vision) {
     auto images = m.model.images();
     auto* base = static_cast<char*>(m.iopool->mapped());

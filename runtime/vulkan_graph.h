@@ -40,7 +40,7 @@ class VulkanGraph : public SegmentDevice {
 
   std::string name() const override;
   bool runs(const SegmentId& s) const override;
-  void run(const SegmentId& s, int tokens, bool with_kv) override;
+  void run(const SegmentId& s, int tokens) override;
   // For code above the runtime that records its own programs on the model's buffers (the
   // scheduler's caches and CKA probe, scheduler/ladder_caches.h, scheduler/cka_probe.h): the
   // context and the segment buffers' views.

@@ -198,6 +198,10 @@ bool ComputeLadder::before(const SegmentId& seg, SegmentIO& io) {
       else if (!keep_cache_) caches_->save_u(T_in);
       return false;
     }
+    case SegmentKind::HeadKv:
+      // Levels 2-4 keep z_bar, so the cross-attention K/V computed from it stay valid.
+      if (!decided_) decide();
+      return rec_.decision.backbone >= 2;
     case SegmentKind::HeadPrepare:
       if (!decided_) decide();  // (only when L == 1 would this be reached undecided)
       return false;

@@ -26,6 +26,7 @@ struct SegmentRecorder : ExecutionHooks {
       case SegmentKind::Vision: key = "out.vision"; break;
       case SegmentKind::LlmLayer: key = "out.llm_layer." + std::to_string(s.index); break;
       case SegmentKind::HeadStep: key = "out.head_step." + std::to_string(s.index); break;
+      case SegmentKind::HeadKv:
       case SegmentKind::HeadPrepare: return;
     }
     const Tensor& t = io.output;

@@ -49,11 +49,11 @@ inline void write_since_vision_pair(const char* golden, const std::string& dir_f
   write_safetensors(dir_plain + "/model.safetensors", w);
 }
 
-// Skips vision and every LLM layer on chosen steps: z keeps the last step's value (z_bar).
+// Skips vision, every LLM layer and the K/V on chosen steps: z keeps the last step's value (z_bar).
 struct ReuseBackbone : ExecutionHooks {
   bool reuse = false;
   bool before(const SegmentId& s, SegmentIO&) override {
-    return reuse && (s.kind == SegmentKind::Vision || s.kind == SegmentKind::LlmLayer);
+    return reuse && (s.kind == SegmentKind::Vision || s.kind == SegmentKind::LlmLayer || s.kind == SegmentKind::HeadKv);
   }
 };
 

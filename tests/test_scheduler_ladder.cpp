@@ -9,6 +9,7 @@
 
 #include "core/error.h"
 #include "runtime/policy.h"
+#include "scheduler/aligned_noise.h"
 #include "scheduler/factory.h"
 #include "scheduler/scheduled_policy.h"
 #include "scripted_policy.h"
@@ -44,30 +45,36 @@ struct Fixture {
 }  // namespace
 
 TEST_CASE("scheduler: each level executes exactly its segments (probe-first)") {
-  Fixture f;  // L = 4 layers, M = 4 steps: plan = vision, 4 layers, prepare, 4 steps
+  Fixture f;  // L = 4 layers, M = 4 steps: plan = vision, 4 layers, head_kv, prepare, 4 steps
   test::ScriptedPolicy sp;
   sp.script = {{0, 0}, {1, 0}, {0, 1}, {0, 2}, {3, 0}, {3, 1}, {0, 0}};
   ScheduledPolicy s(*f.policy, sp);
   s.reset(1, 100);
   std::vector<std::string> got;
-  std::vector<double> prepare_flops;
+  std::vector<double> kv_flops;
+  const VlaModel& vm = f.policy->model();
+  REQUIRE(vm.plan()[5].kind == SegmentKind::HeadKv);
   for (size_t i = 0; i < sp.script.size(); ++i) {
     s.step(f.obs.view(), f.chunk);
     got.push_back(f.pattern());
-    prepare_flops.push_back(f.policy->model().last_stats()[5].flops);
+    kv_flops.push_back(vm.last_stats()[5].flops);
     CHECK(s.record().decision.backbone == sp.script[i].backbone);
   }
-  CHECK(got[0] == "RRRRRRRRRR");  // full
-  CHECK(got[1] == "RRssRRRRRR");  // level 1: vision, first and last layer
-  CHECK(got[2] == "RRRRRRRssR");  // head level 1: steps 1..M-2 reused
-  CHECK(got[3] == "RRRRRRRsss");  // head level 2: steps 1..M-1 reused
-  CHECK(got[4] == "RRsssRRRRR");  // level 3, probe-first: the probe ran, then z_bar
-  CHECK(got[5] == "sssssRRssR");  // inside the window: no backbone at all
-  CHECK(got[6] == "RRRRRRRRRR");
+  CHECK(got[0] == "RRRRRRRRRRR");  // full
+  CHECK(got[1] == "RRssRRRRRRR");  // level 1: vision, first and last layer, the K/V of the new z
+  CHECK(got[2] == "RRRRRRRRssR");  // head level 1: steps 1..M-2 reused
+  CHECK(got[3] == "RRRRRRRRsss");  // head level 2: steps 1..M-1 reused
+  CHECK(got[4] == "RRssssRRRRR");  // level 3, probe-first: the probe ran, then z_bar and its K/V
+  CHECK(got[5] == "ssssssRRssR");  // inside the window: no backbone at all
+  CHECK(got[6] == "RRRRRRRRRRR");
   CHECK(s.record().in_window == false);
-  // z unchanged since step 4's decision: head_prepare keeps the cross-attention K/V.
-  CHECK(prepare_flops[5] < prepare_flops[0]);
-  CHECK(prepare_flops[6] == prepare_flops[0]);
+  // The K/V are computed exactly when z is: their FLOPs, or none while z_bar is reused.
+  CHECK(kv_flops[0] == vm.segment_flops({SegmentKind::HeadKv, 0}));
+  CHECK(kv_flops[0] > 0);
+  CHECK(kv_flops[1] == kv_flops[0]);
+  CHECK(kv_flops[4] == 0);
+  CHECK(kv_flops[5] == 0);
+  CHECK(kv_flops[6] == kv_flops[0]);
 }
 
 TEST_CASE("scheduler: last-probe skips the probe at reuse levels") {
@@ -83,11 +90,11 @@ TEST_CASE("scheduler: last-probe skips the probe at reuse levels") {
     s.step(f.obs.view(), f.chunk);
     got.push_back(f.pattern());
   }
-  CHECK(got[1] == "sssssRRRRR");
-  CHECK(got[2] == "sssssRRRRR");
-  CHECK(got[3] == "sssssRRRRR");  // window of level 4: 3 steps
-  CHECK(got[4] == "sssssRRRRR");
-  CHECK(got[5] == "RRssRRRRRR");
+  CHECK(got[1] == "ssssssRRRRR");
+  CHECK(got[2] == "ssssssRRRRR");
+  CHECK(got[3] == "ssssssRRRRR");  // window of level 4: 3 steps
+  CHECK(got[4] == "ssssssRRRRR");
+  CHECK(got[5] == "RRssRRRRRRR");
 }
 
 TEST_CASE("scheduler: before any cache exists only (0, 0) is valid; masked choices are refused") {
@@ -180,32 +187,39 @@ TEST_CASE("scheduler: within-call head reuse adds the call's own first delta, va
   CHECK(parsed.head_shift == 8);
 }
 
-TEST_CASE("policy: advance_noise follows one noise stream per episode") {
+TEST_CASE("aligned noise: one noise stream per episode") {
   Fixture f;
   const auto& h = f.policy->model().config().head;
   const int K = h.horizon, A = h.action_dim;
   REQUIRE(K >= 4);
-  auto noise = [&] { return std::vector<float>(f.policy->noise().begin(), f.policy->noise().end()); };
-  f.policy->reset(3);
+  AlignedNoise stream(K, A, f.policy->noise_scale());
+  auto noise = [&] { return std::vector<float>(stream.x0().begin(), stream.x0().end()); };
+  auto begin = [&](uint64_t seed) {
+    f.policy->reset(seed);
+    stream.begin(seed, f.policy->noise());
+  };
+  begin(3);
   const auto x0 = noise();
-  f.policy->advance_noise(1);
-  f.policy->advance_noise(2);
+  REQUIRE(x0 == std::vector<float>(f.policy->noise().begin(), f.policy->noise().end()));
+  stream.advance(1);
+  stream.advance(2);
   const auto twice = noise();
   for (int i = 0; i < (K - 3) * A; ++i) REQUIRE(twice[i] == x0[3 * A + i]);
-  f.policy->reset(3);
-  f.policy->advance_noise(3);
+  begin(3);
+  stream.advance(3);
   CHECK(noise() == twice);  // 1 + 2 rows = 3 rows: the same stream rows
-  f.policy->reset(4);
-  f.policy->advance_noise(3);
+  begin(4);
+  stream.advance(3);
   CHECK(noise() != twice);  // another episode seed, another stream
-  f.policy->reset(3);
-  f.policy->advance_noise(0);
+  begin(3);
+  stream.advance(0);
   CHECK(noise() == x0);
-  f.policy->advance_noise(K + 5);  // past the whole chunk: all rows new, all finite
+  stream.advance(K + 5);  // past the whole chunk: all rows new, all finite
   const auto far = noise();
   for (float v : far) REQUIRE(std::isfinite(v));
   CHECK(far != x0);
-  CHECK_THROWS_AS(f.policy->advance_noise(-1), Error);
+  CHECK_THROWS_AS(stream.advance(-1), Error);
+  CHECK_THROWS_AS(stream.begin(3, std::span<const float>(x0.data(), x0.size() - 1)), Error);
   CHECK_THROWS_WITH_AS(sched::parse_head_reuse("shifted", 8), doctest::Contains("fixed, aligned or within"), Error);
   CHECK_THROWS_WITH_AS(sched::parse_head_reuse("aligned", 0), doctest::Contains("actions executed per call"), Error);
   CHECK(sched::parse_head_reuse("aligned", 8) == 8);
@@ -232,8 +246,15 @@ TEST_CASE("policy: noise_scale scales x^0 and its stream; 0 gives the same chunk
   unit.policy->reset(9);
   half->reset(9);
   CHECK(same_half());
-  unit.policy->advance_noise(3);  // the stream's new rows are scaled too, the kept ones not twice
-  half->advance_noise(3);
+  // The stream's new rows are scaled too, the kept ones not twice.
+  AlignedNoise unit_stream(unit.policy->model().config().head.horizon, unit.policy->model().config().head.action_dim, 1.f);
+  AlignedNoise half_stream(half->model().config().head.horizon, half->model().config().head.action_dim, 0.5f);
+  unit_stream.begin(9, unit.policy->noise());
+  half_stream.begin(9, half->noise());
+  unit_stream.advance(3);
+  half_stream.advance(3);
+  unit.policy->set_noise(unit_stream.x0());
+  half->set_noise(half_stream.x0());
   CHECK(same_half());
   // Scale 0: x^0 is all zeros, and two episode seeds give bit-identical chunks.
   ActionChunk c1 = zero->make_chunk(), c2 = zero->make_chunk();

@@ -76,12 +76,12 @@ struct Spy : ExecutionHooks {
 
 // A plain (unscheduled) run in which the last LLM layer's input is replaced (`last_input`), or
 // the last layer is skipped and z set (`z`): the reference the ladder's reuse is compared with.
+// head_kv is never skipped here: it computes the cross-attention K/V from whatever z holds.
 struct Override : ExecutionHooks {
-  VlaModel& model;
   int L;
   const Rows* last_input = nullptr;
   const Rows* z = nullptr;
-  Override(VlaModel& m) : model(m), L(m.config().llm.layers) {}
+  explicit Override(const VlaModel& m) : L(m.config().llm.layers) {}
   bool before(const SegmentId& s, SegmentIO& io) override {
     if (s.kind != SegmentKind::LlmLayer || s.index != L - 1) return false;
     if (last_input) {
@@ -92,7 +92,6 @@ struct Override : ExecutionHooks {
     REQUIRE(z != nullptr);
     REQUIRE(static_cast<size_t>(io.output.rows()) == z->size());
     for (int64_t r = 0; r < io.output.rows(); ++r) std::copy((*z)[r].begin(), (*z)[r].end(), io.output.row(r));
-    model.mark_z_changed();  // head_prepare recomputes the cross-attention K/V from this z
     return true;
   }
 };
@@ -234,12 +233,13 @@ TEST_CASE("scheduler values: levels 2-4 reuse z_bar and its cross-attention K/V 
       rig.step(ladder, spy, o);
       const int lb = ladder.record().decision.backbone;
       REQUIRE(lb == expect_lb[t]);
-      // head_prepare recomputes the cross-attention K/V exactly when z is new (FLOPs of the
-      // segment with / without them; the same for the DDIM head, which has none).
+      // head_kv (flow_dit) recomputes the cross-attention K/V exactly when z is new; head_prepare
+      // runs every step.
       const VlaModel& vm = rig.policy->model();
-      const SegmentId prep{SegmentKind::HeadPrepare, 0};
-      for (const SegmentStats& st : vm.last_stats())
-        if (st.id.kind == SegmentKind::HeadPrepare) CHECK(st.flops == vm.segment_flops(prep, lb <= 1));
+      for (const SegmentStats& st : vm.last_stats()) {
+        if (st.id.kind == SegmentKind::HeadKv) CHECK(st.skipped == (lb >= 2));
+        if (st.id.kind == SegmentKind::HeadPrepare) CHECK_FALSE(st.skipped);
+      }
       if (lb <= 1) {
         REQUIRE(spy.last_ran);
         z_bar = spy.z_out;

@@ -58,6 +58,7 @@ int run_info() {
   };
   row("vision", pc.vision, mf.vision);
   row("llm", pc.llm, mf.llm);
+  if (c.head.type == HeadType::FlowDit) row("head_kv", 0, mf.head_kv);
   row("head_prepare", 0, mf.head_prepare);
   row("head_steps", pc.head, mf.head_steps);
   row("total", pc.vision + pc.llm + pc.head, total);
