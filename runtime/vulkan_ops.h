@@ -4,8 +4,10 @@
 #pragma once
 #if EVLA_HAVE_VULKAN
 #include <memory>
+#include <string>
 #include <vector>
 
+#include "core/error.h"
 #include "kernels/vulkan/context.h"
 #include "kernels/vulkan/ops.h"
 #include "runtime/weights.h"
@@ -141,6 +143,17 @@ std::unique_ptr<vk::Cmd> record_program(vk::Context& ctx, F&& body) {
   body(ops);
   cmd->end();
   return cmd;
+}
+
+// Programs recorded once per instruction length: [n_text] holds the one for
+// vision_tokens + n_text tokens (n_text 1..max_text_tokens; [0] unused).
+using ProgramsByText = std::vector<std::unique_ptr<vk::Cmd>>;
+// The program for `tokens`; an Error naming `who` when none was recorded for it.
+inline const vk::Cmd& program_for_tokens(const ProgramsByText& programs, int tokens, int vision_tokens, const char* who) {
+  const int n_text = tokens - vision_tokens;
+  if (n_text < 1 || n_text >= int(programs.size()) || !programs[n_text])
+    throw Error(std::string(who) + ": no device command buffer for " + std::to_string(tokens) + " tokens");
+  return *programs[n_text];
 }
 
 }  // namespace evla

@@ -16,7 +16,7 @@ class CkaProbe::Store {
   virtual ~Store() = default;
   // The Gram of h (kept as the candidate), and with `against_anchor` rho against the anchor.
   virtual double measure(const Tensor& h, bool against_anchor) = 0;
-  virtual void promote() = 0;
+  virtual void promote(int tokens) = 0;
   virtual bool on_device() const = 0;
   virtual size_t bytes() const = 0;
 };
@@ -38,7 +38,7 @@ class HostStore final : public CkaProbe::Store {
     probe_.against_anchor(ops_, h);
     return probe_.rho.data[0];
   }
-  void promote() override { probe_.promote(ops_); }
+  void promote(int tokens) override { probe_.promote(ops_, tokens); }
   bool on_device() const override { return false; }
   size_t bytes() const override { return arena_.capacity(); }
 
@@ -63,35 +63,36 @@ class DeviceStore final : public CkaProbe::Store {
     const vk::Mat& h1 = c.llm.layers == 1 ? io.z : io.hid[1];  // llm_layer(0)'s output
     vis_ = c.vision_tokens();
     measure_.resize(c.llm.max_text_tokens + 1);
-    for (int n = 1; n <= c.llm.max_text_tokens; ++n)
+    promote_.resize(c.llm.max_text_tokens + 1);
+    for (int n = 1; n <= c.llm.max_text_tokens; ++n) {
       measure_[n] = record([&](VulkanOps& o) {
         const vk::Mat h = h1.row_slice(0, uint32_t(vis_ + n));
         probe_.measure_gram(o, h);
         probe_.against_anchor(o, h);
       });
-    promote_ = record([&](VulkanOps& o) { probe_.promote(o); });
+      promote_[n] = record([&](VulkanOps& o) { probe_.promote(o, vis_ + n); });
+    }
   }
   ~DeviceStore() override { ctx_.wait(); }
   double measure(const Tensor& h, bool) override {
-    const int n = static_cast<int>(h.rows()) - vis_;
-    if (n < 1 || n >= int(measure_.size()) || !measure_[n])
-      throw Error("cka probe: no device command buffer for " + std::to_string(h.rows()) + " tokens");
-    ctx_.run(*measure_[n]);
+    ctx_.run(by_tokens(measure_, static_cast<int>(h.rows())));
     return static_cast<const float*>(ctx_.host_ptr(probe_.rho.buf))[0];
   }
-  void promote() override { ctx_.run(*promote_); }
+  void promote(int tokens) override { ctx_.run(by_tokens(promote_, tokens)); }
   bool on_device() const override { return true; }
   size_t bytes() const override { return pool_->size(); }
 
  private:
   template <class F>
   std::unique_ptr<vk::Cmd> record(F&& body) { return record_program(ctx_, body); }
+  const vk::Cmd& by_tokens(const ProgramsByText& programs, int tokens) const {
+    return program_for_tokens(programs, tokens, vis_, "cka probe");
+  }
 
   vk::Context& ctx_;
   std::unique_ptr<vk::Pool> pool_, shared_;  // outlive the command buffers below
   CkaProbeOps<VulkanOps> probe_;
-  std::vector<std::unique_ptr<vk::Cmd>> measure_;  // [n_text]
-  std::unique_ptr<vk::Cmd> promote_;
+  ProgramsByText measure_, promote_;
   int vis_ = 0;
 };
 #endif
@@ -119,7 +120,8 @@ double CkaProbe::measure(const Tensor& h) {
 }
 
 void CkaProbe::promote_last_to_anchor() {
-  store_->promote();
+  if (now_tokens_ < 1) throw Error("cka probe: promote before any measurement");
+  store_->promote(now_tokens_);
   anchor_tokens_ = now_tokens_;
 }
 

@@ -37,8 +37,9 @@ struct CkaProbeOps {
   void against_anchor(Ops& ops, const M& h) const {
     ops.cka_with_anchor(h, gram_now, norm_now, gram_anchor, norm_anchor, scratch, rho);
   }
-  void promote(Ops& ops) const {
-    ops.copy(gram_now, gram_anchor);
+  // The last measured Gram (of T tokens: its first T x T floats) and norm become the anchor's.
+  void promote(Ops& ops, int64_t T) const {
+    ops.copy(gram_now.col_slice(0, T * T), gram_anchor.col_slice(0, T * T));
     ops.copy(norm_now, norm_anchor);
   }
 };

@@ -126,15 +126,10 @@ class DeviceLadderCaches final : public LadderCaches {
   size_t bytes() const override { return pool_->size(); }
 
  private:
-  using Cmds = std::vector<std::unique_ptr<vk::Cmd>>;
+  using Cmds = ProgramsByText;
   template <class F>
   std::unique_ptr<vk::Cmd> record(F&& body) { return record_program(ctx_, body); }
-  const vk::Cmd& by_tokens(const Cmds& v, int tokens) const {
-    const int n_text = tokens - vis_;
-    if (n_text < 1 || n_text >= int(v.size()) || !v[n_text])
-      throw Error("ladder: no device command buffer for " + std::to_string(tokens) + " tokens");
-    return *v[n_text];
-  }
+  const vk::Cmd& by_tokens(const Cmds& v, int tokens) const { return program_for_tokens(v, tokens, vis_, "ladder"); }
 
   vk::Context& ctx_;
   // The pools outlive the command buffers below (members are destroyed in reverse order).
