@@ -181,6 +181,10 @@ add_executable(evla_tests ${EVLA_TEST_SRC})
 target_link_libraries(evla_tests PRIVATE evla_tool evla_alloc_counter evla::doctest evla::beast evla::zmq)
 target_compile_definitions(evla_tests PRIVATE EVLA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 add_test(NAME evla_tests COMMAND evla_tests)
+if(NOT CMAKE_CROSSCOMPILING)
+  # The mutation list names code that still exists (tools/mutate --check; docs/ROBUSTNESS.md).
+  add_test(NAME mutate_list COMMAND ${CMAKE_SOURCE_DIR}/tools/mutate --check)
+endif()
 if(MPI_C_FOUND AND MPIEXEC_EXECUTABLE AND NOT CMAKE_CROSSCOMPILING)
   # evla eval under mpirun -np 1 / -np 2 against one process, and a failing rank (tools/test-mpi.sh).
   add_test(NAME mpi_eval COMMAND bash ${CMAKE_SOURCE_DIR}/tools/test-mpi.sh $<TARGET_FILE:evla> ${MPIEXEC_EXECUTABLE})
