@@ -534,8 +534,8 @@ TEST_CASE("hostile input: every numeric command-line option goes through the che
 // Class 4: hangs.
 
 TEST_CASE("hostile input: empty tensors with a huge extent are refused at load, for every op's input") {
-  for (const std::string& shape : {"[1099511627776,0]", "[0,1099511627776]", "[1048576,1048576,0]",
-                                   "[33554432,0,1]", "[0,4294967296,4294967296]"}) {
+  for (const std::string shape : {"[1099511627776,0]", "[0,1099511627776]", "[1048576,1048576,0]",
+                                  "[33554432,0,1]", "[0,4294967296,4294967296]"}) {
     INFO(shape);
     const std::string bytes = st_file(R"({"x":{"dtype":"F32","shape":)" + shape + R"(,"data_offsets":[0,0]}})");
     const std::string msg = error_of([&] { st_from(bytes, "zw.safetensors"); });

@@ -59,7 +59,7 @@ TEST_CASE("scheduler first camera: a level-1 step equals a full run on the cache
   ddim.image = load_config(test::data_path("golden_flow") + "/config.json").image;
   write_random_model(ddim, d.str("ddim2"), 11);
   const eval::OwnedObservation a = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
-  for (const std::string dir : {test::data_path("golden_flow"), d.str("ddim2")}) {
+  for (const std::string& dir : {test::data_path("golden_flow"), d.str("ddim2")}) {
     INFO(dir);
     auto p = Policy::load(dir, cpu2());
     REQUIRE(p->model().config().image.cameras == 2);
@@ -84,7 +84,7 @@ TEST_CASE("scheduler first camera: a level-1 step equals a full run on the cache
     CHECK(p->model().last_stats()[0].flops == doctest::Approx(full_vision / 2));
     CHECK(p->model().last_stats()[1].flops < full_layer);
     CHECK(p->model().last_stats()[1].flops ==
-          doctest::Approx(p->model().segment_flops({SegmentKind::LlmLayer, 0}, true, p->model().prefix_rows())));
+          doctest::Approx(p->model().segment_flops({SegmentKind::LlmLayer, 0}, p->model().prefix_rows())));
 
     auto ref = Policy::load(dir, cpu2());
     ActionChunk want = ref->make_chunk();
@@ -129,7 +129,9 @@ TEST_CASE("scheduler first camera: one level-1 step between full ones; it resets
   CHECK(ages[6] == doctest::Approx(0.5));
 
   // The residual form keeps the paper's meaning: level 1 does not reset the age.
-  ScheduledPolicy sp(*p, *rule, LadderOptions{ProbeMode::LastProbe});
+  LadderOptions last_probe;
+  last_probe.probe = ProbeMode::LastProbe;
+  ScheduledPolicy sp(*p, *rule, last_probe);
   ActionChunk chunk = p->make_chunk();
   sp.reset(3, 100);
   std::vector<int> residual;

@@ -27,7 +27,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import vla_model as vm  # noqa: E402
-from reference import check_f32, f32  # noqa: E402
+from reference import check_f32, f32, io_tensors  # noqa: E402
 from safetensors_io import save_file  # noqa: E402
 
 
@@ -101,21 +101,7 @@ def main():
     trace = {}
     with torch.no_grad():
         _, actions = model.step(imgs, ids, state, noise, trace=trace)
-    io = {f"input.image.{k}": im for k, im in enumerate(imgs)}
-    io.update({"input.state": state, "input.noise": noise, "out.vision": trace["out.vision"]})
-    for i in range(cfg["llm"]["layers"]):
-        io[f"out.llm_layer.{i}"] = trace[f"out.llm_layer.{i}"]
-    prep = trace["prepared"]
-    if h["type"] == "flow_dit":
-        io["out.head_prepare.state_token"] = prep["s_tok"][0]
-        for b, (K, V) in sorted(prep["kv"].items()):
-            io[f"out.head_prepare.cross_k.{b}"] = K[0]
-            io[f"out.head_prepare.cross_v.{b}"] = V[0]
-    else:
-        io["out.head_prepare.cbase"] = prep["cbase"][0]
-    for m in range(h["steps"]):
-        io[f"out.head_step.{m}"] = trace[f"out.head_step.{m}"]
-    io["out.actions"] = actions
+    io = io_tensors(cfg, imgs, state, noise, trace, actions)
 
     with open(os.path.join(a.model, "model.safetensors"), "rb") as f:
         sha = hashlib.sha256(f.read()).hexdigest()

@@ -10,7 +10,7 @@ to OUT/golden_flow/ and OUT/golden_ddim/:
     input.image.{c} [H, W, 3] (pixel values 0..255), input.state [S], input.noise [K, A] (x^0),
     out.vision [T, Dl], out.llm_layer.{i} [T, Dl] (the last one is z, after llm.norm),
     out.head_prepare.state_token [Dh] (flow) / out.head_prepare.cbase [Dh] (ddim),
-    out.head_prepare.cross_k.{b} / cross_v.{b} [T, Dh] (flow, odd b),
+    out.head_prepare.cross_k.{b} / cross_v.{b} [T, Dh] (flow, odd b; the runtime's head_kv segment),
     out.head_step.{m} [K, A] (x^{m+1}), out.actions [K, A] (un-normalised chunk);
     __metadata__: instruction, token_ids (JSON list), case.
 The float64 reference uses exactly the F32-rounded weights and inputs that are stored.
@@ -123,24 +123,9 @@ def f32(t):
     return torch.as_tensor(t).float().double()
 
 
-def make_case(name, cfg, instruction, seed, out_dir, verbose=True):
-    tok = vm.Tokenizer(VOCAB)
-    ids = tok.encode(instruction, cfg["llm"]["max_text_tokens"], warn=False)
-    model = vm.VLA(cfg, len(tok)).double().eval()
-    init_random(model, seed)
-    h, im = cfg["head"], cfg["image"]
-    g = torch.Generator().manual_seed(seed + 1)
-    images = [torch.randint(0, 256, (im["height"], im["width"], 3), generator=g).double()
-              for _ in range(im["cameras"])]
-    sm, ss = np.array(cfg["normalization"]["state_mean"]), np.array(cfg["normalization"]["state_std"])
-    state = f32(torch.randn(h["state_dim"], generator=g, dtype=torch.float64) * torch.tensor(ss)
-                + torch.tensor(sm))
-    noise = f32(torch.randn(h["horizon"], h["action_dim"], generator=g, dtype=torch.float64))
-
-    trace = {}
-    with torch.no_grad():
-        _, actions = model.step(images, ids, state, noise, trace=trace)
-
+def io_tensors(cfg, images, state, noise, trace, actions):
+    """The tensors of an io.safetensors (the table in the module docstring) from one traced step."""
+    h = cfg["head"]
     io = {}
     for c, img in enumerate(images):
         io[f"input.image.{c}"] = img
@@ -160,6 +145,28 @@ def make_case(name, cfg, instruction, seed, out_dir, verbose=True):
     for m in range(h["steps"]):
         io[f"out.head_step.{m}"] = trace[f"out.head_step.{m}"]
     io["out.actions"] = actions
+    return io
+
+
+def make_case(name, cfg, instruction, seed, out_dir, verbose=True):
+    tok = vm.Tokenizer(VOCAB)
+    ids = tok.encode(instruction, cfg["llm"]["max_text_tokens"], warn=False)
+    model = vm.VLA(cfg, len(tok)).double().eval()
+    init_random(model, seed)
+    h, im = cfg["head"], cfg["image"]
+    g = torch.Generator().manual_seed(seed + 1)
+    images = [torch.randint(0, 256, (im["height"], im["width"], 3), generator=g).double()
+              for _ in range(im["cameras"])]
+    sm, ss = np.array(cfg["normalization"]["state_mean"]), np.array(cfg["normalization"]["state_std"])
+    state = f32(torch.randn(h["state_dim"], generator=g, dtype=torch.float64) * torch.tensor(ss)
+                + torch.tensor(sm))
+    noise = f32(torch.randn(h["horizon"], h["action_dim"], generator=g, dtype=torch.float64))
+
+    trace = {}
+    with torch.no_grad():
+        _, actions = model.step(images, ids, state, noise, trace=trace)
+
+    io = io_tensors(cfg, images, state, noise, trace, actions)
 
     d = os.path.join(out_dir, name)
     os.makedirs(d, exist_ok=True)
