@@ -1,7 +1,7 @@
 // The model's buffers, one list for both backends: the segment inputs and outputs (ModelIoT), the
 // activations the segments work in (Activations), and the first-camera prefix cache. Each is a
 // template over a backend's matrix view (CPU: Tensor in the model's arena; Vulkan: vk::Mat in a
-// pool); plan_io / plan_activations allocate every buffer from a planner `P` with
+// pool); plan_io / plan_activations / plan_prefix_rows allocate every buffer from a planner `P` with
 // `P::Mat P::mat(rows, cols, name)`, so the CPU arena and the Vulkan pools are sized by the same
 // calls (each planner measures in a first pass, then allocates exactly that).
 #pragma once
@@ -100,6 +100,20 @@ void plan_activations(const ModelConfig& c, const std::vector<bool>& cross, P& p
   a.eps_n = p.mat(K, A, "head eps null");
   a.diff = p.mat(K, A, "head eps difference");
   a.pooled = p.mat(1, Dl, "head pooled z");
+}
+
+template <class P>
+void plan_prefix_rows(const ModelConfig& c, P& p, PrefixRows<typename P::Mat>& r) {
+  const int64_t R = c.patches_per_camera(), Dl = c.llm.width, KVhd = int64_t(c.llm.kv_heads) * c.llm.head_dim;
+  r.vision = p.mat(R, Dl, "prefix vision rows");
+  r.out.clear();
+  r.k.clear();
+  r.v.clear();
+  for (int i = 0; i < c.llm.layers; ++i) {
+    r.out.push_back(p.mat(R, Dl, "prefix layer rows"));
+    r.k.push_back(p.mat(R, KVhd, "prefix layer k"));
+    r.v.push_back(p.mat(R, KVhd, "prefix layer v"));
+  }
 }
 
 }  // namespace evla

@@ -10,23 +10,13 @@ void VlaModel::enable_prefix_reuse() {
   if (cfg_.image.cameras < 2)
     throw Error("model '" + cfg_.name + "': first-camera reuse needs two or more cameras, config image.cameras is " +
                 std::to_string(cfg_.image.cameras));
-  if (device_)
-    throw Error("model '" + cfg_.name + "': first-camera reuse runs on the CPU backend only (--backend cpu)");
-  const int64_t R = prefix_rows(), Dl = cfg_.llm.width, L = cfg_.llm.layers;
-  const int64_t KVhd = int64_t(cfg_.llm.kv_heads) * cfg_.llm.head_dim;
-  prefix_.store.assign(size_t(R * Dl * (1 + L) + 2 * R * KVhd * L), 0.f);
-  float* p = prefix_.store.data();
-  auto take = [&](int64_t cols) {
-    Tensor t(p, {R, cols});
-    p += R * cols;
-    return t;
-  };
-  prefix_.rows.vision = take(Dl);
-  for (int64_t i = 0; i < L; ++i) {
-    prefix_.rows.out.push_back(take(Dl));
-    prefix_.rows.k.push_back(take(KVhd));
-    prefix_.rows.v.push_back(take(KVhd));
-  }
+  // The host copy serves the segments that run on the CPU; a device keeps its own for the rest.
+  ArenaPlanner measure;
+  plan_prefix_rows(cfg_, measure, prefix_.rows);
+  prefix_.arena.reserve(measure.bytes() + Arena::kAlign);
+  ArenaPlanner alloc(&prefix_.arena);
+  plan_prefix_rows(cfg_, alloc, prefix_.rows);
+  if (device_) device_->enable_prefix_reuse();
   prefix_.enabled = true;
 }
 

@@ -17,8 +17,12 @@ class SegmentDevice {
   // (the per-segment fallback, docs/VULKAN.md "Fallback").
   virtual bool runs(const SegmentId& s) const = 0;
   // Runs one segment to completion (the outputs are readable on the host when it returns).
-  // tokens: the current sequence length.
-  virtual void run(const SegmentId& s, int tokens) = 0;
+  // tokens: the current sequence length; reused_rows > 0 (vision and LLM layers under first-camera
+  // reuse): that many of camera 0's rows come from the device's prefix cache.
+  virtual void run(const SegmentId& s, int tokens, int reused_rows) = 0;
+  // First-camera reuse (VlaModel::enable_prefix_reuse): allocates the device's prefix cache and
+  // records the segments that fill and read it. At load; throws if the device cannot.
+  virtual void enable_prefix_reuse() = 0;
 };
 
 }  // namespace evla

@@ -143,7 +143,7 @@ void VlaModel::attach_device(std::unique_ptr<SegmentDevice> device) { device_ = 
 void VlaModel::run_segment(const SegmentId& s, SegmentIO& io) {
   if (device_ && device_->runs(s)) {
     if (s.kind == SegmentKind::Vision) write_text_rows(io.output);  // host side; the device writes the vision rows
-    device_->run(s, tokens());
+    device_->run(s, tokens(), prefix_now_);
     return;
   }
   CpuOps ops(pool_, images_, cfg_.image.height, cfg_.image.width);

@@ -74,7 +74,8 @@ class VlaModel {
   // load: it allocates) keeps a copy of them, refreshed by every run that computes them;
   // reuse_prefix_next() makes the next run take them from that copy: camera 0's ViT is skipped
   // and each LLM layer computes only the rows after them. The outputs are those of a full run on
-  // the cached frame of camera 0. CPU segments only; needs two or more cameras.
+  // the cached frame of camera 0. Needs two or more cameras; an attached device keeps its own copy
+  // (SegmentDevice::enable_prefix_reuse), so call it after attach_device.
   void enable_prefix_reuse();
   bool prefix_cached() const { return prefix_.valid; }
   void reuse_prefix_next();
@@ -141,7 +142,7 @@ class VlaModel {
   // First-camera reuse: camera 0's rows of the vision output and of each layer's output and
   // K/V (post-RoPE), from the last run that computed them.
   struct PrefixCache {
-    std::vector<float> store;
+    Arena arena;
     PrefixRows<Tensor> rows;
     bool enabled = false, valid = false;
   } prefix_;

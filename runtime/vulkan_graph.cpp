@@ -39,7 +39,7 @@ struct VulkanGraph::Impl {
   VlaModel& model;
   const ModelConfig& c;
   VulkanGraphOptions opt;
-  std::unique_ptr<vk::Pool> wpool, apool, iopool;
+  std::unique_ptr<vk::Pool> wpool, apool, iopool, prefix_pool;
   bool on_device[3] = {true, true, true};
   std::string log;
 
@@ -50,9 +50,12 @@ struct VulkanGraph::Impl {
   ModelIoT<Mat> io;
   std::vector<Buffer> images;
   uint64_t image_bytes = 0;
-  // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0.
+  // First-camera reuse: camera 0's rows on the device (enable_prefix_reuse).
+  PrefixRows<Mat> prefix;
+  bool prefix_on = false;
+  // Command buffers: cmds[plan index][variant], variant = n_text (T-dependent segments) or 0, plus
+  // max_text + 1 for the variant that reuses camera 0's rows (vision and LLM, with prefix_on).
   std::vector<std::vector<std::unique_ptr<vk::Cmd>>> cmds;
-  size_t n_cmds = 0;
 
   Impl(vk::Context& cx, VlaModel& m, const VulkanGraphOptions& o)
       : ctx(cx), model(m), c(m.config()), opt(o) {}
@@ -196,17 +199,22 @@ struct VulkanGraph::Impl {
     return true;
   }
 
-  std::unique_ptr<vk::Cmd> record(const SegmentId& s, uint32_t T) {
+  bool reuses_prefix(const SegmentId& s) const {
+    return prefix_on && (s.kind == SegmentKind::Vision || s.kind == SegmentKind::LlmLayer);
+  }
+
+  // R > 0: the variant that takes camera 0's R rows from the prefix cache.
+  std::unique_ptr<vk::Cmd> record(const SegmentId& s, uint32_t T, uint32_t R = 0) {
     auto cmd = ctx.new_cmd();
     cmd->begin();
     VulkanOps ops(*cmd, images, c.image.height, c.image.width);
-    const SegmentForward<VulkanOps> forward(c, dw, act, io, fmod, model.ddim_schedule());
+    const SegmentForward<VulkanOps> forward(c, dw, act, io, fmod, model.ddim_schedule(), prefix_on ? &prefix : nullptr);
     const int L = c.llm.layers;
     switch (s.kind) {
-      case SegmentKind::Vision: forward.vision(ops, io.hid[0], 0); break;
+      case SegmentKind::Vision: forward.vision(ops, io.hid[0], R); break;
       case SegmentKind::LlmLayer: {
         const Mat& out = s.index == L - 1 ? io.z : io.hid[(s.index + 1) % 2];
-        forward.llm_layer(ops, s.index, io.hid[s.index % 2], out, T, 0);
+        forward.llm_layer(ops, s.index, io.hid[s.index % 2], out, T, R);
         break;
       }
       case SegmentKind::HeadKv: forward.head_kv(ops, T); break;
@@ -214,28 +222,34 @@ struct VulkanGraph::Impl {
       case SegmentKind::HeadStep: forward.head_step(ops, s.index, T); break;
     }
     cmd->end();
-    ++n_cmds;
     return cmd;
   }
 
-  void record_all() {
+  // Records every segment of the groups in `groups` that the device runs.
+  void record_groups(std::initializer_list<int> groups) {
     const auto& plan = model.plan();
     const int max_text = c.llm.max_text_tokens, vis = c.vision_tokens();
-    cmds.clear();
+    const uint32_t R = uint32_t(c.patches_per_camera());
     cmds.resize(plan.size());
-    for (int g = 0; g < 3; ++g) {
+    for (int g : groups) {
       if (!on_device[g]) continue;
       try {
         for (size_t i = 0; i < plan.size(); ++i) {
           const SegmentId& s = plan[i];
           if (group_of(s.kind) != g) continue;
           auto& slots = cmds[i];
-          slots.resize(max_text + 1);
+          slots.clear();
+          slots.resize(2 * (max_text + 1));
+          const bool reuse = reuses_prefix(s);
           if (!depends_on_tokens(s)) {
             slots[0] = record(s, uint32_t(vis + 1));
+            if (reuse) slots[max_text + 1] = record(s, uint32_t(vis + 1), R);
             continue;
           }
-          for (int n = 1; n <= max_text; ++n) slots[n] = record(s, uint32_t(vis + n));
+          for (int n = 1; n <= max_text; ++n) {
+            slots[n] = record(s, uint32_t(vis + n));
+            if (reuse) slots[max_text + 1 + n] = record(s, uint32_t(vis + n), R);
+          }
         }
       } catch (const vk::VulkanError& e) {
         if (e.kind() != vk::ErrorKind::MissingFeature) throw;
@@ -275,14 +289,18 @@ struct VulkanGraph::Impl {
     }
   }
 
-  const vk::Cmd& cmd_for(const SegmentId& s, int tokens) const {
+  const vk::Cmd& cmd_for(const SegmentId& s, int tokens, int reused_rows) const {
     const size_t i = model.plan_index(s);
     if (cmds[i].empty()) throw Error("vulkan: no command buffer for a segment");
     const int n_text = tokens - c.vision_tokens();
     if (n_text < 1 || n_text > c.llm.max_text_tokens)
       throw Error("vulkan: " + std::to_string(tokens) + " tokens is outside the recorded range");
-    size_t slot = 0;
-    if (depends_on_tokens(s)) slot = size_t(n_text);
+    size_t slot = depends_on_tokens(s) ? size_t(n_text) : 0;
+    if (reused_rows > 0 && (s.kind == SegmentKind::Vision || s.kind == SegmentKind::LlmLayer)) {
+      if (!prefix_on || reused_rows != c.patches_per_camera())
+        throw Error("vulkan: first-camera reuse of " + std::to_string(reused_rows) + " rows was not recorded");
+      slot += size_t(c.llm.max_text_tokens) + 1;
+    }
     const auto& cmd = cmds[i][slot];
     if (!cmd) throw Error("vulkan: command buffer missing for a segment variant");
     return *cmd;
@@ -309,7 +327,7 @@ VulkanGraph::VulkanGraph(vk::Context& ctx, VlaModel& model, const VulkanGraphOpt
   m.alloc_activations(ar);
   m.alloc_io(ir);
   m.share_io();
-  m.record_all();
+  m.record_groups({kVision, kLlm, kHead});
 }
 
 VulkanGraph::~VulkanGraph() {
@@ -326,9 +344,22 @@ bool VulkanGraph::runs(const SegmentId& s) const { return impl_->on_device[group
 vk::Context& VulkanGraph::context() { return impl_->ctx; }
 const ModelIoT<vk::Mat>& VulkanGraph::device_io() const { return impl_->io; }
 
-void VulkanGraph::run(const SegmentId& s, int tokens) {
+void VulkanGraph::enable_prefix_reuse() {
   Impl& m = *impl_;
-  const vk::Cmd& cmd = m.cmd_for(s, tokens);
+  if (m.prefix_on) return;
+  m.ctx.wait();
+  Planner measure;
+  plan_prefix_rows(m.c, measure, m.prefix);
+  m.prefix_pool = m.ctx.create_pool(measure.total(), vk::MemoryKind::DeviceLocal, "first-camera prefix");
+  Planner alloc(m.prefix_pool.get());
+  plan_prefix_rows(m.c, alloc, m.prefix);
+  m.prefix_on = true;
+  m.record_groups({kVision, kLlm});
+}
+
+void VulkanGraph::run(const SegmentId& s, int tokens, int reused_rows) {
+  Impl& m = *impl_;
+  const vk::Cmd& cmd = m.cmd_for(s, tokens, reused_rows);
   if (s.kind == SegmentKind::Vision) {
     auto images = m.model.images();
     auto* base = static_cast<char*>(m.iopool->mapped());
@@ -339,9 +370,15 @@ void VulkanGraph::run(const SegmentId& s, int tokens) {
 }
 
 VulkanGraph::Memory VulkanGraph::memory() const {
-  return {impl_->wpool->size(), impl_->apool->size(), impl_->iopool->size()};
+  return {impl_->wpool->size(), impl_->apool->size(), impl_->iopool->size(),
+          impl_->prefix_pool ? impl_->prefix_pool->size() : 0};
 }
-size_t VulkanGraph::command_buffers() const { return impl_->n_cmds; }
+size_t VulkanGraph::command_buffers() const {
+  size_t n = 0;
+  for (const auto& slots : impl_->cmds)
+    for (const auto& cmd : slots) n += cmd != nullptr;
+  return n;
+}
 const std::string& VulkanGraph::fallback_log() const { return impl_->log; }
 
 }  // namespace evla

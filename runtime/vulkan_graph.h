@@ -40,14 +40,17 @@ class VulkanGraph : public SegmentDevice {
 
   std::string name() const override;
   bool runs(const SegmentId& s) const override;
-  void run(const SegmentId& s, int tokens) override;
+  void run(const SegmentId& s, int tokens, int reused_rows) override;
+  // Allocates the device's first-camera prefix cache and records the vision and LLM segments
+  // again: their full runs fill it, and a variant of each reads camera 0's rows from it.
+  void enable_prefix_reuse() override;
   // For code above the runtime that records its own programs on the model's buffers (the
   // scheduler's caches and CKA probe, scheduler/ladder_caches.h, scheduler/cka_probe.h): the
   // context and the segment buffers' views.
   vk::Context& context();
   const ModelIoT<vk::Mat>& device_io() const;
 
-  struct Memory { uint64_t weights = 0, activations = 0, io = 0; };  // bytes per pool
+  struct Memory { uint64_t weights = 0, activations = 0, io = 0, prefix = 0; };  // bytes per pool
   Memory memory() const;
   size_t command_buffers() const;
   // One line per segment group kept on the CPU ("" when the device runs everything).

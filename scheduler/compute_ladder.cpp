@@ -24,7 +24,7 @@ ComputeLadder::ComputeLadder(VlaModel& model, SchedulingPolicy& policy, LadderOp
   if (opt_.level1 == Level1Form::FirstCamera) {
     if (opt_.probe != ProbeMode::LastProbe)
       throw Error("--level1 camera needs --probe last-probe: camera 0's reuse is decided before vision runs");
-    model.enable_prefix_reuse();  // throws for one camera or a device backend
+    model.enable_prefix_reuse();  // throws for one camera
   }
   if (opt_.head_shift < 0) throw Error("ladder: head_shift must be >= 0, not " + std::to_string(opt_.head_shift));
   if (opt_.head_within && opt_.head_shift > 0) throw Error("ladder: within-call and aligned head reuse exclude each other");

@@ -102,10 +102,13 @@ namespace {
 // frame stays small (GCC 12 ASan with detect_stack_use_after_return crashed once, intermittently,
 // on a zmm store into the fake stack frame of the one big test function).
 __attribute__((noinline)) void check_ladder_parity(const char* model, sched::Level1Form form) {
-  const std::string what = std::string(model) + (form == sched::Level1Form::PlainReuse ? ", level 1 plain" : ", level 1 residual");
+  const std::string what = std::string(model) + (form == sched::Level1Form::PlainReuse      ? ", level 1 plain"
+                                                 : form == sched::Level1Form::FirstCamera ? ", level 1 camera"
+                                                                                          : ", level 1 residual");
   INFO(what);
   sched::LadderOptions lopt;
   lopt.level1 = form;
+  if (form == sched::Level1Form::FirstCamera) lopt.probe = sched::ProbeMode::LastProbe;  // its requirement
   eval::OwnedObservation obs = eval::load_observation(test::data_path(model) + "/io.safetensors");
   PolicyOptions cpu;
   cpu.threads = 2;
@@ -135,7 +138,13 @@ __attribute__((noinline)) void check_ladder_parity(const char* model, sched::Lev
     INFO("step " << i << ": cpu " << pattern[0] << ", vulkan " << pattern[1]);
     CHECK(pattern[0] == pattern[1]);
     CHECK(test::rel_error(c[1].data.data(), c[0].data.data(), c[0].data.size()) < 1e-5);
+    double flops[2] = {0, 0};
+    for (int b = 0; b < 2; ++b)
+      for (const auto& st : pols[b]->model().last_stats()) flops[b] += st.flops;
+    CHECK(flops[0] == flops[1]);  // the same work, first-camera rows included
     const float rho_cpu = runs[0]->record().xi.rho, rho_vk = runs[1]->record().xi.rho;
+    CHECK(std::isnan(rho_cpu) == std::isnan(rho_vk));  // last-probe measures only where layer 0 runs
+    if (std::isnan(rho_cpu)) continue;
     CHECK(std::fabs(rho_cpu - rho_vk) < 1e-5);
     rho_min = std::min(rho_min, double(rho_cpu));
   }
@@ -150,6 +159,7 @@ EVLA_VK_TEST("vulkan: the scheduler's ladder on device caches: same skips, same 
   for (const char* model : {"golden_flow", "golden_ddim"})
     for (sched::Level1Form form : {sched::Level1Form::ResidualDelta, sched::Level1Form::PlainReuse})
       check_ladder_parity(model, form);
+  check_ladder_parity("golden_flow", sched::Level1Form::FirstCamera);  // two cameras
 }
 
 EVLA_VK_TEST("vulkan: aligned head reuse on the device caches moves the deltas and x^0 like the CPU") {
@@ -360,11 +370,61 @@ EVLA_VK_TEST("vulkan: head.state_since_vision feeds the head the change since th
   }
 }
 
-EVLA_VK_TEST("vulkan: the level-1 form camera is refused on the device with a clear error") {
+EVLA_VK_TEST("vulkan: a first-camera level-1 step is a full run on the cached camera-0 frame, without allocating") {
+  Scope s;
   auto p = Policy::load(test::data_path("golden_flow"), on_vulkan());
-  auto full = sched::make_scheduling_policy("full");
+  REQUIRE(p->model().config().image.cameras == 2);
+  auto* graph = dynamic_cast<VulkanGraph*>(p->model().device());
+  REQUIRE(graph != nullptr);
+  const size_t cmds_before = graph->command_buffers();
   sched::LadderOptions o;
   o.probe = sched::ProbeMode::LastProbe;
   o.level1 = sched::Level1Form::FirstCamera;
-  CHECK_THROWS_WITH_AS(sched::ComputeLadder(p->model(), *full, o), doctest::Contains("--backend cpu"), Error);
+  test::ScriptedPolicy script;
+  script.script = {{0, 0}, {1, 0}};
+  sched::ScheduledPolicy sp(*p, script, o);
+  // A variant of vision and of every LLM layer per token count reads the device's prefix rows.
+  const auto& c = p->model().config();
+  CHECK(graph->command_buffers() == cmds_before + size_t(1 + c.llm.layers * c.llm.max_text_tokens));
+  CHECK(graph->memory().prefix > 0);
+  eval::OwnedObservation a = eval::load_observation(test::data_path("golden_flow") + "/io.safetensors");
+  eval::OwnedObservation b = a;
+  for (auto& px : b.pixels)
+    for (size_t i = 0; i < px.size(); i += 3) px[i] = uint8_t(px[i] + 41);
+  b.state[0] += 0.05f;
+  b = eval::OwnedObservation(b);
+  eval::OwnedObservation mixed = b;  // camera 0 as in `a`
+  mixed.pixels[0] = a.pixels[0];
+  mixed = eval::OwnedObservation(mixed);
+  ActionChunk got = p->make_chunk(), want = p->make_chunk();
+  sp.reset(7, 100);
+  sp.step(a.view(), got);
+  sp.step(b.view(), got);
+  REQUIRE(sp.record().decision.backbone == 1);
+  CHECK(p->model().last_stats()[0].flops == doctest::Approx(p->model().segment_flops({SegmentKind::Vision, 0}) / 2));
+  PolicyOptions cpu;
+  cpu.threads = 2;
+  auto ref = Policy::load(test::data_path("golden_flow"), cpu);
+  ref->reset(7);
+  ref->step(mixed.view(), want);
+  CHECK(test::rel_error(got.data.data(), want.data.data(), want.data.size()) < 1e-5);
+  ref->reset(7);
+  ref->step(b.view(), want);
+  CHECK(test::rel_error(got.data.data(), want.data.data(), want.data.size()) > 1e-3);  // camera 0 did change
+
+  if (!diag::alloc_counting_available()) return;
+  auto stride = sched::make_scheduling_policy("stride-2:l1=2");
+  sched::ScheduledPolicy strided(*p, *stride, o);
+  strided.reset(1, 200);
+  for (int i = 0; i < 4; ++i) strided.step(a.view(), got);
+  const uint64_t before = diag::thread_alloc_count();
+  int level1 = 0;
+  for (int i = 0; i < 12; ++i) {
+    a.state[0] += 0.01f;
+    strided.step(a.view(), got);
+    level1 += strided.record().decision.backbone == 1;
+  }
+  const uint64_t allocs = diag::thread_alloc_count() - before;
+  CHECK(level1 >= 2);
+  CHECK(allocs == 0);
 }
