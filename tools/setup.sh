@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
 # Installs the Debian packages the project needs (idempotent) and builds build/.
-# Usage: tools/setup.sh [--no-build] [--with-python] [--with-clients] [--cross-arm64]
+# Usage: tools/setup.sh [--no-build] [--with-python] [--with-clients] [--with-peers] [--cross-arm64]
 #   --with-clients: also the virtual environment .venv-clients with the pinned PyPI clients of
 #   evla serve (tools/python/requirements-clients.txt: openpi-client, pyzmq, ...), which
 #   tools/test-clients.sh uses.
+#   --with-peers: also .venv-peers with the pinned peer runtimes of tools/bench-report --peers
+#   (tools/python/requirements-peers.txt: onnxruntime, openvino, torch 2; ~5 GB, since PyPI's
+#   torch brings its CUDA libraries). Never needed to build or test.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-build=1 python=0 clients=0
+build=1 python=0 clients=0 peers=0
 for a in "$@"; do
   case "$a" in
     --no-build) build=0 ;;
     --with-python) python=1 ;;
     --with-clients) clients=1 ;;
+    --with-peers) peers=1 ;;
     *) echo "setup.sh: unknown option $a" >&2; exit 2 ;;
   esac
 done
@@ -23,7 +27,7 @@ pkgs=(cmake ninja-build g++ pkg-config ccache libeigen3-dev libopenblas-dev nloh
 # libopenmpi-dev, openmpi-bin: evla eval under mpirun (docs/SCALING.md)
 # matplotlib: bench-report plots; websockets, msgpack: tools/python/serve_client.py (evla serve);
 # zmq, msgpack: tools/python/gr00t_client.py (evla serve --protocol gr00t)
-[ "$clients" = 1 ] && pkgs+=(python3-venv)
+[ "$clients" = 1 ] || [ "$peers" = 1 ] && pkgs+=(python3-venv)
 [ "$python" = 1 ] && pkgs+=(python3-torch python3-numpy python3-matplotlib python3-websockets python3-msgpack python3-zmq python3-msgpack-numpy)
 
 missing=()
@@ -40,18 +44,21 @@ else
   echo "setup: all Debian packages present"
 fi
 
-if [ "$clients" = 1 ]; then
-  venv="$here/.venv-clients" req="$here/tools/python/requirements-clients.txt"
-  if ! cmp -s "$req" "$venv/requirements-clients.txt" 2>/dev/null; then
-    echo "setup: making $venv (pinned clients of evla serve from PyPI)"
+# make_venv NAME WHAT: .venv-NAME from tools/python/requirements-NAME.txt, remade when the list changes.
+make_venv() {
+  local venv="$here/.venv-$1" req="$here/tools/python/requirements-$1.txt"
+  if ! cmp -s "$req" "$venv/requirements-$1.txt" 2>/dev/null; then
+    echo "setup: making $venv ($2 from PyPI)"
     rm -rf "$venv"
     /usr/bin/python3 -m venv "$venv"
     "$venv/bin/pip" install -q --disable-pip-version-check -r "$req"
-    cp "$req" "$venv/requirements-clients.txt"
+    cp "$req" "$venv/requirements-$1.txt"
   else
     echo "setup: $venv is up to date"
   fi
-fi
+}
+[ "$clients" = 1 ] && make_venv clients "pinned clients of evla serve"
+[ "$peers" = 1 ] && make_venv peers "pinned peer runtimes of tools/bench-report --peers"
 
 # ccache hashes absolute paths; a base dir makes fresh clones (CI) hit the cache of earlier builds.
 export CCACHE_BASEDIR="${CCACHE_BASEDIR:-$here}"

@@ -280,6 +280,16 @@ def split_heads(x, heads):
     return x.view(B, T, heads, D // heads).transpose(1, 2)
 
 
+def repeat_kv(x, rep):
+    """[B, Hkv, T, hd] -> [B, Hkv * rep, T, hd]: query head h uses kv head h // rep. Written as
+    expand + reshape (the values of repeat_interleave) because torch 1.13's ONNX export of
+    repeat_interleave is wrong (tools/python/peers.py exports this graph)."""
+    if rep == 1:
+        return x
+    B, H, T, hd = x.shape
+    return x[:, :, None].expand(B, H, rep, T, hd).reshape(B, H * rep, T, hd)
+
+
 def merge_heads(x):
     B, H, T, hd = x.shape
     return x.transpose(1, 2).reshape(B, T, H * hd)
@@ -399,10 +409,8 @@ class LlmAttention(nn.Module):
         q = apply_rope(split_heads(self.q(x), self.heads), cos, sin)
         k = apply_rope(split_heads(self.k(x), self.kv_heads), cos, sin)
         v = split_heads(self.v(x), self.kv_heads)
-        rep = self.heads // self.kv_heads  # query head h uses kv head h // rep
-        k = k.repeat_interleave(rep, dim=1)
-        v = v.repeat_interleave(rep, dim=1)
-        return self.o(merge_heads(attention(q, k, v, causal=True)))
+        rep = self.heads // self.kv_heads
+        return self.o(merge_heads(attention(q, repeat_kv(k, rep), repeat_kv(v, rep), causal=True)))
 
 
 class SwiGLU(nn.Module):
