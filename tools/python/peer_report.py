@@ -59,7 +59,7 @@ def run_peers(run, log, evla, models, threads_list, rounds, steps, warmup, work,
         if os.path.isdir(model):
             wdir = model
         else:  # random weights, written by one short step of ours
-            ok, _, _, _ = run([evla, "bench", "step", "--config", model, "--steps", "1", "--warmup", "0"],
+            ok, _, _, _ = run([evla, "bench", "step", "--config", model, "--threads", "1", "--steps", "1", "--warmup", "0"],
                               f"ours {name}: write random weights")
             wdir = random_model_dir(name)
             if not ok or not os.path.isdir(wdir):

@@ -85,10 +85,15 @@ def torch_inputs(inp):
 
 
 def export(model_dir, out_dir, seed):
+    import warnings
+
     import torch
     import torch.nn.functional as F
     import vla_model as vm
 
+    # The tracer warns at every shape check and constant table of the reference; the graph is
+    # traced at this model's fixed shapes on purpose.
+    warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
     os.makedirs(out_dir, exist_ok=True)
     model, tok = vm.load_model_dir(model_dir, dtype=torch.float32)
     inp = draw_inputs(model, tok, seed)
