@@ -19,6 +19,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 PEERS_PY = os.path.join(HERE, "peers.py")
 VENV_PY = os.path.join(ROOT, ".venv-peers", "bin", "python")
+BIG_MODEL_BYTES = 200e6
 MARK_BEGIN, MARK_END = "<!-- peers -->", "<!-- /peers -->"
 PEERS_DEFAULT = ("ort", "openvino", "torch", "torch-compile")
 PEER_NAMES = {"ort": "ONNX Runtime", "openvino": "OpenVINO", "torch": "PyTorch 2 eager",
@@ -31,9 +32,17 @@ def sanitize_name(name):
     return "_" + r[1:] if r[0] == "." else r
 
 
+def private_temp_root():
+    """The runtime's private temp folder (eval/model_source.cpp, private_temp_root): mode 0700."""
+    root = os.path.join(tempfile.gettempdir(), f"evla-{os.geteuid()}")
+    if not os.path.isdir(root):
+        os.mkdir(root, 0o700)
+    return root
+
+
 def random_model_dir(name, seed=1):
     """Where `evla bench step --config` writes a config's random weights (random_model_path)."""
-    return os.path.join(tempfile.gettempdir(), f"evla-{os.geteuid()}", f"random-{sanitize_name(name)}-{seed}")
+    return os.path.join(private_temp_root(), f"random-{sanitize_name(name)}-{seed}")
 
 
 def model_name(model):
@@ -64,24 +73,29 @@ def run_peers(run, log, evla, models, threads_list, rounds, steps, warmup, work,
             wdir = random_model_dir(name)
             if not ok or not os.path.isdir(wdir):
                 sys.exit(f"bench-report --peers: {model}: no random weights in {wdir}")
-        edir = os.path.join(pdir, name)
+        # A big model (the SmolVLA shape: 1.6 GB, ~1 s a step) gets fewer steps per run.
+        big = os.path.getsize(os.path.join(wdir, "model.safetensors")) > BIG_MODEL_BYTES
+        m_steps, m_warmup = (min(steps, 5), min(warmup, 1)) if big else (steps, warmup)
+        edir = os.path.join(private_temp_root(), "peers", name)  # the graph and per-run JSON: not in docs/
         ok, out, _, _ = run(["/usr/bin/python3", PEERS_PY, "export", wdir, edir], f"export {name} (torch 1.13, ONNX)")
         if not ok:
             sys.exit(f"bench-report --peers: exporting {name} failed")
         run([VENV_PY, PEERS_PY, "census", edir], f"census {name}")
         meta = json.load(open(os.path.join(edir, "meta.json")))
+        with open(os.path.join(pdir, f"export_{name}.json"), "w") as f:
+            json.dump(meta, f, indent=1)
         for th in threads_list:
-            rec = {"name": name, "threads": th, "weights": os.path.relpath(wdir, ROOT) if wdir.startswith(ROOT) else wdir,
+            rec = {"name": name, "threads": th, "steps": m_steps, "warmup": m_warmup, "weights": os.path.relpath(wdir, ROOT) if wdir.startswith(ROOT) else wdir,
                    "export": meta, "rounds": [], "runtimes": {}}
             for rd in range(rounds):
                 row = {}
-                o, load = ours_json(run, log, evla, wdir, th, steps, warmup, os.path.join(pdir, f"ours_{name}_t{th}_r{rd}.json"))
+                o, load = ours_json(run, log, evla, wdir, th, m_steps, m_warmup, os.path.join(edir, f"ours_t{th}_r{rd}.json"))
                 row["ours"] = {"median_ms": o["median_ms"] if o else None, "load": load,
                                "cmd": log[-1]["cmd"]}
                 for p in peers:
-                    js = os.path.join(pdir, f"{p}_{name}_t{th}_r{rd}.json")
+                    js = os.path.join(edir, f"{p}_t{th}_r{rd}.json")
                     ok, _, lb, la = run([VENV_PY, PEERS_PY, "time", edir, "--peer", p, "--threads", str(th),
-                                         "--iters", str(steps), "--warmup", str(warmup), "--json", js],
+                                         "--iters", str(m_steps), "--warmup", str(m_warmup), "--json", js],
                                         f"{p} {name} x{th} round {rd + 1}")
                     r = json.load(open(js)) if ok and os.path.exists(js) else None
                     row[p] = {"median_ms": r["median_ms"] if r else None, "load": f"{lb} -> {la}",
@@ -112,7 +126,7 @@ def markdown(results, peers, started, finished, rounds, steps, warmup, command):
       f"({os.cpu_count()} CPUs; {cpu_model()}). Every runtime runs the same weights at F32, batch 1, under "
       "`env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE OPENBLAS_NUM_THREADS=1` with the thread count of the row. "
       f"{rounds} round{'s' if rounds != 1 else ''}, interleaved (ours, then each peer, then the next round); each run times {steps} steps "
-      f"after {warmup} warm-up steps; the figure is the median of the round medians, [the range of the rounds].")
+      f"after {warmup} warm-up steps ({min(steps, 5)} after {min(warmup, 1)} for a model of over {BIG_MODEL_BYTES / 1e6:.0f} MB); the figure is the median of the round medians, [the range of the rounds].")
     w("")
     w("What each runtime runs (tools/python/peers.py):")
     w("- **ours**: `evla bench step --model DIR`: the whole `Policy::step`, tokenizer and state normalisation included.")
@@ -163,7 +177,8 @@ def markdown(results, peers, started, finished, rounds, steps, warmup, command):
               f"{r['ok_rounds']} |")
     w("")
     w("Graph of each export (node count, most frequent op types first), and the load average of every run: "
-      "docs/perf/peers/ (meta.json under each model's folder, result_*.json).")
+      "docs/perf/peers/ (export_*.json, result_*.json; the graphs themselves are written to "
+      "$TMPDIR/evla-<uid>/peers/, not kept).")
     w("")
     for rec in results:
         if rec["threads"] != results[0]["threads"]:

@@ -47,7 +47,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 PEERS = ("ort", "openvino", "torch", "torch-compile")
 OPSET = 17
-INSTRUCTION = "pick up the red cube and place it on the plate"
 
 
 def step_module(model):
@@ -74,7 +73,10 @@ def draw_inputs(model, tok, seed):
     state = (np.asarray(c["normalization"]["state_mean"])
              + rng.normal(size=h["state_dim"]) * np.asarray(c["normalization"]["state_std"]))
     noise = rng.normal(size=(1, h["horizon"], h["action_dim"]))
-    ids = tok.encode(INSTRUCTION, c["llm"]["max_text_tokens"], warn=False)
+    # The token count of `evla bench step`'s synthetic observation (eval/model_source.cpp): up to 8
+    # words of the model's vocabulary after <unk> and <pad>; the graph is traced at that count.
+    n = min(c["llm"]["max_text_tokens"], 8)
+    ids = [2 + (i * 5 + seed) % (len(tok) - 2) for i in range(n)]
     return {"images": images, "ids": np.asarray(ids, dtype=np.int64).reshape(1, -1),
             "state": state.astype(np.float32).reshape(1, -1), "noise": noise.astype(np.float32)}
 
@@ -122,7 +124,7 @@ def export(model_dir, out_dir, seed):
     np.savez(os.path.join(out_dir, "reference.npz"), actions64=a64, actions32=a32)
     meta = {"model_dir": os.path.abspath(model_dir), "name": model.cfg["name"], "seed": seed,
             "torch_export": torch.__version__, "opset": OPSET, "tokens": int(inp["ids"].shape[1]),
-            "instruction": INSTRUCTION, "onnx_bytes": os.path.getsize(path),
+            "onnx_bytes": os.path.getsize(path),
             "torch32_error": rel_error(a32, a64)}
     with open(os.path.join(out_dir, "meta.json"), "w") as f:
         json.dump(meta, f, indent=1)
