@@ -164,7 +164,7 @@ def markdown(results, peers, started, finished, rounds, steps, warmup, command):
             cells.append(f"**{r['median_ms'] / o['median_ms']:.2f}x**" if o["median_ms"] else "-")
         w("| " + " | ".join(cells) + " |")
     w("")
-    w("`/ours` is the peer's time over ours (above 1: ours is faster). Target (issue 35): at least 1.3x against "
+    w("`/ours` is the peer's time over ours (above 1: ours is faster). Target: at least 1.3x against "
       "every peer at 1 and 2 threads.")
     w("")
     w("| model | threads | peer | error vs float64 | build / compile s | rounds ok |")
